@@ -1,0 +1,83 @@
+"""Counter-based random numbers that are identical on every platform and version.
+
+Maze generation must give the same maze for the same (domain, seed) everywhere,
+so it uses its own small generator (SplitMix64) keyed by a stable hash, instead
+of a library stream whose algorithm may change between releases.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+MASK64 = (1 << 64) - 1
+_GAMMA = 0x9E3779B97F4A7C15
+_M1 = 0xBF58476D1CE4E5B9
+_M2 = 0x94D049BB133111EB
+
+
+def stable_key(*parts: object) -> int:
+    """A 64-bit key from the text of `parts`; the same parts give the same key everywhere."""
+    text = "\x1f".join(str(p) for p in parts).encode()
+    return int.from_bytes(hashlib.blake2b(text, digest_size=8).digest(), "little")
+
+
+def mix64(z: int) -> int:
+    """SplitMix64's finaliser: a bijective scramble of a 64-bit integer."""
+    z = ((z ^ (z >> 30)) * _M1) & MASK64
+    z = ((z ^ (z >> 27)) * _M2) & MASK64
+    return z ^ (z >> 31)
+
+
+class SplitMix64:
+    """A tiny sequential generator: `state += gamma; out = mix64(state)`."""
+
+    def __init__(self, key: int) -> None:
+        self.state = key & MASK64
+
+    def next_u64(self) -> int:
+        self.state = (self.state + _GAMMA) & MASK64
+        return mix64(self.state)
+
+    def below(self, n: int) -> int:
+        """A uniform integer in [0, n), without modulo bias."""
+        if n <= 0:
+            raise ValueError(f"below() needs n > 0, got {n}")
+        limit = (1 << 64) - ((1 << 64) % n)
+        while True:
+            r = self.next_u64()
+            if r < limit:
+                return r % n
+
+    def coin(self) -> bool:
+        return bool(self.next_u64() >> 63)
+
+
+def hash_cells(key: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """A uniform 64-bit hash of each cell (x, y) under `key`, vectorised.
+
+    Used for forest trees, so that whether a cell holds a tree depends only on
+    (task key, x, y): any window of the infinite forest can be materialised and
+    always agrees with any other window.
+    """
+    with np.errstate(over="ignore"):
+        x = (xs.astype(np.int64) + (1 << 31)).astype(np.uint64)
+        y = (ys.astype(np.int64) + (1 << 31)).astype(np.uint64)
+        z = np.uint64(key) ^ ((x << np.uint64(32)) | y)
+        for _ in range(2):
+            z = z + np.uint64(_GAMMA)
+            z = (z ^ (z >> np.uint64(30))) * np.uint64(_M1)
+            z = (z ^ (z >> np.uint64(27))) * np.uint64(_M2)
+            z = z ^ (z >> np.uint64(31))
+    return z
+
+
+def bernoulli_cells(key: int, xs: np.ndarray, ys: np.ndarray, p: float) -> np.ndarray:
+    """True where hash_cells(key, x, y) falls below p·2⁶⁴: an exact Bernoulli(p) field."""
+    if p <= 0.0:
+        return np.zeros(np.broadcast(xs, ys).shape, dtype=bool)
+    if p >= 1.0:
+        return np.ones(np.broadcast(xs, ys).shape, dtype=bool)
+    threshold = np.uint64(min(int(p * (1 << 64)), MASK64))
+    return hash_cells(key, xs, ys) < threshold

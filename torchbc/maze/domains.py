@@ -1,0 +1,110 @@
+"""The generative maze domains of SPEC §1, looked up by the names the CLI uses.
+
+A `Domain` is a frozen description of a generative model of mazes; `Domain.task(seed)`
+draws one task from it. The seven domains of the paper are registered by name;
+users add their own with `register_domain`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import UsageError, check_int_range
+
+N_WALL_SENSORS = 6
+N_GOAL_SENSORS = 4
+N_TREE_SENSORS = 6
+N_ACTIONS = 3
+ACTION_LEFT, ACTION_RIGHT, ACTION_FORWARD = 0, 1, 2
+ACTION_NAMES = ("left", "right", "forward")
+HEADINGS = ("N", "E", "S", "W")
+HEADING_VECTORS = ((0, 1), (1, 0), (0, -1), (-1, 0))
+
+
+@dataclass(frozen=True)
+class Domain:
+    """A generative model of mazes (SPEC §1).
+
+    Attributes:
+        name: the registry key, used on the command line.
+        min_complexity: rejection-sample until the BFS start→goal path has at
+            least this many moves (0: no minimum). `complex` uses 80.
+        open: remove the ring cells bordering the start chamber, so the agent
+            can leave the box onto the plane.
+        forest: cells outside the box that are not walls hold a tree with
+            probability `p_tree`; the agent gets six tree sensors.
+        p_tree: tree probability for forest domains.
+        size: side of the square maze box, in cells.
+        n_walls: internal walls made by recursive division.
+        max_attempts: how many rejected mazes before giving up on a seed.
+    """
+
+    name: str
+    min_complexity: int = 0
+    open: bool = False
+    forest: bool = False
+    p_tree: float = 0.25
+    size: int = 20
+    n_walls: int = 5
+    max_attempts: int = 100_000
+
+    def __post_init__(self) -> None:
+        check_int_range(f"domain {self.name!r} size", self.size, 3, 200)
+        check_int_range(f"domain {self.name!r} n_walls", self.n_walls, 0, 64)
+        check_int_range(f"domain {self.name!r} min_complexity", self.min_complexity, 0, None)
+        if not 0.0 <= self.p_tree <= 1.0:
+            raise UsageError(f"domain {self.name!r} p_tree={self.p_tree} is out of range; allowed: 0 to 1")
+
+    @property
+    def n_sensors(self) -> int:
+        """Number of binary sensors: 10, or 16 with tree sensors."""
+        return N_WALL_SENSORS + N_GOAL_SENSORS + (N_TREE_SENSORS if self.forest else 0)
+
+    @property
+    def n_states(self) -> int:
+        """Number of sensor states, 2**n_sensors (1024, or 65536 in forests)."""
+        return 1 << self.n_sensors
+
+    def task(self, seed: int, max_steps: int = 200) -> "Maze":
+        """The task (maze) for `seed`; the same (domain, seed) always gives the same maze."""
+        from .generate import generate_maze
+
+        return generate_maze(self, seed, max_steps=max_steps)
+
+    def tasks(self, seeds: "range | list[int]", max_steps: int = 200) -> "list[Maze]":
+        """The tasks for each seed, in order."""
+        return [self.task(s, max_steps=max_steps) for s in seeds]
+
+
+DOMAINS: dict[str, Domain] = {}
+
+
+def register_domain(domain: Domain, *, replace: bool = False) -> Domain:
+    """Add `domain` to the registry under `domain.name` and return it."""
+    if domain.name in DOMAINS and not replace:
+        raise UsageError(f"domain {domain.name!r} is already registered")
+    DOMAINS[domain.name] = domain
+    return domain
+
+
+def get_domain(name: "str | Domain") -> Domain:
+    """The registered domain called `name` (a `Domain` is returned as is)."""
+    if isinstance(name, Domain):
+        return name
+    if name not in DOMAINS:
+        raise UsageError(f"unknown domain {name!r}; known: {', '.join(DOMAINS)}")
+    return DOMAINS[name]
+
+
+for _d in (
+    Domain("simple"),
+    Domain("complex", min_complexity=80),
+    Domain("simple_open", open=True),
+    Domain("complex_open", min_complexity=80, open=True),
+    Domain("simple_forest", forest=True),
+    Domain("simple_open_forest", open=True, forest=True),
+    Domain("complex_open_forest", min_complexity=80, open=True, forest=True),
+):
+    register_domain(_d)
+
+from .generate import Maze  # noqa: E402  (re-exported for type hints)
