@@ -12,7 +12,7 @@ right, back (0-5); goal front, right, back, left (6-9); trees as walls (10-15).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -66,20 +66,50 @@ def sense_table(maze: Maze) -> np.ndarray:
     return out
 
 
+def transition_table(maze: Maze) -> np.ndarray:
+    """int32 [H, W, 4, 3]: the task-local pose reached from each pose by each action.
+
+    Turning changes the heading; forward moves one cell unless the cell ahead is
+    a wall or tree (or outside the extent, which no episode reaches). The goal is
+    absorbing: an agent standing on it never moves again.
+    """
+    g = maze.grid
+    h, w = g.shape
+    cell = np.arange(h * w, dtype=np.int64).reshape(h, w)
+    out = np.empty((h, w, 4, 3), dtype=np.int64)
+    for hd, (dx, dy) in enumerate(HEADING_VECTORS):
+        out[:, :, hd, ACTION_LEFT] = cell * 4 + (hd - 1) % 4
+        out[:, :, hd, ACTION_RIGHT] = cell * 4 + (hd + 1) % 4
+        free_ahead = np.zeros((h, w), dtype=bool)
+        ys, xs = slice(max(0, -dy), h - max(0, dy)), slice(max(0, -dx), w - max(0, dx))
+        ahead = g[max(0, dy) : h + min(0, dy), max(0, dx) : w + min(0, dx)]
+        free_ahead[ys, xs] = ahead == 0
+        out[:, :, hd, ACTION_FORWARD] = np.where(free_ahead, (cell + dy * w + dx) * 4 + hd, cell * 4 + hd)
+    xmin, ymin = maze.extent[:2]
+    gx, gy = maze.goal[0] - xmin, maze.goal[1] - ymin
+    out[gy, gx] = (gy * w + gx) * 4 + np.arange(4)[:, None]
+    return out.astype(np.int32)
+
+
 @dataclass(frozen=True, eq=False)
 class World:
     """The fixed tensors for a batch of tasks that share one extent.
 
     Attributes:
-        sense: int32 [T * H * W * 4], the sensor state of each (task, pose).
+        sense: int32 [T * H * W * 4], the sensor state of each (task, pose);
+            -1 at the goal, where an episode has ended.
+        step: int32 [T * H * W * 4 * 3], the global pose reached from each
+            (task, pose) by each action; the goal's poses lead to themselves.
         goal_cell: int64 [T], the goal's cell index within its task.
         start_pose: int64 [T], the start pose index within its task.
         origin: (xmin, ymin) of the shared extent; height, width: its shape.
         n_sensors: 10, or 16 with tree sensors.
         mazes: the tasks, in order.
+        state_sets: per task, the sorted sensor states that occur at free cells.
     """
 
     sense: torch.Tensor
+    step: torch.Tensor
     goal_cell: torch.Tensor
     start_pose: torch.Tensor
     origin: tuple[int, int]
@@ -87,6 +117,8 @@ class World:
     width: int
     n_sensors: int
     mazes: tuple[Maze, ...]
+    state_sets: tuple[np.ndarray, ...]
+    _state_cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_tasks(self) -> int:
@@ -115,12 +147,25 @@ class World:
         n_sensors = max(m.n_sensors for m in mazes)
         xmin, ymin, xmax, ymax = mazes[0].extent
         h, w = ymax - ymin + 1, xmax - xmin + 1
-        sense = np.stack([sense_table(m) for m in mazes]).reshape(-1)
         goal = [(m.goal[1] - ymin) * w + (m.goal[0] - xmin) for m in mazes]
+        ppt = h * w * 4
+        if len(mazes) * ppt * 3 >= (1 << 31) - 1:
+            raise UsageError(f"{len(mazes)} mazes of extent {h}x{w} are too many for one World; split the batch")
+        sense = np.empty((len(mazes), ppt), dtype=np.int32)
+        state_sets = []
+        step = np.empty((len(mazes), ppt * 3), dtype=np.int32)
+        for i, m in enumerate(mazes):
+            table = sense_table(m)
+            state_sets.append(np.unique(table[m.grid == 0]).astype(np.int32))
+            sense[i] = table.reshape(-1)
+            sense[i, goal[i] * 4 : goal[i] * 4 + 4] = PAD_STATE
+            step[i] = transition_table(m).reshape(-1) + i * ppt
+        sense, step = sense.reshape(-1), step.reshape(-1)
         start = [((m.start[1] - ymin) * w + (m.start[0] - xmin)) * 4 + m.heading for m in mazes]
         dev = torch.device(device)
         return cls(
             sense=torch.from_numpy(sense).to(dev),
+            step=torch.from_numpy(step).to(dev),
             goal_cell=torch.tensor(goal, dtype=torch.int64, device=dev),
             start_pose=torch.tensor(start, dtype=torch.int64, device=dev),
             origin=(xmin, ymin),
@@ -128,7 +173,30 @@ class World:
             width=w,
             n_sensors=n_sensors,
             mazes=tuple(mazes),
+            state_sets=tuple(state_sets),
         )
+
+    def task_states(self, tasks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sensor states that occur at free cells of each task, and their local indices.
+
+        Returns (states int32 [U, S] sorted, -1 padded; lut int64 [U, n_states],
+        the local index of each state, 0 for states that never occur).
+        """
+        key = tuple(int(t) for t in tasks.tolist())
+        cached = self._state_cache.get(key)
+        if cached is not None:
+            return cached
+        sets = [self.state_sets[t] for t in key]
+        s_max = max(1, max(len(s) for s in sets))
+        states = torch.full((len(sets), s_max), -1, dtype=torch.int32)
+        lut = torch.zeros((len(sets), self.n_states), dtype=torch.int64)
+        for i, s in enumerate(sets):
+            st = torch.from_numpy(s)
+            states[i, : len(s)] = st
+            lut[i, st.to(torch.int64)] = torch.arange(len(s))
+        out = (states.to(self.device), lut.to(self.device))
+        self._state_cache[key] = out
+        return out
 
     def pose_xy(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(x, y, heading) of task-local pose indices."""
@@ -141,6 +209,8 @@ class Policy(Protocol):
 
     `agents` are indices into the batch, so a policy can look up per-agent
     parameters even when finished agents have been dropped from the batch.
+    An agent that has reached the goal may still be asked for a few steps, with
+    state -1; its action is ignored, but the policy must not fail on it.
     """
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor: ...
@@ -160,7 +230,7 @@ class TablePolicy:
         self.n_states = table.shape[1]
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-        return self.flat[agents.to(states.dtype) * self.n_states + states]
+        return self.flat[agents.to(torch.int64) * self.n_states + states.to(torch.int64)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,51 +264,7 @@ class Episodes:
         return torch.where(self.success, torch.zeros_like(d), -d)
 
 
-def _index_dtype(n: int) -> torch.dtype:
-    """int32 pose arithmetic where it fits (faster), int64 otherwise."""
-    return torch.int32 if n < (1 << 31) - 1 else torch.int64
-
-
-def _step(
-    sense: torch.Tensor,
-    policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-    gpose: torch.Tensor,
-    base: torch.Tensor,
-    goal: torch.Tensor,
-    running: torch.Tensor,
-    agents: torch.Tensor,
-    delta: torch.Tensor,
-    turn: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step of every agent in the batch: sense, act, move.
-
-    Returns (new global pose, still running, state, recorded action, arrived).
-    Forward into a wall or tree (front sensor bits 2 and 12) does nothing;
-    agents that are not running do not move.
-    """
-    s = sense[gpose]
-    a = policy(s, agents).to(gpose.dtype)
-    h = gpose & 3
-    blocked = ((s >> 2) | (s >> 12)) & 1
-    fwd = (a == ACTION_FORWARD) & (blocked == 0) & running
-    rot = turn[a] * running
-    gpose = gpose + fwd * delta[h] + ((h + rot) & 3) - h
-    arrived = running & (((gpose - base) >> 2) == goal)
-    rec_s = torch.where(running, s, PAD_STATE)
-    rec_a = torch.where(running, a, PAD_ACTION)
-    return gpose, running & ~arrived, rec_s, rec_a, arrived
-
-
-_compiled_step = None
-
-
-def _get_step(compile: bool) -> Callable:
-    global _compiled_step
-    if not compile:
-        return _step
-    if _compiled_step is None:
-        _compiled_step = torch.compile(_step, dynamic=None)
-    return _compiled_step
+_CHECK_EVERY = 8  # steps between checks for finished agents (each check syncs)
 
 
 def rollout(
@@ -247,16 +273,15 @@ def rollout(
     policy: "Policy | Callable[[torch.Tensor, torch.Tensor], torch.Tensor]",
     max_steps: int = 200,
     compact_below: float = 0.5,
-    compile: bool = False,
 ) -> Episodes:
     """Run one episode per entry of `task` (int64 [B], indices into the World's tasks).
 
     Each episode starts at its maze's start pose and lasts at most `max_steps`
-    steps, ending as soon as the agent stands on the goal. Episodes that have
-    ended stop changing; once fewer than `compact_below` of the batch are still
-    running, the finished ones are dropped from the per-step work. With
-    `compile=True` the step is fused by `torch.compile` (same results; the first
-    call pays the compile time); the eager path is the default.
+    steps, ending as soon as the agent stands on the goal. Every step is two
+    table lookups and the policy: the state of each agent's pose, then the pose
+    its action leads to. An agent on the goal senses -1 and never moves again, so
+    its actions are ignored; every few steps, once fewer than `compact_below` of
+    the batch are still running, finished agents are dropped from the work.
     """
     dev = world.device
     task = task.to(device=dev, dtype=torch.int64)
@@ -265,53 +290,48 @@ def rollout(
     if not 1 <= max_steps <= built_for:
         raise UsageError(f"max_steps={max_steps} is out of range; allowed: 1 to {built_for} (the mazes' extent)")
     ppt = world.poses_per_task
-    idt = _index_dtype(world.n_tasks * ppt)
+    sense, nxt = world.sense, world.step
     states = torch.full((max_steps, b), PAD_STATE, dtype=torch.int32, device=dev)
     actions = torch.full((max_steps, b), PAD_ACTION, dtype=torch.int8, device=dev)
-    success_step = torch.full((b,), -1, dtype=torch.int64, device=dev)
-    delta = torch.tensor([4 * world.width, 4, -4 * world.width, -4], dtype=idt, device=dev)
-    turn = torch.tensor([-1, 1, 0], dtype=idt, device=dev)  # left, right, forward
-    sense = world.sense.to(idt)
-    step = _get_step(compile)
 
     agents = torch.arange(b, device=dev)  # batch indices of the agents still stepped
-    base = (task * ppt).to(idt)
-    gpose = base + world.start_pose[task].to(idt)
-    goal = world.goal_cell[task].to(idt)
+    gpose = (task * ppt + world.start_pose[task]).to(torch.int32)
     final_pose = gpose.clone()
-    running = torch.ones(b, dtype=torch.bool, device=dev)
     compacted = False
     for t in range(max_steps):
-        gpose, running_next, rec_s, rec_a, arrived = step(sense, policy, gpose, base, goal, running, agents, delta, turn)
+        s = sense[gpose]
+        a = policy(s, agents).to(torch.int32)
+        gpose = nxt[gpose * 3 + a]
         if compacted:
-            states[t, agents] = rec_s.to(torch.int32)
-            actions[t, agents] = rec_a.to(torch.int8)
+            states[t, agents] = s
+            actions[t, agents] = a.to(torch.int8)
         else:
-            states[t] = rec_s
-            actions[t] = rec_a
-        if bool(arrived.any()):
-            success_step[agents[arrived]] = t + 1
-        running = running_next
-        n_run = int(running.sum())
-        if n_run == 0:
-            break
-        if n_run < compact_below * running.shape[0] and t + 1 < max_steps:
-            done = ~running
-            final_pose[agents[done]] = gpose[done]
-            keep = running.nonzero().squeeze(1)
-            agents, gpose, base, goal, running = agents[keep], gpose[keep], base[keep], goal[keep], running[keep]
-            compacted = True
+            states[t] = s
+            actions[t] = a
+        if (t + 1) % _CHECK_EVERY == 0 and t + 1 < max_steps:
+            running = sense[gpose] >= 0
+            n_run = int(running.sum())
+            if n_run == 0:
+                break
+            if n_run < compact_below * running.shape[0]:
+                done = ~running
+                final_pose[agents[done]] = gpose[done]
+                agents, gpose = agents[running], gpose[running]
+                compacted = True
     final_pose[agents] = gpose
-    local = final_pose.to(torch.int64) - task * ppt
-    x, y, hd = world.pose_xy(local)
-    length = (actions != PAD_ACTION).sum(dim=0).to(torch.int64)
+    ended = states < 0  # the goal was reached before this step, or the step was never run
+    states.masked_fill_(ended, PAD_STATE)
+    actions.masked_fill_(ended, PAD_ACTION)
+    length = (~ended).sum(dim=0).to(torch.int64)
+    success = sense[final_pose] < 0
+    x, y, hd = world.pose_xy(final_pose.to(torch.int64) - task * ppt)
     return Episodes(
         states=states.t().contiguous(),
         actions=actions.t().contiguous(),
         length=length,
         final_xy=torch.stack([x, y], dim=1),
         final_heading=hd,
-        success=success_step >= 0,
-        success_step=success_step,
+        success=success,
+        success_step=torch.where(success, length, -1),
         task=task,
     )

@@ -1,0 +1,313 @@
+"""DNN neuroevolution controllers (SPEC §3), a whole population as padded tensors.
+
+Encoding: a direct encoding of a neural network with a variable topology. Each
+genome is a padded weight matrix `weight[g, target, source]` with a `mask` of
+the connections that exist, and `hidden[g, j]` marking live hidden neurons.
+Sources are the sensor bits, a bias, then the hidden slots; targets are the
+hidden slots, then the outputs. So a connection goes from any non-output
+neuron to any non-input neuron, recurrent links (hidden → hidden, a neuron to
+itself) included, as in sferes2's nn2.
+
+Activation (the project's choices, documented in the README): every neuron
+updates once per time step (nn2 semantics). At step t the inputs are the current
+sensor bits, hidden neurons take tanh of their weighted input from the inputs
+(now) and the hidden neurons (last step), outputs take their weighted input
+(no squashing: only the argmax matters), and the action is the argmax output
+(first on ties). A genome without hidden neurons is thus a reactive perceptron;
+each hidden neuron on a path adds one step of memory.
+
+The number of hidden neurons is capped at `max_hidden` slots; at the cap, an
+add-node mutation does nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+
+from .errors import check_float_range, check_int_range
+
+if TYPE_CHECKING:
+    from .sim import World
+
+
+@dataclass(frozen=True)
+class DNNConfig:
+    """Parameters of the DNN encoding and its mutations (SPEC §3 defaults).
+
+    Attributes:
+        n_sensors: binary sensor inputs (10, or 16 with tree sensors).
+        n_actions: outputs; the action is the argmax.
+        max_hidden: cap on hidden neurons (padded slots per genome).
+        p_add_conn: probability per child of adding a connection.
+        p_del_conn: probability per child of removing a connection.
+        p_add_node: probability per child of splitting a connection with a new neuron.
+        p_del_node: probability per child of removing a hidden neuron and its links.
+        p_weight: probability per connection of a weight perturbation.
+        weight_step: a perturbation is uniform in [-weight_step, weight_step].
+        weight_limit: weights are clipped to [-weight_limit, weight_limit].
+        init_weight: initial and new-connection weights are uniform in [-init_weight, init_weight].
+    """
+
+    n_sensors: int = 10
+    n_actions: int = 3
+    max_hidden: int = 16
+    p_add_conn: float = 0.15
+    p_del_conn: float = 0.05
+    p_add_node: float = 0.05
+    p_del_node: float = 0.05
+    p_weight: float = 0.1
+    weight_step: float = 1.0
+    weight_limit: float = 5.0
+    init_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_int_range("n_sensors", self.n_sensors, 1, 30)
+        check_int_range("n_actions", self.n_actions, 2, 64)
+        check_int_range("max_hidden", self.max_hidden, 0, 256)
+        for name in ("p_add_conn", "p_del_conn", "p_add_node", "p_del_node", "p_weight"):
+            check_float_range(name, getattr(self, name), 0.0, 1.0)
+        check_float_range("weight_step", self.weight_step, 0.0, None)
+        check_float_range("weight_limit", self.weight_limit, 0.0, None)
+        check_float_range("init_weight", self.init_weight, 0.0, None)
+
+    @property
+    def n_sources(self) -> int:
+        return self.n_sensors + 1 + self.max_hidden
+
+    @property
+    def n_targets(self) -> int:
+        return self.max_hidden + self.n_actions
+
+    @property
+    def bias_index(self) -> int:
+        return self.n_sensors
+
+
+@dataclass(frozen=True, eq=False)
+class Genomes:
+    """A batch of G genomes.
+
+    Attributes:
+        weight: float32 [G, n_targets, n_sources]; 0 where no connection exists.
+        mask: bool [G, n_targets, n_sources], the connections that exist.
+        hidden: bool [G, max_hidden], the live hidden neurons.
+    """
+
+    weight: torch.Tensor
+    mask: torch.Tensor
+    hidden: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.weight.shape[0]
+
+    def __getitem__(self, idx: torch.Tensor) -> "Genomes":
+        return Genomes(self.weight[idx], self.mask[idx], self.hidden[idx])
+
+    def n_connections(self) -> torch.Tensor:
+        """int64 [G]."""
+        return self.mask.flatten(1).sum(1)
+
+    def n_hidden(self) -> torch.Tensor:
+        """int64 [G]."""
+        return self.hidden.sum(1)
+
+    @staticmethod
+    def cat(parts: "list[Genomes]") -> "Genomes":
+        return Genomes(*(torch.cat([getattr(p, f) for p in parts]) for f in ("weight", "mask", "hidden")))
+
+
+# Counter slots of the scalar draws a mutation makes (one uniform each).
+_U_ADD_CONN, _U_ADD_CONN_PICK, _U_ADD_CONN_W, _U_DEL_CONN, _U_DEL_CONN_PICK = range(5)
+_U_ADD_NODE, _U_ADD_NODE_PICK, _U_DEL_NODE, _U_DEL_NODE_PICK = range(5, 9)
+N_SCALAR_DRAWS = 9
+
+
+def weight_draws(parents: "Genomes") -> int:
+    """How many connections a child of `parents` can have: two uniforms are drawn for each."""
+    return int(parents.n_connections().max()) + 2 if len(parents) else 2
+
+
+def init_genomes(cfg: DNNConfig, u: torch.Tensor) -> Genomes:
+    """Fully connected input(+bias) → output perceptrons with random weights.
+
+    u: float32 [G, n_targets * n_sources] uniforms in [0, 1).
+    """
+    g = u.shape[0]
+    h, m, n = cfg.max_hidden, cfg.n_targets, cfg.n_sources
+    mask = torch.zeros(g, m, n, dtype=torch.bool, device=u.device)
+    mask[:, h:, : cfg.n_sensors + 1] = True
+    weight = torch.where(mask, (2 * u.view(g, m, n) - 1) * cfg.init_weight, 0.0)
+    return Genomes(weight, mask, torch.zeros(g, h, dtype=torch.bool, device=u.device))
+
+
+def _pick(cand: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Uniformly pick one True entry per row of cand [G, K] using u [G]; (index, row has one)."""
+    cs = cand.cumsum(1, dtype=torch.int32)
+    count = cs[:, -1]
+    k = torch.minimum((u * count).to(torch.int32), (count - 1).clamp(min=0))
+    idx = torch.searchsorted(cs, (k + 1)[:, None].contiguous()).squeeze(1)
+    return idx.clamp(max=cand.shape[1] - 1), count > 0
+
+
+def _valid_pairs(cfg: DNNConfig, hidden: torch.Tensor) -> torch.Tensor:
+    """bool [G, M, N]: the (target, source) pairs whose neurons exist."""
+    g = hidden.shape[0]
+    out_alive = torch.ones(g, cfg.n_actions, dtype=torch.bool, device=hidden.device)
+    tgt = torch.cat([hidden, out_alive], 1)
+    src = torch.cat([torch.ones(g, cfg.n_sensors + 1, dtype=torch.bool, device=hidden.device), hidden], 1)
+    return tgt[:, :, None] & src[:, None, :]
+
+
+def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Tensor) -> Genomes:
+    """Children of `parents`, one per row.
+
+    u: float32 [G, N_SCALAR_DRAWS] uniforms for the structural mutations;
+    u_weight: float32 [G, 2, C] uniforms, C >= weight_draws(parents), for the
+    weight perturbations of the child's connections in storage order.
+
+    In order: add a connection, remove a connection, add a neuron (splitting a
+    connection; both halves keep its weight), remove a hidden neuron with its
+    links, then perturb each weight with probability p_weight, clipped.
+    """
+    g = len(parents)
+    h, m, n = cfg.max_hidden, cfg.n_targets, cfg.n_sources
+    dev = u.device
+    rows = torch.arange(g, device=dev)
+    weight = parents.weight.clone().view(g, m * n)
+    mask = parents.mask.clone().view(g, m * n)
+    hidden = parents.hidden.clone()
+
+    # Add a connection between existing neurons that are not yet connected.
+    cand = _valid_pairs(cfg, hidden).view(g, m * n) & ~mask
+    idx, ok = _pick(cand, u[:, _U_ADD_CONN_PICK])
+    sel = ok & (u[:, _U_ADD_CONN] < cfg.p_add_conn)
+    mask[rows[sel], idx[sel]] = True
+    weight[rows[sel], idx[sel]] = (2 * u[sel, _U_ADD_CONN_W] - 1) * cfg.init_weight
+
+    # Remove a connection.
+    idx, ok = _pick(mask, u[:, _U_DEL_CONN_PICK])
+    sel = ok & (u[:, _U_DEL_CONN] < cfg.p_del_conn)
+    mask[rows[sel], idx[sel]] = False
+    weight[rows[sel], idx[sel]] = 0.0
+
+    # Add a neuron: split a connection src → tgt into src → new → tgt.
+    if h > 0:
+        idx, ok = _pick(mask, u[:, _U_ADD_NODE_PICK])
+        free = ~hidden
+        slot = free.to(torch.int8).argmax(1)
+        sel = ok & free.any(1) & (u[:, _U_ADD_NODE] < cfg.p_add_node)
+        r, i, j = rows[sel], idx[sel], slot[sel]
+        w = weight[r, i]
+        tgt, src = i // n, i % n
+        mask[r, i] = False
+        weight[r, i] = 0.0
+        mask[r, j * n + src] = True
+        weight[r, j * n + src] = w
+        new_src = cfg.n_sensors + 1 + j
+        mask[r, tgt * n + new_src] = True
+        weight[r, tgt * n + new_src] = w
+        hidden[r, j] = True
+
+        # Remove a hidden neuron and every link to or from it.
+        j, ok = _pick(hidden, u[:, _U_DEL_NODE_PICK])
+        sel = ok & (u[:, _U_DEL_NODE] < cfg.p_del_node)
+        r, j = rows[sel], j[sel]
+        hidden[r, j] = False
+        m3 = mask.view(g, m, n)
+        m3[r, j, :] = False
+        m3[r, :, cfg.n_sensors + 1 + j] = False
+
+    # Perturb weights: the i-th connection of a child uses u_weight[:, :, i].
+    rank = (mask.cumsum(1, dtype=torch.int64) - 1).clamp(0, u_weight.shape[2] - 1)
+    hit = mask & (torch.gather(u_weight[:, 0], 1, rank) < cfg.p_weight)
+    step = (2 * torch.gather(u_weight[:, 1], 1, rank) - 1) * cfg.weight_step
+    weight = torch.where(hit, weight + step, weight)
+    weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+    return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
+
+
+class DNNPolicy:
+    """The batched controllers of `genomes` as a simulator policy (see module docstring).
+
+    Agent b of the rollout is genome b, running in World task `task[b]`. The
+    contribution of the inputs depends only on the sensor state, so it is
+    tabulated once per agent over the states that occur in its task; a step then
+    adds the recurrent part (only for hidden slots up to the highest live one in
+    the batch), or, when no genome has hidden neurons, is a pure table lookup.
+    Hidden activations persist across steps.
+    """
+
+    def __init__(self, cfg: DNNConfig, genomes: Genomes, world: "World", task: torch.Tensor) -> None:
+        dev = genomes.weight.device
+        b = len(genomes)
+        live = genomes.hidden.any(0).nonzero()
+        hmax = int(live.max()) + 1 if live.numel() else 0
+        h, ni = cfg.max_hidden, cfg.n_sensors + 1
+        w = genomes.weight
+        rows = torch.cat([w[:, :hmax], w[:, h:]], 1)  # [B, hmax + n_actions, n_sources]
+        utask, inverse = torch.unique(task, return_inverse=True)
+        states, lut = world.task_states(utask)  # [U, S] (-1 padded), [U, n_states]
+        s_max = states.shape[1]
+        shifts = torch.arange(cfg.n_sensors, device=dev)
+        bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
+        bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)  # [U, S, ni]
+        w_in = rows[:, :, :ni]
+        table = torch.empty(b, s_max, rows.shape[1], device=dev)
+        for lo in range(0, b, 1024):  # bound the memory of the expanded inputs
+            hi = min(b, lo + 1024)
+            table[lo:hi] = torch.bmm(bits[inverse[lo:hi]], w_in[lo:hi].transpose(1, 2))
+        self.hmax = hmax
+        self.s_max = s_max
+        self.n_states = world.n_states
+        self.lut = lut.reshape(-1)
+        self.lut_offset = (inverse * world.n_states).to(torch.int64)
+        if hmax == 0:
+            self.actions = table.argmax(2).reshape(-1)
+        else:
+            self.table = table.reshape(b * s_max, -1)
+            self.w_rec = rows[:, :, ni : ni + hmax].contiguous()
+            self.state = torch.zeros(b, hmax, device=dev)
+
+    def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+        local = self.lut[self.lut_offset[agents] + states.clamp(min=0).to(torch.int64)]
+        row = agents * self.s_max + local
+        if self.hmax == 0:
+            return self.actions[row]
+        full = agents.shape[0] == self.state.shape[0]
+        prev = self.state if full else self.state[agents]
+        w = self.w_rec if full else self.w_rec[agents]
+        pre = self.table[row] + (w * prev[:, None, :]).sum(2)
+        act = torch.tanh(pre[:, : self.hmax])
+        # Flush tiny activations (|a| < 1e-20) to zero: a decaying recurrent loop would
+        # otherwise make subnormal floats, which are ~100x slower on common CPUs.
+        act = torch.where(act.abs() < 1e-20, 0.0, act)
+        if full:
+            self.state = act
+        else:
+            self.state[agents] = act
+        return pre[:, self.hmax :].argmax(1)
+
+
+def reference_action(cfg: DNNConfig, genome: Genomes, states: "list[int]") -> "list[int]":
+    """Actions of one genome (a batch of one) for a sequence of states, neuron by neuron.
+
+    A plain-Python reading of the module docstring's semantics, the oracle for
+    `DNNPolicy` in the tests.
+    """
+    import math
+
+    w = genome.weight[0].tolist()
+    mask = genome.mask[0].tolist()
+    h, ni = cfg.max_hidden, cfg.n_sensors + 1
+    hid = [0.0] * h
+    out = []
+    for s in states:
+        x = [float((s >> i) & 1) for i in range(cfg.n_sensors)] + [1.0] + hid
+        pre = [sum(w[t][j] * x[j] for j in range(len(x)) if mask[t][j]) for t in range(h + cfg.n_actions)]
+        hid = [math.tanh(p) for p in pre[:h]]
+        o = pre[h:]
+        out.append(max(range(cfg.n_actions), key=lambda k: (o[k], -k)))
+    return out
