@@ -92,6 +92,10 @@ def synthetic_episodes(domain: str, seed: int = 0, max_steps: int = 40) -> Episo
     )
 
 
+def episode_rows(ep: Episodes, rows: slice) -> Episodes:
+    return Episodes(**{k: v[rows] for k, v in ep.__dict__.items()})
+
+
 def all_episodes(domain: str) -> list[Episodes]:
     return [real_episodes(domain), synthetic_episodes(domain)]
 
@@ -268,6 +272,16 @@ def test_euclidean_is_exact_for_identical_rows_and_large_offsets() -> None:
         np.testing.assert_allclose(d.numpy(), want.numpy(), atol=1e-4, rtol=0)
 
 
+def test_spirit_float32_precision_is_close_and_names_are_checked() -> None:
+    world = world_of("complex")
+    ep = real_episodes("complex")
+    exact, fast = SpiritBC(), SpiritBC(precision="float32")
+    f = exact.features(ep, exact.context(world, run_tasks()), len(RUN_TASKS))
+    torch.testing.assert_close(fast.distance(f, f), exact.distance(f, f), atol=3e-3, rtol=0)
+    with pytest.raises(UsageError, match="unknown precision 'float16'; known: float64, float32"):
+        SpiritBC(precision="float16")
+
+
 # --------------------------------------------------------------------------- weighted
 
 
@@ -342,3 +356,7 @@ def test_bc_contract(name: str, domain: str) -> None:
         torch.testing.assert_close(bc.distance(f[:, :2], f[:, 1:]), d[:, :2, 1:], atol=1e-5, rtol=0)
         wv = bc.weight_view(torch.ones(bc.n_features(ctx) or f.shape[2]), ctx)
         assert wv.ndim == 2 and wv.shape[0] in (1, n_runs) and wv.shape[1] == f.shape[2]
+        # a run's distances do not depend on which other runs share the batch
+        alone = bc.context(world, run_tasks()[1:2])
+        f1 = bc.features(episode_rows(ep, slice(P, 2 * P)), alone, 1)
+        torch.testing.assert_close(bc.distance(f1, f1)[0], d[1], atol=1e-5, rtol=0)

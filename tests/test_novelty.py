@@ -114,7 +114,9 @@ class RefArchive:
 def draws(seed: int, gens: int, p: int, dim: int):
     """One run's candidates and uniforms for `gens` generations, from the run's own generator."""
     g = torch.Generator().manual_seed(seed)
-    return [(torch.randn(p, dim, generator=g), torch.rand(p, generator=g), torch.rand(p, generator=g)) for _ in range(gens)]
+    return [
+        (torch.randn(p, dim, generator=g), torch.rand(p, generator=g), torch.rand(p, generator=g)) for _ in range(gens)
+    ]
 
 
 def run_batch(seeds: list[int], gens: int, p: int, dim: int, max_size: int, p_add: float, chunk: int = 4) -> Archive:

@@ -31,7 +31,7 @@ import torch
 from .errors import UsageError, check_choice
 from .maze.domains import N_ACTIONS
 from .maze.generate import FREE
-from .sim import PAD_ACTION, Episodes, World
+from .sim import Episodes, World
 
 # Up to this many features, Euclidean distances are taken from explicit
 # differences; above it, from one float64 matrix product (see pairwise_euclidean).
@@ -46,28 +46,36 @@ def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
         )
 
 
-def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
+
+
+def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float64") -> torch.Tensor:
     """Euclidean distances between the rows of `a` and `b` within each run.
 
     a: [R, n, D], b: [R, m, D] -> float32 [R, n, m].
 
-    For a few features the differences are formed explicitly ([R, n, m, D] is
-    small). Otherwise the distance is `sqrt(max(|a|² + |b|² − 2 a·b, 0))` from one
-    batched matrix product, done in float64: in float32 the cancellation would
-    leave identical behaviours (common: agents that spin in place) about 1e-3
-    apart instead of 0. In float64 the result matches brute force to ~1e-6.
+    For a few features (D ≤ 16) the differences are formed explicitly, one
+    [R, n, m] slice per feature. Otherwise the distance is
+    `sqrt(max(|a|² + |b|² − 2 a·b, 0))` from one batched matrix product, done in
+    `precision`. In float64 (the default) it matches brute force to ~1e-6. In
+    float32 the cancellation leaves identical behaviours, which are common (a
+    random population of 100 SPIRIT behaviours has hundreds of duplicate pairs:
+    agents that spin in place or push into a wall), about 1e-3 apart instead of
+    0. float32 was about 4× faster on a 2-core CPU; on a GPU the gap depends on
+    the card's float64 rate (full on H100-class cards, low on consumer cards).
     """
     _check_pair(a, b)
+    dtype = PRECISIONS[check_choice("precision", precision, tuple(PRECISIONS))]
     if a.shape[2] <= _DIRECT_MAX_DIM:
         a32, b32 = a.to(torch.float32), b.to(torch.float32)
         d2 = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
         for j in range(a.shape[2]):  # one [R, n, m] difference per feature
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
         return d2.sqrt_()
-    a64, b64 = a.to(torch.float64), b.to(torch.float64)
-    aa = a64.square().sum(-1)
-    bb = b64.square().sum(-1)
-    d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64.transpose(1, 2), alpha=-2.0)
+    ah, bh = a.to(dtype), b.to(dtype)
+    aa = ah.square().sum(-1)
+    bb = bh.square().sum(-1)
+    d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
 
 
@@ -166,22 +174,26 @@ class ActionHistoryBC(BC):
 # ---------------------------------------------------------------------- SPIRIT
 
 
-def _spirit_counts(states: torch.Tensor, actions: torch.Tensor, index: torch.Tensor, n_slots: int) -> torch.Tensor:
-    """float32 [B, n_slots, 3]: visits per (episode, slot, action); `index` [B, S] is the slot, -1 to skip."""
-    b = states.shape[0]
+def _spirit_counts(index: torch.Tensor, actions: torch.Tensor, n_slots: int) -> torch.Tensor:
+    """float32 [B, n_slots, 3]: visits per (episode, slot, action).
+
+    index: int64 [B, S], the slot of each step's state, -1 to skip the step;
+    actions: int [B, S]. One scatter_add over all steps of all episodes.
+    """
+    b = index.shape[0]
     valid = (index >= 0) & (actions.to(torch.int64) < N_ACTIONS)
-    rows = torch.arange(b, device=states.device)[:, None]
+    rows = torch.arange(b, device=index.device)[:, None]
     flat = (rows * n_slots + index.clamp_min(0)) * N_ACTIONS + actions.to(torch.int64).clamp(0, N_ACTIONS - 1)
     dump = b * n_slots * N_ACTIONS  # invalid steps land in one extra bin, dropped below
     flat = torch.where(valid, flat, dump).reshape(-1)
-    counts = torch.zeros(dump + 1, dtype=torch.float32, device=states.device)
+    counts = torch.zeros(dump + 1, dtype=torch.float32, device=index.device)
     counts.scatter_add_(0, flat, torch.ones_like(flat, dtype=torch.float32))
     return counts[:dump].reshape(b, n_slots, N_ACTIONS)
 
 
 def _deviation(counts: torch.Tensor) -> torch.Tensor:
     """p − 1/3 from visit counts [..., 3] (overwritten in place); 0 for states never visited."""
-    visits = counts[..., 0] + counts[..., 1] + counts[..., 2]
+    visits = counts[..., 0] + counts[..., 1] + counts[..., 2]  # N_ACTIONS == 3 (SPEC §2)
     uniform = (visits > 0).to(counts.dtype).mul_(1.0 / N_ACTIONS)
     inv = visits.clamp_min_(1.0).reciprocal_()
     return counts.mul_(inv[..., None]).sub_(uniform[..., None])
@@ -206,7 +218,7 @@ def spirit_vectors(states: torch.Tensor, actions: torch.Tensor, n_states: int) -
     """
     _check_trace(states, actions, n_states)
     index = torch.where(states >= 0, states.to(torch.int64), -1)
-    counts = _spirit_counts(states, actions, index, n_states)
+    counts = _spirit_counts(index, actions, n_states)
     return (_deviation(counts) + 1.0 / N_ACTIONS).reshape(states.shape[0], n_states * N_ACTIONS)
 
 
@@ -223,7 +235,7 @@ def spirit_sparse(states: torch.Tensor, actions: torch.Tensor, n_states: int) ->
     uniq, inverse = torch.unique(key.reshape(-1), return_inverse=True)
     offset = int(uniq[0] < 0) if uniq.numel() else 0  # the -1 key, if present, sorts first
     slot = (inverse - offset).reshape(1, -1)
-    counts = _spirit_counts(slot, actions.reshape(1, -1), slot, uniq.numel() - offset)[0]
+    counts = _spirit_counts(slot, actions.reshape(1, -1), uniq.numel() - offset)[0]
     dev = _deviation(counts)  # [U, 3]
     uniq = uniq[offset:]
     rows = (uniq // n_states).repeat_interleave(N_ACTIONS)
@@ -284,6 +296,10 @@ class SpiritBC(BC):
     name = "spirit"
     euclidean = True
 
+    def __init__(self, precision: str = "float64") -> None:
+        """precision: of the distance's matrix product, "float64" (exact) or "float32" (see pairwise_euclidean)."""
+        self.precision = check_choice("precision", precision, tuple(PRECISIONS))
+
     def context(self, world: World, tasks: torch.Tensor) -> SpiritContext:
         tasks = torch.as_tensor(tasks, dtype=torch.int64).reshape(-1)
         if tasks.numel() == 0 or int(tasks.min()) < 0 or int(tasks.max()) >= world.n_tasks:
@@ -311,11 +327,11 @@ class SpiritBC(BC):
                 "were the episodes run in the tasks given to context()?"
             )
         index = torch.where(visited, local, -1).reshape(episodes.states.shape)
-        counts = _spirit_counts(episodes.states, episodes.actions, index, ctx.max_local)
+        counts = _spirit_counts(index, episodes.actions, ctx.max_local)
         return _deviation(counts).reshape(n_runs, p, ctx.max_local * N_ACTIONS)
 
     def distance(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return pairwise_euclidean(a, b)
+        return pairwise_euclidean(a, b, self.precision)
 
     def n_features(self, ctx: SpiritContext) -> int:
         return ctx.n_states * N_ACTIONS

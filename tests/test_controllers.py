@@ -1,0 +1,317 @@
+"""DNN controllers (torchbc.controllers, SPEC §3): the batched policy against the
+plain-Python oracle `reference_action`, and the properties of the mutation operator.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from torchbc.controllers import (
+    N_SCALAR_DRAWS,
+    DNNConfig,
+    DNNPolicy,
+    Genomes,
+    init_genomes,
+    mutate,
+    reference_action,
+    weight_draws,
+)
+from torchbc.errors import UsageError
+from torchbc.maze import get_domain
+from torchbc.sim import World, rollout
+
+# Mutation rates well above SPEC's so that a few rounds give rich topologies.
+WILD = dict(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1, p_weight=0.5, weight_step=2.0)
+
+PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def draws(gen: torch.Generator, *shape: int) -> torch.Tensor:
+    return torch.rand(shape, generator=gen)
+
+
+def fresh(cfg: DNNConfig, g: int, gen: torch.Generator) -> Genomes:
+    return init_genomes(cfg, draws(gen, g, cfg.n_targets * cfg.n_sources))
+
+
+def mutate_once(cfg: DNNConfig, genomes: Genomes, gen: torch.Generator, width: int | None = None) -> Genomes:
+    g = len(genomes)
+    c = width if width is not None else weight_draws(genomes)
+    return mutate(cfg, genomes, draws(gen, g, N_SCALAR_DRAWS), draws(gen, g, 2, c))
+
+
+def evolve(cfg: DNNConfig, g: int, rounds: int, seed: int) -> Genomes:
+    """g independent lineages of `rounds` mutations each, from random perceptrons."""
+    gen = torch.Generator().manual_seed(seed)
+    genomes = fresh(cfg, g, gen)
+    for _ in range(rounds):
+        genomes = mutate_once(cfg, genomes, gen)
+    return genomes
+
+
+def valid_pairs(cfg: DNNConfig, hidden: torch.Tensor) -> torch.Tensor:
+    """bool [G, M, N], written independently of the module: targets are live hidden
+    neurons or outputs, sources are inputs, the bias or live hidden neurons."""
+    g = hidden.shape[0]
+    tgt = torch.cat([hidden, torch.ones(g, cfg.n_actions, dtype=torch.bool)], 1)
+    src = torch.cat([torch.ones(g, cfg.n_sensors + 1, dtype=torch.bool), hidden], 1)
+    return tgt[:, :, None] & src[:, None, :]
+
+
+def check_invariants(cfg: DNNConfig, gs: Genomes) -> None:
+    g = len(gs)
+    assert gs.weight.shape == (g, cfg.n_targets, cfg.n_sources)
+    assert gs.weight.dtype == torch.float32
+    assert gs.mask.shape == gs.weight.shape and gs.mask.dtype == torch.bool
+    assert gs.hidden.shape == (g, cfg.max_hidden) and gs.hidden.dtype == torch.bool
+    assert not (gs.mask & ~valid_pairs(cfg, gs.hidden)).any(), "a connection touches a missing neuron"
+    assert (gs.weight[~gs.mask] == 0).all(), "weight on a missing connection"
+    assert (gs.weight.abs() <= cfg.weight_limit).all()
+    assert torch.isfinite(gs.weight).all()
+    assert (gs.n_hidden() <= cfg.max_hidden).all()
+
+
+def same(a: Genomes, b: Genomes) -> bool:
+    return torch.equal(a.weight, b.weight) and torch.equal(a.mask, b.mask) and torch.equal(a.hidden, b.hidden)
+
+
+@lru_cache(maxsize=None)
+def world_for(domain: str, n: int) -> World:
+    return World.from_mazes(get_domain(domain).tasks(range(n)))
+
+
+# --------------------------------------------------------------------------- policy vs oracle
+
+
+@pytest.mark.parametrize("domain", ["complex", "simple_open_forest"])
+def test_policy_matches_reference_on_recorded_episodes(domain: str) -> None:
+    n_sensors = get_domain(domain).n_sensors
+    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=6, **WILD)
+    n_tasks, g = 4, 48
+    evolved = evolve(cfg, g - 8, rounds=40, seed=11)
+    plain = fresh(cfg, 8, torch.Generator().manual_seed(5))  # perceptrons in the same batch
+    genomes = Genomes.cat([evolved, plain])
+    h, ni = cfg.max_hidden, n_sensors + 1
+    # The batch must exercise memory: hidden neurons and recurrent (hidden → hidden) links.
+    assert (genomes.n_hidden() > 0).sum() >= g // 3
+    assert genomes.mask[:, :h, ni:].flatten(1).any(1).sum() >= 5
+
+    world = world_for(domain, n_tasks)
+    task = torch.arange(g) % n_tasks
+    ep = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200)
+    checked = 0
+    for b in range(g):
+        n = int(ep.length[b])
+        states = ep.states[b, :n].tolist()
+        assert all(s >= 0 for s in states)
+        want = reference_action(cfg, genomes[torch.tensor([b])], states)
+        got = ep.actions[b, :n].tolist()
+        assert got == want, f"genome {b} (hidden {int(genomes.n_hidden()[b])}) diverges"
+        checked += n
+    assert checked > g * 50
+
+
+def test_policy_matches_reference_without_hidden_neurons() -> None:
+    cfg = DNNConfig(n_sensors=10, max_hidden=4)
+    genomes = fresh(cfg, 12, torch.Generator().manual_seed(2))
+    world = world_for("complex", 3)
+    task = torch.arange(12) % 3
+    ep = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200)
+    for b in range(12):
+        n = int(ep.length[b])
+        states = ep.states[b, :n].tolist()
+        assert ep.actions[b, :n].tolist() == reference_action(cfg, genomes[torch.tensor([b])], states)
+
+
+# --------------------------------------------------------------------------- init genomes
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31), g=st.integers(1, 12), n_sensors=st.sampled_from([10, 16]), h=st.integers(0, 8))
+def test_init_genomes_are_full_perceptrons(seed: int, g: int, n_sensors: int, h: int) -> None:
+    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=h, init_weight=0.7)
+    gs = fresh(cfg, g, torch.Generator().manual_seed(seed))
+    check_invariants(cfg, gs)
+    expect = torch.zeros(cfg.n_targets, cfg.n_sources, dtype=torch.bool)
+    expect[h:, : n_sensors + 1] = True
+    assert (gs.mask == expect).all()
+    assert not gs.hidden.any()
+    assert (gs.n_connections() == cfg.n_actions * (n_sensors + 1)).all()
+    assert (gs.weight.abs() <= 0.7).all()
+
+
+# --------------------------------------------------------------------------- mutation properties
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    rounds=st.integers(1, 30),
+    h=st.integers(0, 5),
+    limit=st.sampled_from([0.5, 2.0, 5.0]),
+)
+def test_mutation_keeps_invariants(seed: int, rounds: int, h: int, limit: float) -> None:
+    cfg = DNNConfig(max_hidden=h, weight_limit=limit, **WILD)
+    gen = torch.Generator().manual_seed(seed)
+    gs = fresh(cfg, 16, gen)
+    gs = Genomes(gs.weight.clamp(-limit, limit), gs.mask, gs.hidden)
+    for _ in range(rounds):
+        gs = mutate_once(cfg, gs, gen)
+        check_invariants(cfg, gs)
+
+
+def test_mutation_reaches_the_hidden_cap_and_never_passes_it() -> None:
+    cfg = DNNConfig(max_hidden=3, p_add_node=0.9, p_add_conn=0.5, p_del_node=0.0)
+    gen = torch.Generator().manual_seed(0)
+    gs = fresh(cfg, 16, gen)
+    for _ in range(15):
+        gs = mutate_once(cfg, gs, gen)
+        check_invariants(cfg, gs)
+    assert (gs.n_hidden() == 3).any()
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 10))
+def test_zero_probabilities_copy_parents(seed: int, rounds: int) -> None:
+    wild = DNNConfig(max_hidden=4, **WILD)
+    parents = evolve(wild, 10, rounds, seed)
+    still = DNNConfig(max_hidden=4, p_add_conn=0, p_del_conn=0, p_add_node=0, p_del_node=0, p_weight=0)
+    children = mutate_once(still, parents, torch.Generator().manual_seed(seed + 1))
+    assert same(children, parents)
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 12))
+def test_add_node_splits_a_connection(seed: int, rounds: int) -> None:
+    h = 4
+    parents = evolve(DNNConfig(max_hidden=h, **WILD), 12, rounds, seed)
+    cfg = DNNConfig(max_hidden=h, p_add_conn=0, p_del_conn=0, p_add_node=1.0, p_del_node=0, p_weight=0)
+    children = mutate_once(cfg, parents, torch.Generator().manual_seed(seed + 7))
+    check_invariants(cfg, children)
+    ni = cfg.n_sensors + 1
+    for b in range(len(parents)):
+        pm, pw, ph = parents.mask[b], parents.weight[b], parents.hidden[b]
+        cm, cw, ch = children.mask[b], children.weight[b], children.hidden[b]
+        if bool(ph.all()) or not bool(pm.any()):  # no free slot, or nothing to split
+            assert torch.equal(cm, pm) and torch.equal(cw, pw) and torch.equal(ch, ph)
+            continue
+        assert int(ch.sum()) == int(ph.sum()) + 1
+        assert not (ph & ~ch).any()
+        (j,) = (ch & ~ph).nonzero()[0].tolist()
+        removed = (pm & ~cm).nonzero().tolist()
+        added = (cm & ~pm).nonzero().tolist()
+        assert len(removed) == 1 and len(added) == 2
+        tgt, src = removed[0]
+        w = float(pw[tgt, src])
+        assert sorted(map(tuple, added)) == sorted([(j, src), (tgt, ni + j)])
+        assert float(cw[j, src]) == w and float(cw[tgt, ni + j]) == w
+        keep = pm & cm
+        assert torch.equal(cw[keep], pw[keep])
+
+
+def test_add_node_at_the_cap_does_nothing() -> None:
+    h = 2
+    gen = torch.Generator().manual_seed(3)
+    gs = fresh(DNNConfig(max_hidden=h), 8, gen)
+    grow = DNNConfig(max_hidden=h, p_add_conn=0, p_del_conn=0, p_add_node=1.0, p_del_node=0, p_weight=0)
+    for _ in range(h):
+        gs = mutate_once(grow, gs, gen)
+    assert (gs.n_hidden() == h).all()
+    again = mutate_once(grow, gs, gen)
+    assert same(again, gs)
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 20))
+def test_del_node_removes_a_neuron_and_its_links(seed: int, rounds: int) -> None:
+    h = 5
+    parents = evolve(DNNConfig(max_hidden=h, **WILD), 12, rounds, seed)
+    cfg = DNNConfig(max_hidden=h, p_add_conn=0, p_del_conn=0, p_add_node=0, p_del_node=1.0, p_weight=0)
+    children = mutate_once(cfg, parents, torch.Generator().manual_seed(seed + 3))
+    check_invariants(cfg, children)
+    ni = cfg.n_sensors + 1
+    for b in range(len(parents)):
+        pm, pw, ph = parents.mask[b], parents.weight[b], parents.hidden[b]
+        cm, cw, ch = children.mask[b], children.weight[b], children.hidden[b]
+        if not bool(ph.any()):
+            assert torch.equal(cm, pm) and torch.equal(cw, pw) and torch.equal(ch, ph)
+            continue
+        assert int(ch.sum()) == int(ph.sum()) - 1 and not (ch & ~ph).any()
+        (j,) = (ph & ~ch).nonzero()[0].tolist()
+        assert not cm[j].any() and not cm[:, ni + j].any()
+        assert (cw[j] == 0).all() and (cw[:, ni + j] == 0).all()
+        expect = pm.clone()
+        expect[j, :] = False
+        expect[:, ni + j] = False
+        assert torch.equal(cm, expect)
+        assert torch.equal(cw[cm], pw[cm])
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 15))
+def test_each_child_depends_only_on_its_own_uniforms(seed: int, rounds: int) -> None:
+    cfg = DNNConfig(max_hidden=4, **WILD)
+    parents = evolve(cfg, 9, rounds, seed)
+    gen = torch.Generator().manual_seed(seed ^ 0x5EED)
+    g = len(parents)
+    width = cfg.n_targets * cfg.n_sources
+    u = draws(gen, g, N_SCALAR_DRAWS)
+    uw = draws(gen, g, 2, width)
+    batch = mutate(cfg, parents, u, uw)
+    for b in range(g):
+        row = torch.tensor([b])
+        one = parents[row]
+        alone = mutate(cfg, one, u[row], uw[row])
+        assert same(alone, batch[row])
+        # Only the first weight_draws(one) columns of the weight uniforms matter.
+        c = weight_draws(one)
+        narrow = mutate(cfg, one, u[row], uw[row][:, :, :c].contiguous())
+        assert same(narrow, batch[row])
+    # Reversing the batch permutes the children the same way.
+    rev = torch.arange(g - 1, -1, -1)
+    flipped = mutate(cfg, parents[rev], u[rev], uw[rev])
+    assert same(flipped, batch[rev])
+
+
+def test_spec_default_rates_are_the_defaults() -> None:
+    cfg = DNNConfig()
+    assert (cfg.p_add_conn, cfg.p_del_conn, cfg.p_add_node, cfg.p_del_node) == (0.15, 0.05, 0.05, 0.05)
+    assert (cfg.p_weight, cfg.weight_step, cfg.weight_limit) == (0.1, 1.0, 5.0)
+
+
+# --------------------------------------------------------------------------- config checks
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(n_sensors=0),
+        dict(n_sensors=31),
+        dict(n_sensors=10.0),
+        dict(n_sensors=True),
+        dict(n_actions=1),
+        dict(max_hidden=-1),
+        dict(max_hidden=1000),
+        dict(max_hidden="4"),
+        dict(p_add_conn=1.5),
+        dict(p_del_conn=-0.1),
+        dict(p_add_node=float("nan")),
+        dict(p_del_node=2),
+        dict(p_weight=-1e-9),
+        dict(weight_step=-1.0),
+        dict(weight_limit=-0.5),
+        dict(init_weight=float("nan")),
+        dict(init_weight="x"),
+    ],
+)
+def test_dnn_config_rejects_bad_values(bad: dict) -> None:
+    with pytest.raises(UsageError):
+        DNNConfig(**bad)

@@ -1,0 +1,230 @@
+"""Batched search (torchbc.search, SPEC §3-4): sanity against random search,
+determinism and batch independence, the RunResult contract, and input checks.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+import torch
+
+from torchbc.errors import UsageError
+from torchbc.maze import get_domain
+from torchbc.search import RunResult, SearchConfig, run_search
+
+SMALL = SearchConfig(max_evals=1500)
+SEEDS = list(range(6))
+COMBOS = [("novelty", "spirit"), ("novelty", "xy"), ("fitness", None)]
+
+
+@lru_cache(maxsize=None)
+def cached(method: str, bc: "str | None", seeds: tuple, max_evals: int = 1500, seed: int = 0) -> tuple:
+    return tuple(run_search("simple", list(seeds), method=method, bc=bc, config=SearchConfig(max_evals=max_evals), seed=seed))
+
+
+def behaviour_equal(a, b) -> bool:
+    if a is None or b is None:
+        return a is b
+    return (
+        np.array_equal(a.states, b.states)
+        and np.array_equal(a.actions, b.actions)
+        and a.final == b.final
+        and a.success == b.success
+    )
+
+
+def assert_same_result(a: RunResult, b: RunResult) -> None:
+    assert a.task_seed == b.task_seed
+    assert (a.solved, a.evaluations, a.best_fitness) == (b.solved, b.evaluations, b.best_fitness)
+    assert behaviour_equal(a.first, b.first)
+    assert behaviour_equal(a.success, b.success)
+    assert np.array_equal(a.n_connections, b.n_connections)
+    assert np.array_equal(a.n_hidden, b.n_hidden)
+
+
+# --------------------------------------------------------------------------- sanity
+
+
+def solved_counts(n_tasks: int, max_evals: int) -> dict[str, int]:
+    cfg = SearchConfig(max_evals=max_evals)
+    out = {}
+    for name, method, bc in [("xy", "novelty", "xy"), ("spirit", "novelty", "spirit"), ("random", "random", None)]:
+        res = run_search("simple", range(n_tasks), method=method, bc=bc, config=cfg)
+        out[name] = sum(r.solved for r in res)
+    return out
+
+
+@pytest.mark.slow
+def test_novelty_beats_random_search_full_budget() -> None:
+    """SPEC's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20)."""
+    n = solved_counts(20, 10_000)
+    assert n["xy"] >= n["random"] + 8, n
+    assert n["spirit"] >= n["random"] + 8, n
+
+
+def test_novelty_beats_random_search_quick() -> None:
+    n = solved_counts(8, 3000)
+    assert n["xy"] > n["random"], n
+    assert n["spirit"] > n["random"], n
+    assert n["xy"] >= 4 and n["spirit"] >= 4, n
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+@pytest.mark.parametrize("method,bc", COMBOS)
+def test_same_seed_same_results(method: str, bc: "str | None") -> None:
+    a = cached(method, bc, tuple(SEEDS))
+    b = run_search("simple", SEEDS, method=method, bc=bc, config=SMALL, seed=0)
+    for x, y in zip(a, b):
+        assert_same_result(x, y)
+
+
+@pytest.mark.parametrize("method,bc", COMBOS)
+def test_results_do_not_depend_on_the_batch(method: str, bc: "str | None") -> None:
+    together = cached(method, bc, tuple(SEEDS))
+    by_seed = {r.task_seed: r for r in together}
+    # The batch must mix runs that end early with runs that go on, so dropping is exercised.
+    solved = [r.solved for r in together]
+    evals = {r.evaluations for r in together}
+    assert len(evals) > 1, [r.evaluations for r in together]
+    for s in SEEDS:
+        (alone,) = run_search("simple", [s], method=method, bc=bc, config=SMALL)
+        assert_same_result(alone, by_seed[s])
+    subset = [5, 2, 3]
+    for r in run_search("simple", subset, method=method, bc=bc, config=SMALL):
+        assert_same_result(r, by_seed[r.task_seed])
+    assert [r.task_seed for r in together] == SEEDS
+    del solved
+
+
+def test_experiment_seed_changes_results() -> None:
+    a = cached("novelty", "xy", tuple(SEEDS))
+    b = cached("novelty", "xy", tuple(SEEDS), seed=1)
+    assert any(
+        not behaviour_equal(x.first, y.first) or x.evaluations != y.evaluations for x, y in zip(a, b)
+    )
+
+
+def test_thread_count_does_not_change_results() -> None:
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run_search("simple", [0, 3, 4], method="novelty", bc="spirit", config=SMALL)
+        torch.set_num_threads(2)
+        two = run_search("simple", [0, 3, 4], method="novelty", bc="spirit", config=SMALL)
+    finally:
+        torch.set_num_threads(before)
+    for x, y in zip(one, two):
+        assert_same_result(x, y)
+
+
+# --------------------------------------------------------------------------- result contract
+
+
+def check_episode(states: np.ndarray, actions: np.ndarray, max_steps: int) -> int:
+    """The episode's length; -1 / 3 padding only after its end."""
+    assert states.shape == (max_steps,) and actions.shape == (max_steps,)
+    assert states.dtype == np.int32 and actions.dtype == np.int8
+    pad = states < 0
+    n = int((~pad).sum())
+    assert not pad[:n].any() and pad[n:].all(), "padding before the end"
+    assert (states[n:] == -1).all()
+    assert np.isin(actions[:n], [0, 1, 2]).all() and (actions[n:] == 3).all()
+    return n
+
+
+@pytest.mark.parametrize("method,bc", COMBOS + [("random", None)])
+def test_result_contract(method: str, bc: "str | None") -> None:
+    max_evals = 1500
+    results = cached(method, bc, tuple(SEEDS), max_evals)
+    mazes = get_domain("simple").tasks(SEEDS)
+    for r, maze in zip(results, mazes):
+        assert 1 <= r.evaluations <= max_evals
+        assert r.solved == (r.success is not None and r.success.success)
+        n_first = check_episode(r.first.states, r.first.actions, 200)
+        assert n_first >= 1
+        if r.solved:
+            assert r.best_fitness == 0.0
+            n = check_episode(r.success.states, r.success.actions, 200)
+            assert tuple(r.success.final) == tuple(maze.goal)
+            assert n >= 1
+        else:
+            assert r.success is None
+            assert r.best_fitness < 0
+            assert r.evaluations == max_evals
+            assert r.first.success is False
+        assert r.n_connections.shape == r.n_hidden.shape == (100,)
+
+
+def test_first_behaviour_is_individual_zero_of_generation_zero() -> None:
+    """Runs with a budget of one evaluation see exactly individual 0 of generation 0."""
+    small = cached("novelty", "spirit", tuple(SEEDS))
+    for method, bc in [("novelty", "spirit"), ("fitness", None)]:
+        one = run_search("simple", SEEDS, method=method, bc=bc, config=SearchConfig(max_evals=1))
+        for r, big in zip(one, small):
+            assert r.evaluations == 1
+            assert behaviour_equal(r.first, big.first)
+            if r.solved:
+                assert behaviour_equal(r.success, r.first)
+
+
+def test_evaluations_count_up_to_the_successful_individual() -> None:
+    """A solved run stops at its success: a budget one short of it leaves it unsolved,
+    and that exact budget solves it with the same successful behaviour."""
+    results = cached("novelty", "xy", tuple(SEEDS))
+    solved = [r for r in results if r.solved and r.evaluations > 1]
+    assert solved, "no solved run to check"
+    r = min(solved, key=lambda r: r.evaluations)
+    e = r.evaluations
+    (exact,) = run_search("simple", [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e))
+    assert exact.solved and exact.evaluations == e and behaviour_equal(exact.success, r.success)
+    (short,) = run_search("simple", [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e - 1))
+    assert not short.solved and short.evaluations == e - 1 and short.best_fitness < 0
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(method="annealing"),
+        dict(k=0),
+        dict(pop_size=0),
+        dict(max_evals=0),
+        dict(max_evals=-5),
+        dict(n_parents=20, children_per_parent=4),
+        dict(archive_p=1.5),
+        dict(archive_p=-0.1),
+        dict(max_steps=0),
+    ],
+)
+def test_search_config_rejects_bad_values(kwargs: dict) -> None:
+    with pytest.raises(UsageError):
+        SearchConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        dict(method="annealing"),
+        dict(bc="no_such_bc"),
+        dict(task_seeds=[]),
+        dict(task_seeds=[3, 1, 3]),
+        dict(domain="no_such_domain"),
+    ],
+)
+def test_run_search_rejects_bad_input_before_compute(call: dict, monkeypatch) -> None:
+    import torchbc.search as search
+
+    def boom(*a, **k):
+        raise AssertionError("computed before checking its input")
+
+    monkeypatch.setattr(search, "rollout", boom)
+    args = dict(domain="simple", task_seeds=[0, 1], method="novelty", bc="spirit")
+    args.update(call)
+    with pytest.raises(UsageError):
+        run_search(args.pop("domain"), args.pop("task_seeds"), **args)
