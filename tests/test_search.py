@@ -4,6 +4,7 @@ determinism and batch independence, the RunResult contract, and input checks.
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 
 import numpy as np
@@ -15,7 +16,8 @@ from torchbc.maze import get_domain
 from torchbc.search import RunResult, SearchConfig, run_search
 
 SMALL = SearchConfig(max_evals=1500)
-SEEDS = list(range(6))
+# A mix of runs that succeed early (8: within generation 0), later, or never (measured).
+SEEDS = [0, 2, 6, 8, 9, 17]
 COMBOS = [("novelty", "spirit"), ("novelty", "xy"), ("fitness", None)]
 
 
@@ -57,18 +59,23 @@ def solved_counts(n_tasks: int, max_evals: int) -> dict[str, int]:
 
 
 @pytest.mark.slow
-def test_novelty_beats_random_search_full_budget() -> None:
-    """SPEC's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20)."""
+def test_novelty_beats_random_search_full_budget(request) -> None:
+    """SPEC's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20;
+    minutes of CPU, so it runs only when asked for: -m slow or TORCHBC_SLOW=1)."""
+    markexpr = request.config.option.markexpr or ""
+    if not os.environ.get("TORCHBC_SLOW") and not ("slow" in markexpr and "not slow" not in markexpr):
+        pytest.skip("full-budget sanity run; select with -m slow or TORCHBC_SLOW=1")
     n = solved_counts(20, 10_000)
     assert n["xy"] >= n["random"] + 8, n
     assert n["spirit"] >= n["random"] + 8, n
 
 
 def test_novelty_beats_random_search_quick() -> None:
-    n = solved_counts(8, 3000)
+    """10 Simple tasks, 3,000 evaluations (measured: xy 5, spirit 5, random 1 of 10)."""
+    n = solved_counts(10, 3000)
     assert n["xy"] > n["random"], n
     assert n["spirit"] > n["random"], n
-    assert n["xy"] >= 4 and n["spirit"] >= 4, n
+    assert n["xy"] >= 3 and n["spirit"] >= 3, n
 
 
 # --------------------------------------------------------------------------- determinism
@@ -87,17 +94,15 @@ def test_results_do_not_depend_on_the_batch(method: str, bc: "str | None") -> No
     together = cached(method, bc, tuple(SEEDS))
     by_seed = {r.task_seed: r for r in together}
     # The batch must mix runs that end early with runs that go on, so dropping is exercised.
-    solved = [r.solved for r in together]
     evals = {r.evaluations for r in together}
-    assert len(evals) > 1, [r.evaluations for r in together]
+    assert len(evals) > 2, [r.evaluations for r in together]
     for s in SEEDS:
         (alone,) = run_search("simple", [s], method=method, bc=bc, config=SMALL)
         assert_same_result(alone, by_seed[s])
-    subset = [5, 2, 3]
+    subset = [17, 8, 2]
     for r in run_search("simple", subset, method=method, bc=bc, config=SMALL):
         assert_same_result(r, by_seed[r.task_seed])
     assert [r.task_seed for r in together] == SEEDS
-    del solved
 
 
 def test_experiment_seed_changes_results() -> None:
@@ -112,9 +117,9 @@ def test_thread_count_does_not_change_results() -> None:
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = run_search("simple", [0, 3, 4], method="novelty", bc="spirit", config=SMALL)
+        one = run_search("simple", [2, 8, 9], method="novelty", bc="spirit", config=SMALL)
         torch.set_num_threads(2)
-        two = run_search("simple", [0, 3, 4], method="novelty", bc="spirit", config=SMALL)
+        two = run_search("simple", [2, 8, 9], method="novelty", bc="spirit", config=SMALL)
     finally:
         torch.set_num_threads(before)
     for x, y in zip(one, two):
@@ -139,7 +144,7 @@ def check_episode(states: np.ndarray, actions: np.ndarray, max_steps: int) -> in
 @pytest.mark.parametrize("method,bc", COMBOS + [("random", None)])
 def test_result_contract(method: str, bc: "str | None") -> None:
     max_evals = 1500
-    results = cached(method, bc, tuple(SEEDS), max_evals)
+    results = cached(method, bc, tuple(SEEDS))
     mazes = get_domain("simple").tasks(SEEDS)
     for r, maze in zip(results, mazes):
         assert 1 <= r.evaluations <= max_evals

@@ -3,8 +3,7 @@
 Each run has its own task, population, archive and random stream; all runs'
 controllers are simulated in one batched rollout per generation. A run stops at
 its first success or when its evaluation budget is spent; finished runs are
-dropped from the batch once at most half of it is still running, so they stop
-costing compute. A run's results depend only on (seed, task seed), never on
+dropped from the batch as soon as they end, so they stop costing compute. A run's results depend only on (seed, task seed), never on
 which other runs share its batch.
 
     from torchbc.search import SearchConfig, run_search
