@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .bcs import BC, get_bc
+from .bcs import BC, BCS, get_bc
 from .controllers import (
     N_SCALAR_DRAWS,
     DNNConfig,
@@ -27,7 +27,6 @@ from .controllers import (
     Genomes,
     init_genomes,
     mutate,
-    weight_draws,
 )
 from .errors import UsageError, check_choice, check_float_range, check_int_range
 from .maze import Domain, Maze, get_domain
@@ -165,7 +164,7 @@ def run_search(
     bc_obj: BC | None = None
     if cfg.method == "novelty":
         if bc is None:
-            raise UsageError("method 'novelty' needs a BC; known: " + ", ".join(sorted(__import__("torchbc.bcs").bcs.BCS)))
+            raise UsageError("method 'novelty' needs a BC; known: " + ", ".join(sorted(BCS)))
         bc_obj = get_bc(bc) if isinstance(bc, str) else bc
     dev = torch.device(device)
     if mazes is None:
@@ -254,7 +253,7 @@ class _Search:
             flat = (child_of + torch.arange(r, device=self.dev)[:, None] * p).reshape(-1)
             old = self.genomes_kept if ended else self.genomes
             par = old[flat]
-            c = self._weight_width(par)
+            c = self.dnn.n_targets * self.dnn.n_sources  # fixed per run: streams stay batch-independent
             u_w = self.rand.rand(p, 2, c)
             self.genomes = mutate(self.dnn, par, u_scalar.reshape(r * p, -1), u_w.reshape(r * p, 2, c))
         return [
@@ -270,11 +269,6 @@ class _Search:
             )
             for i in range(len(self.seeds))
         ]
-
-    def _weight_width(self, parents: Genomes) -> int:
-        # A fixed width per run keeps each run's stream independent of the batch.
-        d = self.dnn
-        return d.n_targets * d.n_sources
 
     def _scores(self, ep: Episodes, fit: torch.Tensor, tasks: torch.Tensor) -> torch.Tensor:
         cfg, r, p = self.cfg, fit.shape[0], fit.shape[1]
