@@ -1,12 +1,8 @@
-"""Learn behaviour characterizations on a source domain (SPEC §6).
-
-Not implemented yet: BC learning (I2S, XS, autoencoder) is the subject of a later
-issue. Today this script says so and exits with status 2.
-"""
+"""Learn BCs on a source domain: `python train.py --source complex` (see `--help`)."""
 
 import sys
 
+from torchbc.train import main
+
 if __name__ == "__main__":
-    print("error: train.py is not implemented yet (BC learning: I2S, XS, autoencoder); "
-          "see README 'Status'", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(main())

@@ -22,10 +22,10 @@ import json
 import os
 import re
 import sys
-import tempfile
 from typing import IO, Callable, Iterable, Iterator
 
 from ..errors import UsageError, check_choice, check_int_range
+from ..fileio import write_atomic
 from .domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, DOMAINS, HEADING_VECTORS, HEADINGS, get_domain
 from .generate import FREE, Maze
 
@@ -80,33 +80,6 @@ def check_out(path: str, flag: str = "--out") -> str:
 
 
 # --------------------------------------------------------------------------- output
-
-
-def write_atomic(path: str, write: Callable[[IO], None], binary: bool = False) -> None:
-    """Call `write(f)` on a temporary file next to `path`, then move it onto `path`.
-
-    On any failure the temporary file is removed and `path` is left as it was.
-    """
-    folder = os.path.dirname(os.path.abspath(path))
-    try:
-        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise UsageError(f"cannot write --out {path!r}: {e.strerror}") from None
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8", "newline": "\n"})) as f:
-            write(f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise UsageError(f"cannot write --out {path!r}: {e.strerror or e}") from None
-        raise
 
 
 def _dumps(obj: object) -> str:

@@ -1,0 +1,227 @@
+"""End-to-end tests of `python train.py`: outputs, TensorBoard read back, resume
+after a kill, and one-line errors on bad input (run through subprocess, as a user would)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchbc.dataset import BehaviourSet
+from torchbc.learners import load_learner
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+TINY = """
+source = "simple"
+runs = 6
+batch_runs = 3
+
+[search]
+max_evals = 1500
+
+[learners.autoencoder]
+epochs = 5
+hidden = [16]
+code_size = 3
+"""
+
+
+def train(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600, **kw)
+
+
+def tiny_config(tmp_path: Path, extra: str = "") -> Path:
+    p = tmp_path / "tiny.toml"
+    p.write_text(TINY + extra)
+    return p
+
+
+def scalars(folder: Path, tag: str) -> list[tuple[int, float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("train")
+    r = train("--config", str(tiny_config(tmp)), "--out", "out", "--quiet", cwd=tmp)
+    assert r.returncode == 0, r.stderr
+    return tmp / "out"
+
+
+def test_train_writes_every_output(trained: Path) -> None:
+    for f in ("dataset.npz", "runs.csv", "summary.json", "config.toml", "figure4.png", "figure5.png",
+              "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/autoencoder.safetensors"):
+        assert (trained / f).is_file(), f
+    assert not (trained / "checkpoint.npz").exists()
+    for fig in ("figure4.png", "figure5.png"):
+        assert (trained / fig).read_bytes()[:8] == PNG_MAGIC
+    rows = list(csv.DictReader(open(trained / "runs.csv")))
+    assert [int(r["task_seed"]) for r in rows] == list(range(6))  # the first 6 tasks of the training range
+    assert all(int(r["evaluations"]) <= 1500 for r in rows)
+    solved = [r["solved"] == "1" for r in rows]
+    s = json.loads((trained / "summary.json").read_text())
+    assert s["source"] == "simple" and s["runs"] == 6 and s["successful_runs"] == sum(solved)
+    assert s["size_I"] == s["size_S"] == sum(solved) and s["behaviours"] == 2 * sum(solved)
+    assert s["settings"]["search"]["max_evals"] == 1500 and s["settings"]["learners"]["i2s"]["lam"] == 8.0
+    assert set(s["learners"]) == {"i2s", "xs", "autoencoder"} and s["wall_time_s"] > 0
+    assert {"torch", "numpy", "scikit-learn", "python"} <= set(s["versions"])
+    data = BehaviourSet.load(trained / "dataset.npz")
+    assert data.n_initial == data.n_success == sum(solved)
+    assert sorted(set(data.task_seed.tolist())) == [int(r["task_seed"]) for r in rows if r["solved"] == "1"]
+    i2s = load_learner(trained / "bcs/i2s.safetensors")
+    assert i2s.weights_.shape == (3 * 1024,) and i2s.extra_["source"] == "simple"
+
+
+def test_train_logs_collection_and_autoencoder_loss_to_tensorboard(trained: Path) -> None:
+    rows = list(csv.DictReader(open(trained / "runs.csv")))
+    cum = np.cumsum([r["solved"] == "1" for r in rows])
+    succ = scalars(trained / "tb/collect", "collect/successes")
+    assert [st for st, _ in succ] == list(range(1, 7))
+    assert [v for _, v in succ] == cum.tolist()
+    assert [v for _, v in scalars(trained / "tb/collect", "collect/behaviours")] == (2 * cum).tolist()
+    loss = scalars(trained / "tb/autoencoder", "autoencoder/loss")
+    s = json.loads((trained / "summary.json").read_text())
+    assert [st for st, _ in loss] == [1, 2, 3, 4, 5]
+    assert loss[-1][1] == pytest.approx(s["learners"]["autoencoder"]["final_loss"], rel=1e-6)
+
+
+def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: Path) -> None:
+    cfg = tiny_config(tmp_path, "")
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet",
+                             "--batch-runs", "2"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ckpt = tmp_path / "out" / "checkpoint.npz"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists(), "the run ended before its first checkpoint; cannot test resume"
+    assert not (tmp_path / "out" / "summary.json").exists()
+    # settings that differ from the saved ones are refused ...
+    r = train("--out", "out", "--resume", "--runs", "7", cwd=tmp_path)
+    assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "runs (was 6, now 7)" in r.stderr
+    # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is saved)
+    r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "out"
+    assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
+    a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")
+    for k in ("states", "actions", "success", "task_seed"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    for name in ("i2s", "xs"):
+        np.testing.assert_array_equal(load_learner(out / f"bcs/{name}.safetensors").weights_,
+                                      load_learner(trained / f"bcs/{name}.safetensors").weights_)
+    ae_a = load_learner(out / "bcs/autoencoder.safetensors")
+    ae_b = load_learner(trained / "bcs/autoencoder.safetensors")
+    x = b.spirit()
+    np.testing.assert_array_equal(ae_a.transform(x), ae_b.transform(x))
+    # every source run appears once in TensorBoard, even though a batch was logged before the kill
+    assert [st for st, _ in scalars(out / "tb/collect", "collect/successes")] == list(range(1, 7))
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (out, trained))
+    for k in ("runs", "successful_runs", "size_I", "size_S", "figure4", "figure5_against_greedy", "config_hash"):
+        assert sa[k] == sb[k], k
+    r = train("--out", "out", "--resume", cwd=tmp_path)
+    assert r.returncode == 0 and "already finished" in r.stdout
+
+
+def train_here(*args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
+    """The same entry point as train.py, in this process (much faster than a new interpreter per case)."""
+    from torchbc.train import main
+
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main(list(args))
+    finally:
+        os.chdir(old)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert "Traceback" not in r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["--source", "mars"], ["unknown source domain 'mars'", "complex_open_forest"]),
+        (["--runs", "0"], ["runs=0 is out of range"]),
+        (["--runs", "-3"], ["runs=-3"]),
+        (["--runs", "x"], ["--runs", "invalid int value"]),
+        (["--learners", "i2s,pca"], ["unknown learner 'pca'", "autoencoder"]),
+        (["--device", "tpu"], ["--device 'tpu'"]),
+        (["--config", "missing.toml"], ["config file 'missing.toml' not found"]),
+        (["--first-task", "999999", "--runs", "5"], ["go past the train range"]),
+    ],
+)
+def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, args, needles, capsys) -> None:
+    r = train_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys)
+    one_line_error(r, *needles)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "text,needles",
+    [
+        ("runz = 3\n", ["unknown key 'runz'", "allowed:"]),
+        ("[search]\npopsize = 3\n", ["unknown key 'search.popsize'", "pop_size"]),
+        ("runs = 'ten'\n", ["config key 'runs' must be an integer"]),
+        ("[learners.i2s]\nlam = 0.0\n", ["lam=0.0 is out of range"]),
+        ("[learners]\nnames = ['i2s', 'lda']\n", ["unknown learner 'lda'"]),
+        ("runs = [\n", ["is not valid TOML"]),
+    ],
+)
+def test_bad_configs_name_the_key(tmp_path: Path, text: str, needles, capsys) -> None:
+    (tmp_path / "bad.toml").write_text(text)
+    one_line_error(train_here("--config", "bad.toml", "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+    assert not (tmp_path / "out").exists()
+
+
+def test_output_folder_checks(tmp_path: Path, capsys) -> None:
+    def train(*args, cwd):
+        return train_here(*args, cwd=cwd, capsys=capsys)
+
+    (tmp_path / "afile").write_text("x")
+    one_line_error(train("--out", "afile", cwd=tmp_path), "--out 'afile' is a file")
+    one_line_error(train("--out", "afile/sub", cwd=tmp_path), "cannot create --out 'afile/sub'")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    one_line_error(train("--out", "full", cwd=tmp_path), "is not empty", "--resume")
+    assert os.listdir(tmp_path / "full") == ["keep.txt"]
+    one_line_error(train("--out", "nothing", "--resume", cwd=tmp_path), "holds no run to resume")
+
+
+def test_no_successful_run_is_a_clear_error(tmp_path: Path) -> None:
+    cfg = tiny_config(tmp_path, "")
+    r = train("--config", str(cfg), "--source", "complex", "--runs", "2", "--out", "out", "--quiet", cwd=tmp_path)
+    # with 1,500 evaluations, complex tasks 0 and 1 are not solved (checked when this test was written)
+    one_line_error(r, "none of the 2 source runs on 'complex' succeeded")
+    assert not (tmp_path / "out" / "summary.json").exists() and not (tmp_path / "out" / "runs.csv").exists()
+
+
+def test_help_explains_every_flag(tmp_path: Path) -> None:
+    r = train("--help", cwd=tmp_path)
+    assert r.returncode == 0
+    for flag in ("--source", "--runs", "--out", "--config", "--device", "--seed", "--resume", "--learners"):
+        assert flag in r.stdout

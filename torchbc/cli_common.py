@@ -1,0 +1,88 @@
+"""What `train.py` and `evaluate.py` share: argument parsing that reports one-line
+errors, output-folder checks, device selection, and version facts for summaries."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+from typing import Callable
+
+import numpy as np
+import sklearn
+import torch
+
+from .errors import UsageError
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are `UsageError`s (one line, exit status 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def run_main(body: Callable[[], int]) -> int:
+    """Run a CLI body: a UsageError (or Ctrl-C) becomes one line on stderr and exit status 2 / 130."""
+    try:
+        return body()
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; run again with --resume to continue", file=sys.stderr)
+        return 130
+
+
+def pick_device(name: str) -> torch.device:
+    """A torch device the user named, checked to exist here."""
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise UsageError(f"--device {name!r} is not a device; allowed: cpu, cuda, cuda:N") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {name!r}: CUDA is not available on this machine; allowed: cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise UsageError(f"--device {name!r}: this machine has {torch.cuda.device_count()} CUDA devices")
+    elif dev.type != "cpu":
+        raise UsageError(f"--device {name!r} is not supported; allowed: cpu, cuda, cuda:N")
+    return dev
+
+
+def prepare_out(path: str, resume: bool, marker: str) -> None:
+    """Make sure `path` can take a new run (absent or empty) or, with resume, holds one (has `marker`)."""
+    if not path:
+        raise UsageError("--out is empty; allowed: a folder path")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"--out {path!r} is a file; allowed: a folder (created if missing)")
+    if resume:
+        if not os.path.isfile(os.path.join(path, marker)):
+            raise UsageError(f"--resume: {path!r} holds no run to resume (no {marker}); drop --resume to start one")
+    elif os.path.isdir(path) and os.listdir(path):
+        raise UsageError(f"--out {path!r} is not empty; use --resume to continue the run in it, or another folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create --out {path!r}: {e.strerror}") from None
+    probe = os.path.join(path, ".write-test")
+    try:
+        with open(probe, "w") as f:
+            f.write("")
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(f"cannot write in --out {path!r}: {e.strerror}") from None
+
+
+def versions() -> dict:
+    from . import __version__
+
+    return {
+        "torchbc": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "scikit-learn": sklearn.__version__,
+        "platform": platform.platform(),
+    }

@@ -1,0 +1,121 @@
+"""Typed experiment settings, read from `configs/*.toml` by `train.py` and `evaluate.py`.
+
+Every field has the paper's value as its default (SPEC §3-7), so an empty
+config is the paper's setting. Unknown keys and wrong types are errors that
+name the key (see `torchbc.config`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .errors import UsageError, check_choice, check_float_range, check_int_range
+from .maze import DOMAINS
+from .search import SearchConfig
+from .tasks import TRAIN
+
+LEARNER_NAMES = ("i2s", "xs", "autoencoder")
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """Novelty/objective search settings (SPEC §3-4); see `torchbc.search.SearchConfig`."""
+
+    pop_size: int = 100
+    n_parents: int = 25
+    children_per_parent: int = 4
+    max_evals: int = 10_000
+    k: int = 15
+    archive_p: float = 0.01
+    archive_max: int = 1000
+    max_steps: int = 200
+
+    def __post_init__(self) -> None:
+        self.config("novelty")  # validates every field
+
+    def config(self, method: str) -> SearchConfig:
+        return SearchConfig(method=method, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class WeightSettings:
+    """I2S / XS: the exponent λ (SPEC §6: 8 for the headline comparison, [1, 10] accepted)."""
+
+    lam: float = 8.0
+
+    def __post_init__(self) -> None:
+        check_float_range("lam", self.lam, 1e-9, 32.0)
+
+
+@dataclass(frozen=True)
+class AutoencoderSettings:
+    """The SPIRIT autoencoder (torchbc.learners.SpiritAutoencoder)."""
+
+    code_size: int = 8
+    hidden: tuple[int, ...] = (128,)
+    epochs: int = 60
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_int_range("autoencoder.code_size", self.code_size, 1, 4096)
+        for i, h in enumerate(self.hidden):
+            check_int_range(f"autoencoder.hidden[{i}]", h, 1, 65536)
+        check_int_range("autoencoder.epochs", self.epochs, 1, 100_000)
+        check_int_range("autoencoder.batch_size", self.batch_size, 1, 1_000_000)
+        check_float_range("autoencoder.lr", self.lr, 1e-12, 10.0)
+        check_float_range("autoencoder.weight_decay", self.weight_decay, 0.0, 1e6)
+        check_int_range("autoencoder.seed", self.seed, 0, 2**63 - 1)
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """Which learners `train.py` fits, and their settings."""
+
+    names: tuple[str, ...] = LEARNER_NAMES
+    i2s: WeightSettings = field(default_factory=WeightSettings)
+    xs: WeightSettings = field(default_factory=WeightSettings)
+    autoencoder: AutoencoderSettings = field(default_factory=AutoencoderSettings)
+
+    def __post_init__(self) -> None:
+        if not self.names:
+            raise UsageError(f"learners.names is empty; allowed: a list from {', '.join(LEARNER_NAMES)}")
+        for n in self.names:
+            check_choice("learner", n, LEARNER_NAMES)
+        if len(set(self.names)) != len(self.names):
+            raise UsageError(f"learners.names {list(self.names)} repeats a learner")
+
+    def params(self, name: str) -> dict:
+        if name == "autoencoder":
+            a = self.autoencoder
+            return {k: getattr(a, k) for k in a.__dataclass_fields__}
+        return {"lam": getattr(self, name).lam}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`train.py`: gather I and S on a source domain and fit the learners.
+
+    source: the source domain. runs: source runs (novelty search with SPIRIT),
+    on tasks `first_task` .. `first_task + runs − 1` of the training seed range.
+    seed: the experiment seed (each run's random stream is (seed, task seed)).
+    batch_runs: runs searched together as one batch; a checkpoint follows each.
+    """
+
+    source: str = "complex"
+    runs: int = 200
+    first_task: int = 0
+    seed: int = 0
+    batch_runs: int = 64
+    search: SearchSettings = field(default_factory=SearchSettings)
+    learners: LearnerSettings = field(default_factory=LearnerSettings)
+
+    def __post_init__(self) -> None:
+        check_choice("source domain", self.source, tuple(DOMAINS))
+        check_int_range("runs", self.runs, 1, len(TRAIN))
+        check_int_range("first_task", self.first_task, 0, len(TRAIN) - 1)
+        TRAIN.seeds(self.first_task, self.runs)
+        check_int_range("seed", self.seed, 0, 2**63 - 1)
+        check_int_range("batch_runs", self.batch_runs, 1, 100_000)

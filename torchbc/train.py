@@ -1,0 +1,365 @@
+"""`python train.py`: learn BCs from novelty-search runs on a source domain (SPEC §6).
+
+Runs novelty search with SPIRIT on source tasks (the training seed range, never
+used for testing), keeps the first and the successful behaviour of every run
+that succeeds (the sets I and S), fits every learner on them, and writes the
+learned BCs with the data, tables, figures and TensorBoard logs into --out.
+Progress is checkpointed after each batch of runs; `--resume` continues an
+interrupted training without losing or repeating a source run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from .cli_common import Parser, pick_device, prepare_out, run_main, versions
+from .config import dump_toml, from_dict, load_config, load_toml, to_dict
+from .dataset import BehaviourSet
+from .errors import UsageError
+from .fileio import load_npz, meta_string, save_npz, write_atomic, write_csv, write_json
+from .maze import DOMAINS, get_domain
+from .settings import LEARNER_NAMES, TrainConfig
+from .tasks import TRAIN
+
+CONFIG = "config.toml"
+CHECKPOINT = "checkpoint.npz"
+SUMMARY = "summary.json"
+RUNS_HEADER = ("task_seed", "solved", "evaluations", "best_fitness")
+CHECKPOINT_FORMAT = "torchbc.train-checkpoint"
+SUMMARY_FORMAT = "torchbc.train"
+
+
+def build_parser() -> Parser:
+    p = Parser(
+        prog="train.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="Outputs in --out: dataset.npz (I and S), bcs/<learner>.safetensors, runs.csv, summary.json, "
+        "figure4.png, figure5.png, tb/ (TensorBoard), config.toml (the settings used). "
+        "Domains: " + ", ".join(DOMAINS) + ".",
+    )
+    p.add_argument("--source", help="source domain (default: the config's, else complex)")
+    p.add_argument("--runs", type=int, help="number of source runs (default 200; the paper used about 10,400 on complex)")
+    p.add_argument("--out", default="runs/train", help="output folder; must be new or empty unless --resume (default runs/train)")
+    p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
+    p.add_argument("--device", default="cpu", help="torch device for search and autoencoder training: cpu, cuda, cuda:N")
+    p.add_argument("--seed", type=int, help="experiment seed: each run's random stream comes from (seed, task seed); default 0")
+    p.add_argument("--first-task", type=int, help="offset of the first source task in the training seed range (default 0)")
+    p.add_argument("--learners", help=f"comma-separated learners to fit (default all: {','.join(LEARNER_NAMES)})")
+    p.add_argument("--batch-runs", type=int, help="source runs searched together; a checkpoint follows each batch (default 64)")
+    p.add_argument("--resume", action="store_true", help="continue the interrupted training in --out with its saved settings")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def _overrides(args: Any) -> dict:
+    names = None
+    if args.learners is not None:
+        names = [n.strip() for n in args.learners.split(",") if n.strip()]
+    return {
+        "source": args.source,
+        "runs": args.runs,
+        "seed": args.seed,
+        "first_task": args.first_task,
+        "batch_runs": args.batch_runs,
+        "learners.names": names,
+    }
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+# Settings that change how the work is scheduled, never its results (runs are
+# batch-independent), so a resume may change them.
+NOT_RESULTS = ("batch_runs",)
+
+
+def result_hash(cfg: TrainConfig) -> str:
+    """Hash of the settings that determine the results (what a checkpoint must match)."""
+    text = json.dumps({k: v for k, v in to_dict(cfg).items() if k not in NOT_RESULTS}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def settings_differ(old: Any, new: Any) -> list[str]:
+    a, b = _flat(to_dict(old)), _flat(to_dict(new))
+    a = {k: v for k, v in a.items() if k not in NOT_RESULTS}
+    b = {k: v for k, v in b.items() if k not in NOT_RESULTS}
+    return [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def resolve_config(args: Any) -> TrainConfig:
+    """Settings: defaults <- --config <- flags; with --resume the saved settings are the base and must not change."""
+    saved = os.path.join(args.out, CONFIG)
+    if args.resume and os.path.isfile(saved):
+        old = from_dict(TrainConfig, load_toml(saved))
+        cfg = load_config(TrainConfig, args.config or saved, _overrides(args))
+        diff = settings_differ(old, cfg)
+        if diff:
+            raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
+        return cfg
+    return load_config(TrainConfig, args.config, _overrides(args))
+
+
+# ----------------------------------------------------------------------------- checkpoint
+
+
+class Progress:
+    """The source runs finished so far, with their behaviours; saved atomically after each batch."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.rows: list[tuple[int, bool, int, float]] = []
+        self.parts: list[BehaviourSet] = []
+        self.elapsed = 0.0
+
+    @property
+    def done(self) -> int:
+        return len(self.rows)
+
+    @property
+    def successes(self) -> int:
+        return sum(r[1] for r in self.rows)
+
+    def behaviours(self) -> BehaviourSet:
+        return BehaviourSet.concat(self.cfg.source, self.parts)
+
+    def save(self, path: str) -> None:
+        data = self.behaviours()
+        header = {"format": CHECKPOINT_FORMAT, "version": 1, "config_hash": result_hash(self.cfg),
+                  "runs_done": self.done, "elapsed_s": self.elapsed}
+        rows = np.array(self.rows, dtype=np.float64).reshape(-1, 4)
+        save_npz(path, {"header": np.array(json.dumps(header)), "runs": rows, "states": data.states,
+                        "actions": data.actions, "success": data.success, "task_seed": data.task_seed})
+
+    @classmethod
+    def load(cls, path: str, cfg: TrainConfig) -> "Progress":
+        z = load_npz(path, "checkpoint")
+        try:
+            header = json.loads(meta_string(z, "header", path, "checkpoint"))
+            if header.get("format") != CHECKPOINT_FORMAT or header.get("config_hash") != result_hash(cfg):
+                raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
+            prog = cls(cfg)
+            rows = z["runs"]
+            prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in rows]
+            prog.elapsed = float(header.get("elapsed_s", 0.0))
+            prog.parts = [BehaviourSet(cfg.source, z["states"].astype(np.int32), z["actions"].astype(np.int8),
+                                       z["success"].astype(bool), z["task_seed"].astype(np.int64))]
+        except (KeyError, ValueError, TypeError) as e:
+            raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
+        if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
+            raise UsageError(f"checkpoint {path!r} is inconsistent; start again in another --out")
+        return prog
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def collect(cfg: TrainConfig, out: str, device: Any, quiet: bool, prog: Progress) -> Progress:
+    """Run the remaining source runs batch by batch, checkpointing and logging after each batch."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm.auto import tqdm
+
+    from .search import run_search
+
+    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
+    # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
+    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1 if prog.done else None)
+    bar = tqdm(total=cfg.runs, initial=prog.done, unit="run", desc=f"source runs ({cfg.source})", disable=quiet)
+    bar.set_postfix(successes=prog.successes)
+    search = cfg.search.config("novelty")
+    try:
+        while prog.done < cfg.runs:
+            t0 = time.perf_counter()
+            batch = seeds[prog.done : prog.done + cfg.batch_runs]
+            results = run_search(cfg.source, batch, method="novelty", bc="spirit", config=search, seed=cfg.seed, device=device)
+            before = prog.done
+            prog.rows += [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results]
+            prog.parts.append(BehaviourSet.from_runs(cfg.source, results))
+            prog.elapsed += time.perf_counter() - t0
+            prog.save(os.path.join(out, CHECKPOINT))
+            succ = sum(r[1] for r in prog.rows[:before])
+            for i, r in enumerate(results):
+                succ += r.solved
+                step = before + i + 1
+                writer.add_scalar("collect/successes", succ, step)
+                writer.add_scalar("collect/behaviours", 2 * succ, step)
+                writer.add_scalar("collect/success_rate", succ / step, step)
+            writer.flush()
+            bar.update(len(results))
+            bar.set_postfix(successes=prog.successes)
+    finally:
+        bar.close()
+        writer.close()
+    return prog
+
+
+def fit_learners(cfg: TrainConfig, data: BehaviourSet, out: str, device: Any, quiet: bool) -> dict:
+    """Fit every configured learner on (I, S) and save it under bcs/; returns per-learner facts."""
+    from .learners import make_learner, save_learner
+
+    x, y = data.spirit(), data.success.astype(np.int64)
+    os.makedirs(os.path.join(out, "bcs"), exist_ok=True)
+    facts = {}
+    extra = {"source": cfg.source, "n_states": data.n_states, "n_initial": data.n_initial, "n_success": data.n_success}
+    for name in cfg.learners.names:
+        params = cfg.learners.params(name)
+        t0 = time.perf_counter()
+        if name == "autoencoder":
+            tb = os.path.join(out, "tb", "autoencoder")
+            shutil.rmtree(tb, ignore_errors=True)  # a refit after an interruption logs its loss afresh
+            est = make_learner(name, **{**params, "hidden": tuple(params["hidden"])}, device=str(device), log_dir=tb,
+                               progress=not quiet)
+        else:
+            est = make_learner(name, **params)
+        est.fit(x, y)
+        save_learner(est, os.path.join(out, "bcs", f"{name}.safetensors"), extra=extra)
+        f: dict = {"settings": params, "file": f"bcs/{name}.safetensors", "fit_s": round(time.perf_counter() - t0, 3)}
+        if name == "autoencoder":
+            f.update(vocabulary=int(est.vocab_.size), final_loss=est.loss_curve_[-1], first_loss=est.loss_curve_[0])
+        else:
+            f.update(nonzero_weights=int((est.weights_ > 0).sum()))
+        facts[name] = f
+    return facts
+
+
+def make_figures(cfg: TrainConfig, data: BehaviourSet, out: str) -> dict:
+    """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1)."""
+    from .figures import against_greedy_stats, cumulative_weight, figure4, figure5
+    from .learners import I2S, XS
+    from .maze.render import save_figure
+
+    x, y = data.spirit(), data.success
+    n_sensors = get_domain(cfg.source).n_sensors
+    curves, stats = {}, {}
+    for lam in (1.0, 8.0):
+        for cls, name in ((I2S, "i2s"), (XS, "xs")):
+            w = cls(lam=lam).fit(x, y).weights_
+            label = f"{name} λ={lam:g}"
+            if not w.sum() > 0:  # e.g. XS from a single success: no feature varies
+                stats[label] = {"nonzero": 0}
+                continue
+            curves[label] = w
+            cum = cumulative_weight(w, top=500)
+            stats[label] = {"top_50": float(cum[min(49, len(cum) - 1)]), "top_200": float(cum[min(199, len(cum) - 1)]),
+                            "top_500": float(cum[-1]), "nonzero": int((w > 0).sum())}
+    if "i2s λ=1" not in curves:
+        raise UsageError("every I2S weight is zero (initial and successful behaviours are identical); nothing to learn")
+    fig = figure4(curves, top=500)
+    write_atomic(os.path.join(out, "figure4.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    fig = figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {cfg.source}")
+    write_atomic(os.path.join(out, "figure5.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    greedy = {k: against_greedy_stats(curves[k], n_sensors) for k in ("i2s λ=1", "i2s λ=8") if k in curves}
+    return {"figure4": stats, "figure5_against_greedy": greedy}
+
+
+def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    m = float(np.mean(values))
+    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
+    return m, se
+
+
+def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool, t_start: float) -> dict:
+    data = prog.behaviours()
+    if data.n_success == 0:
+        raise UsageError(
+            f"none of the {prog.done} source runs on {cfg.source!r} succeeded, so there is nothing to learn from; "
+            f"use more --runs or an easier source"
+        )
+    t0 = time.perf_counter()
+    learners = fit_learners(cfg, data, out, device, quiet)
+    figs = make_figures(cfg, data, out)
+    learn_s = time.perf_counter() - t0
+    data.save(os.path.join(out, "dataset.npz"))
+    write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER,
+              [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
+    solved = [r[1] for r in prog.rows]
+    rate, rate_se = _mean_se([float(s) for s in solved])
+    evals_solved = [r[2] for r in prog.rows if r[1]]
+    total_evals = sum(r[2] for r in prog.rows)
+    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
+    summary = {
+        "format": SUMMARY_FORMAT,
+        "version": 1,
+        "source": cfg.source,
+        "runs": prog.done,
+        "successful_runs": int(sum(solved)),
+        "success_rate": rate,
+        "success_rate_stderr": rate_se,
+        "mean_evaluations_solved": _mean_se([float(e) for e in evals_solved])[0],
+        "median_evaluations_solved": float(np.median(evals_solved)) if evals_solved else None,
+        "size_I": data.n_initial,
+        "size_S": data.n_success,
+        "behaviours": len(data),
+        "task_seeds": {"range": TRAIN.name, "first": seeds.start, "last": seeds.stop - 1},
+        "settings": to_dict(cfg),
+        "config_hash": result_hash(cfg),
+        "learners": learners,
+        **figs,
+        "evaluations_total": int(total_evals),
+        "search_s": round(prog.elapsed, 2),
+        "evaluations_per_s": round(total_evals / prog.elapsed, 1) if prog.elapsed > 0 else None,
+        "learn_s": round(learn_s, 2),
+        "wall_time_s": round(prog.elapsed + learn_s, 2),
+        "device": str(device),
+        "versions": versions(),
+        "files": ["dataset.npz", *[learners[n]["file"] for n in learners], "runs.csv", "figure4.png", "figure5.png",
+                  "tb/", CONFIG, SUMMARY],
+    }
+    write_json(os.path.join(out, SUMMARY), summary)  # last: its presence marks a finished training
+    try:
+        os.unlink(os.path.join(out, CHECKPOINT))
+    except OSError:
+        pass
+    return summary
+
+
+def _main(argv: "list[str] | None") -> int:
+    args = build_parser().parse_args(argv)
+    t_start = time.perf_counter()
+    cfg = resolve_config(args)
+    device = pick_device(args.device)
+    prepare_out(args.out, args.resume, CONFIG)
+    if args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
+        print(f"{args.out}: training already finished (summary.json exists); nothing to do")
+        return 0
+    ckpt = os.path.join(args.out, CHECKPOINT)
+    if args.resume and os.path.isfile(ckpt):
+        prog = Progress.load(ckpt, cfg)
+    else:
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        prog = Progress(cfg)
+    if not args.quiet:
+        print(f"train: {cfg.runs} source runs on {cfg.source!r} (tasks {TRAIN.name}[{cfg.first_task}:"
+              f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
+              file=sys.stderr)
+    prog = collect(cfg, args.out, device, args.quiet, prog)
+    s = write_results(cfg, prog, args.out, device, args.quiet, t_start)
+    print(f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
+          f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {args.out}")
+    return 0
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    return run_main(lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
