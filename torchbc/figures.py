@@ -365,3 +365,71 @@ def figure5(w: np.ndarray, n_sensors: int, n: int = 10, title: str = "", dpi: in
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
+
+
+# --------------------------------------------------------------------------- Figure 6
+
+# One colour per method family, fixed so every panel and report reads the same way.
+METHOD_COLOURS = {
+    "fitness": "#7f7f7f",
+    "ns_xy": "#1f77b4",
+    "ns_action_history": "#9467bd",
+    "ns_spirit": "#2ca02c",
+    "ns_spirit_i2s": "#d62728",
+    "ns_spirit_xs": "#ff7f0e",
+    "ns_autoencoder": "#8c564b",
+}
+
+
+def _draw_curves(ax: "Axes", curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], title: str) -> None:
+    styles = ["-", "--", ":", "-."]
+    seen: dict[str, int] = {}
+    for label, (grid, frac, se) in curves.items():
+        base = label.split("@")[0]
+        k = seen.get(base, 0)
+        seen[base] = k + 1
+        colour = METHOD_COLOURS.get(base)
+        pct, band = 100 * np.asarray(frac), 100 * np.asarray(se)
+        line = ax.plot(grid, pct, lw=1.6, ls=styles[k % len(styles)], color=colour, label=label)[0]
+        ax.fill_between(grid, pct - band, pct + band, color=line.get_color(), alpha=0.18, lw=0)
+    ax.set_xlim(0, max(int(np.max(g)) for g, _, _ in curves.values()))
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("evaluations")
+    ax.set_ylabel("percent of test tasks solved")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+
+
+def figure6(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], title: str, dpi: int = 150) -> "Figure":
+    """The paper's Figure 6 for one target: percent solved against evaluations, ± one standard error.
+
+    `curves` maps a method label to (evaluation grid, solved fraction, standard error).
+    """
+    if not curves:
+        raise UsageError("figure6 needs at least one method's curve")
+    fig = _new_figure((6.4, 4.6), dpi)
+    ax = fig.add_subplot(1, 1, 1)
+    _draw_curves(ax, curves, title)
+    ax.legend(loc="upper left", fontsize=7, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def figure6_panels(panels: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]], dpi: int = 150) -> "Figure":
+    """All targets side by side (two rows of three, like the paper's Figure 6); one shared legend."""
+    if not panels:
+        raise UsageError("figure6_panels needs at least one target")
+    n = len(panels)
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig = _new_figure((4.4 * cols, 3.6 * rows + 0.8), dpi)
+    handles: dict[str, object] = {}
+    for i, (target, curves) in enumerate(panels.items()):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        _draw_curves(ax, curves, target)
+        for h, l in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(l, h)
+    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=min(5, len(handles)), fontsize=8,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.08 if rows > 1 else 0.14, 1, 1))
+    return fig

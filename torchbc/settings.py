@@ -8,11 +8,12 @@ name the key (see `torchbc.config`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 from .errors import UsageError, check_choice, check_float_range, check_int_range
 from .maze import DOMAINS
 from .search import SearchConfig
-from .tasks import TRAIN
+from .tasks import TEST, TRAIN
 
 LEARNER_NAMES = ("i2s", "xs", "autoencoder")
 
@@ -119,3 +120,62 @@ class TrainConfig:
         TRAIN.seeds(self.first_task, self.runs)
         check_int_range("seed", self.seed, 0, 2**63 - 1)
         check_int_range("batch_runs", self.batch_runs, 1, 100_000)
+
+
+# ----------------------------------------------------------------------------- evaluate.py
+
+METHODS = ("fitness", "ns_xy", "ns_action_history", "ns_spirit", "ns_spirit_i2s", "ns_spirit_xs", "ns_autoencoder")
+BASELINES = METHODS[:4]
+LEARNED = {"ns_spirit_i2s": "i2s", "ns_spirit_xs": "xs", "ns_autoencoder": "autoencoder"}
+# SPEC §7: which source domain's learned BCs the paper used on each target.
+PAPER_SOURCES = {
+    "simple": ("complex",),
+    "complex": ("complex",),
+    "simple_open": ("complex",),
+    "complex_open": ("complex",),
+    "simple_open_forest": ("simple_forest", "simple_open_forest"),
+    "complex_open_forest": ("simple_forest", "simple_open_forest"),
+}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """`evaluate.py`: every method on held-out test tasks of one or more targets.
+
+    targets: target domains. methods: which to run (empty: every method the
+    given BCs allow). bcs: `train.py` output folders with learned BCs.
+    pairing: "compatible" uses every BC folder whose sensors fit a target;
+    "paper" only those from the target's sources in SPEC §7.
+    tasks / first_test: test tasks `first_test` .. `first_test + tasks − 1` of
+    the test seed range (disjoint from training). curve_points: evaluation
+    counts at which curves are reported, 0 to the budget.
+    """
+
+    targets: tuple[str, ...] = ("simple_open",)
+    methods: tuple[str, ...] = ()
+    bcs: tuple[str, ...] = ()
+    pairing: Literal["compatible", "paper"] = "compatible"
+    tasks: int = 100
+    first_test: int = 0
+    seed: int = 0
+    batch_runs: int = 64
+    curve_points: int = 101
+    search: SearchSettings = field(default_factory=SearchSettings)
+
+    def __post_init__(self) -> None:
+        if not self.targets:
+            raise UsageError("targets is empty; allowed: a list of domains from " + ", ".join(DOMAINS))
+        for t in self.targets:
+            check_choice("target domain", t, tuple(DOMAINS))
+        if len(set(self.targets)) != len(self.targets):
+            raise UsageError(f"targets {list(self.targets)} repeats a domain")
+        for m in self.methods:
+            check_choice("method", m, METHODS)
+        if len(set(self.methods)) != len(self.methods):
+            raise UsageError(f"methods {list(self.methods)} repeats a method")
+        check_int_range("tasks", self.tasks, 1, len(TEST))
+        check_int_range("first_test", self.first_test, 0, len(TEST) - 1)
+        TEST.seeds(self.first_test, self.tasks)
+        check_int_range("seed", self.seed, 0, 2**63 - 1)
+        check_int_range("batch_runs", self.batch_runs, 1, 100_000)
+        check_int_range("curve_points", self.curve_points, 2, 100_001)

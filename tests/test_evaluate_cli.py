@@ -1,0 +1,252 @@
+"""End-to-end tests of `python evaluate.py`: per-task results, curves, figures and
+TensorBoard read back, several targets with the paper's source pairing, resume
+after a kill, and one-line errors for bad input and untrustworthy BC folders."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchbc.tasks import TEST, TRAIN
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+TRAIN_TINY = """
+runs = 4
+[search]
+max_evals = 1500
+[learners.autoencoder]
+epochs = 3
+hidden = [8]
+code_size = 2
+"""
+
+
+def script(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def bcs(tmp_path_factory) -> dict[str, Path]:
+    """Two tiny train.py outputs: a closed-maze source and a forest source."""
+    tmp = tmp_path_factory.mktemp("bcs")
+    (tmp / "t.toml").write_text(TRAIN_TINY)
+    out = {}
+    for source in ("simple", "simple_forest"):
+        r = script("train.py", "--config", "t.toml", "--source", source, "--out", source, "--quiet", cwd=tmp)
+        assert r.returncode == 0, r.stderr
+        out[source] = tmp / source
+    return out
+
+
+def rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def tb_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(folder))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory, bcs) -> Path:
+    tmp = tmp_path_factory.mktemp("eval")
+    r = script("evaluate.py", "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800",
+               "--out", "out", "--quiet", cwd=tmp)
+    assert r.returncode == 0, r.stderr
+    assert "| ns_spirit_i2s |" in r.stdout
+    return tmp / "out"
+
+
+def test_every_method_runs_on_the_same_held_out_tasks(single: Path) -> None:
+    per = rows(single / "per_task.csv")
+    methods = ["fitness", "ns_xy", "ns_action_history", "ns_spirit", "ns_spirit_i2s", "ns_spirit_xs", "ns_autoencoder"]
+    assert list(dict.fromkeys(r["method"] for r in per)) == methods
+    tasks = {m: [int(r["task_seed"]) for r in per if r["method"] == m] for m in methods}
+    assert all(t == list(TEST.seeds(0, 5)) for t in tasks.values())
+    trained = {int(r["task_seed"]) for r in rows(Path(json.loads((single / "summary.json").read_text())["settings"]["bcs"][0]) / "runs.csv")}
+    assert not trained & set(tasks["fitness"]) and all(TRAIN.start <= t < TRAIN.stop for t in trained)
+    assert all(int(r["evaluations"]) <= 800 for r in per)
+
+
+def test_curves_summary_and_tensorboard_agree_with_per_task_results(single: Path) -> None:
+    per = rows(single / "per_task.csv")
+    curves = rows(single / "curves.csv")
+    s = json.loads((single / "summary.json").read_text())
+    grid = sorted({int(r["evaluations"]) for r in curves})
+    assert grid[0] == 0 and grid[-1] == 800 and len(grid) == 101
+    tb = tb_scalars(single / "tb")
+    for m, stats in s["methods"].items():
+        mine = [r for r in per if r["method"] == m]
+        solved = np.array([r["solved"] == "1" for r in mine])
+        ev = np.array([int(r["evaluations"]) for r in mine])
+        c = [r for r in curves if r["method"] == m]
+        for r in c:
+            e = int(r["evaluations"])
+            p = float(np.mean(solved & (ev <= e)))
+            assert float(r["solved_fraction"]) == pytest.approx(p)
+            assert float(r["stderr"]) == pytest.approx(np.sqrt(p * (1 - p) / len(mine)))
+        assert stats["solved_fraction"] == pytest.approx(solved.mean()) and stats["tasks"] == 5
+        assert [st for st, _ in tb[f"simple/{m}"]] == grid
+        assert [v for _, v in tb[f"simple/{m}"]] == pytest.approx([100 * float(r["solved_fraction"]) for r in c], rel=1e-6)
+    assert len(s["paired_tests"]) == 21 and all(0 <= t["p_value"] <= 1 for t in s["paired_tests"])
+    assert (single / "figure6_simple.png").read_bytes()[:8] == PNG_MAGIC
+    assert {"torch", "numpy"} <= set(s["versions"]) and s["test_seeds"]["first"] == TEST.start
+
+
+def test_several_targets_with_the_paper_pairing(tmp_path: Path, bcs) -> None:
+    cfg = tmp_path / "p.toml"
+    cfg.write_text(f"""
+targets = ["simple_open", "simple_open_forest"]
+methods = ["ns_spirit", "ns_spirit_i2s"]
+bcs = ["{bcs['simple']}", "{bcs['simple_forest']}"]
+pairing = "compatible"
+tasks = 3
+[search]
+max_evals = 500
+""")
+    r = script("evaluate.py", "--config", str(cfg), "--out", "out", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "out"
+    for t in ("simple_open", "simple_open_forest"):
+        assert (out / t / f"figure6_{t}.png").is_file() and (out / t / "per_task.csv").is_file()
+    assert (out / "figure6.png").read_bytes()[:8] == PNG_MAGIC
+    s = json.loads((out / "summary.json").read_text())
+    by = {x["target"]: x for x in s["targets"]}
+    # each target gets the BCs whose sensors fit it: the forest source only for the forest target
+    assert by["simple_open"]["methods"]["ns_spirit_i2s"]["source"] == "simple"
+    assert by["simple_open_forest"]["methods"]["ns_spirit_i2s"]["source"] == "simple_forest"
+    assert {r["target"] for r in rows(out / "curves.csv")} == {"simple_open", "simple_open_forest"}
+    assert "simple_open_forest (n=3)" in (out / "table.md").read_text()
+    # with pairing = "paper" (SPEC §7) a simple-source BC is not used on simple_open: it needs a complex source
+    cfg.write_text(cfg.read_text().replace('"compatible"', '"paper"'))
+    r = script("evaluate.py", "--config", str(cfg), "--out", "out2", "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "'ns_spirit_i2s' on target 'simple_open'" in r.stderr
+
+
+def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs) -> None:
+    args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
+            "--quiet", "--batch-runs", "2"]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ckpt = tmp_path / "out" / "checkpoint.json"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists(), "finished before the first checkpoint; cannot test resume"
+    done = len(json.loads(ckpt.read_text())["rows"])
+    assert 0 < done < 35
+    r = script("evaluate.py", "--out", "out", "--resume", "--tasks", "6", cwd=tmp_path)
+    assert r.returncode == 2 and "tasks (was 5, now 6)" in r.stderr
+    r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for f in ("per_task.csv", "curves.csv", "table.md"):
+        assert (tmp_path / "out" / f).read_text() == (single / f).read_text(), f
+    tb = tb_scalars(tmp_path / "out" / "tb")
+    assert all(len(v) == 101 for v in tb.values())
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def evaluate_here(*args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
+    from torchbc.evaluate import main
+
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main(list(args))
+    finally:
+        os.chdir(old)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def one_line_error(r, *needles: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["--target", "moon"], ["unknown target domain 'moon'", "simple_open"]),
+        (["--methods", "ns_xy,ns_magic"], ["unknown method 'ns_magic'", "ns_autoencoder"]),
+        (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs"]),
+        (["--tasks", "0"], ["tasks=0 is out of range"]),
+        (["--max-evals", "0"], ["max_evals=0 is out of range"]),
+        (["--tasks", "3", "--test-seeds", "0:3"], ["not both"]),
+        (["--test-seeds", "5:2"], ["--test-seeds '5:2' is empty"]),
+        (["--test-seeds", "0:2000000"], ["goes past the test range"]),
+        (["--bcs", "nowhere"], ["--bcs 'nowhere' is not a folder"]),
+    ],
+)
+def test_bad_arguments(tmp_path: Path, capsys, args, needles) -> None:
+    one_line_error(evaluate_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+    assert not (tmp_path / "out").exists()
+
+
+def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Path, capsys, bcs) -> None:
+    def check(folder: Path, *needles: str) -> None:
+        one_line_error(evaluate_here("--bcs", str(folder), "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+        assert not (tmp_path / "out").exists()
+
+    (tmp_path / "empty").mkdir()
+    check(tmp_path / "empty", "has no summary.json")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "summary.json").write_text('{"format": "something else"}')
+    check(foreign, "not from torchbc's train.py")
+    cut = tmp_path / "cut"
+    shutil.copytree(bcs["simple"], cut)
+    blob = (cut / "bcs" / "i2s.safetensors").read_bytes()
+    (cut / "bcs" / "i2s.safetensors").write_bytes(blob[: len(blob) // 3])
+    check(cut, "i2s.safetensors", "not a readable safetensors file")
+    missing = tmp_path / "missing"
+    shutil.copytree(bcs["simple"], missing)
+    (missing / "bcs" / "xs.safetensors").unlink()
+    check(missing, "listed in summary.json but missing")
+
+    class Boom:
+        def __reduce__(self):
+            return (os.system, (f"touch {tmp_path / 'pwned'}",))
+
+    evil = tmp_path / "evil"
+    shutil.copytree(bcs["simple"], evil)
+    (evil / "bcs" / "autoencoder.safetensors").write_bytes(pickle.dumps(Boom()))
+    check(evil, "autoencoder.safetensors")
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_forest_bcs_cannot_serve_a_closed_maze_target(tmp_path: Path, capsys, bcs) -> None:
+    r = evaluate_here("--target", "complex", "--bcs", str(bcs["simple_forest"]), "--methods", "ns_spirit_xs",
+                      "--out", "out", cwd=tmp_path, capsys=capsys)
+    one_line_error(r, "'ns_spirit_xs' on target 'complex' (3072 SPIRIT features)", "196608 features")
+
+
+def test_help_explains_every_flag(tmp_path: Path) -> None:
+    r = script("evaluate.py", "--help", cwd=tmp_path)
+    assert r.returncode == 0
+    for flag in ("--target", "--bcs", "--methods", "--tasks", "--test-seeds", "--max-evals", "--out", "--config",
+                 "--device", "--seed", "--resume"):
+        assert flag in r.stdout

@@ -1,0 +1,423 @@
+"""`python evaluate.py`: every method on held-out test tasks, and the Figure 6 curves (SPEC §7).
+
+Each method (objective search, novelty search with a hand-made, generic or
+learned BC) runs once on each of the same N test tasks, drawn from the test seed
+range, which never overlaps the training range. Results per task, percent-solved
+curves with standard errors, paired significance tests, figures and TensorBoard
+logs go to --out. Progress is checkpointed after each batch of runs; `--resume`
+finishes an interrupted evaluation with the same results.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+
+from .cli_common import Parser, pick_device, prepare_out, run_main, versions
+from .config import dump_toml, from_dict, load_config, load_toml, to_dict
+from .curves import eval_grid, mcnemar, solved_curve, summary_stats
+from .errors import UsageError
+from .fileio import read_csv, write_atomic, write_csv, write_json
+from .maze import DOMAINS, get_domain
+from .maze.cli import parse_seed_range
+from .settings import BASELINES, LEARNED, METHODS, PAPER_SOURCES, EvalConfig
+from .tasks import TEST
+
+CONFIG = "config.toml"
+CHECKPOINT = "checkpoint.json"
+SUMMARY = "summary.json"
+PER_TASK_HEADER = ("method", "task_seed", "solved", "evaluations")
+CURVES_HEADER = ("target", "method", "evaluations", "solved_fraction", "stderr")
+NOT_RESULTS = ("batch_runs",)  # scheduling only: runs are batch-independent
+BASELINE_BC = {"ns_xy": "xy", "ns_action_history": "action_history", "ns_spirit": "spirit"}
+
+
+# ----------------------------------------------------------------------------- learned BCs
+
+
+@dataclass
+class BCFolder:
+    """The learned BCs of one `train.py` output folder."""
+
+    path: str
+    source: str
+    n_states: int
+    learners: dict[str, Any]  # learner name -> fitted learner
+
+
+def load_bc_folder(path: str) -> BCFolder:
+    """Read a `train.py` folder: its summary and every learned BC in bcs/ (safetensors; no code runs)."""
+    from .learners import load_learner
+
+    if not os.path.isdir(path):
+        raise UsageError(f"--bcs {path!r} is not a folder; allowed: an output folder of train.py")
+    sp = os.path.join(path, "summary.json")
+    if not os.path.isfile(sp):
+        raise UsageError(f"--bcs {path!r} has no summary.json: not a finished train.py output (resume it first?)")
+    try:
+        with open(sp, encoding="utf-8") as f:
+            summary = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"--bcs {path!r}: summary.json is unreadable ({type(e).__name__})") from None
+    if not isinstance(summary, dict) or summary.get("format") != "torchbc.train":
+        raise UsageError(f"--bcs {path!r}: summary.json is not from torchbc's train.py")
+    source = summary.get("source")
+    if source not in DOMAINS:
+        raise UsageError(f"--bcs {path!r}: summary.json names an unknown source domain {source!r}")
+    n_states = get_domain(source).n_states
+    learners = {}
+    for name in LEARNED.values():
+        f = os.path.join(path, "bcs", f"{name}.safetensors")
+        if name in summary.get("learners", {}) and not os.path.isfile(f):
+            raise UsageError(f"--bcs {path!r}: {f!r} is listed in summary.json but missing")
+        if os.path.isfile(f):
+            est = load_learner(f, what="--bcs file")
+            if est.n_features_in_ != n_states * 3:
+                raise UsageError(f"--bcs file {f!r} has {est.n_features_in_} features; source {source!r} has {n_states * 3}")
+            learners[name] = est
+    if not learners:
+        raise UsageError(f"--bcs {path!r} holds no learned BC (bcs/*.safetensors)")
+    return BCFolder(path=path, source=source, n_states=n_states, learners=learners)
+
+
+@dataclass(frozen=True)
+class Method:
+    """One line of Figure 6: a search method and, for novelty search, its BC."""
+
+    label: str
+    method: str  # one of METHODS
+    folder: "BCFolder | None" = None
+
+    def search(self) -> tuple[str, Any]:
+        """(search method, BC) for run_search."""
+        if self.method == "fitness":
+            return "fitness", None
+        if self.method in BASELINE_BC:
+            return "novelty", BASELINE_BC[self.method]
+        return "novelty", self.folder.learners[LEARNED[self.method]].to_bc()
+
+
+def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[Method]:
+    """The methods run on `target`: the requested ones (or all the BCs allow), labelled by source when several."""
+    n_states = get_domain(target).n_states
+    usable = [f for f in folders if f.n_states == n_states]
+    if cfg.pairing == "paper" and target in PAPER_SOURCES:
+        usable = [f for f in usable if f.source in PAPER_SOURCES[target]]
+    wanted = cfg.methods or METHODS
+    out: list[Method] = []
+    for m in wanted:
+        if m not in LEARNED:
+            out.append(Method(m, m))
+            continue
+        have = [f for f in usable if LEARNED[m] in f.learners]
+        if not have and cfg.methods:
+            if not folders:
+                raise UsageError(f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py)")
+            why = ", ".join(f"{f.path!r} (source {f.source}, {f.n_states * 3} features)" for f in folders)
+            raise UsageError(
+                f"method {m!r} on target {target!r} ({n_states * 3} SPIRIT features) has no usable learned BC among {why}"
+            )
+        sources = [f.source for f in have]
+        for f in have:
+            tag = f.source if sources.count(f.source) == 1 else os.path.basename(os.path.normpath(f.path))
+            out.append(Method(m if len(have) == 1 else f"{m}@{tag}", m, f))
+    return out
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+def build_parser() -> Parser:
+    p = Parser(
+        prog="evaluate.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="Outputs in --out (one target): curves.csv, per_task.csv, summary.json, figure6_<target>.png, tb/, "
+        "config.toml. Several targets: one such folder per target, plus figure6.png, table.md, table.csv, curves.csv "
+        "and summary.json over all. Methods: " + ", ".join(METHODS) + ". Domains: " + ", ".join(DOMAINS) + ".",
+    )
+    p.add_argument("--target", help="target domain (default: the config's targets, else simple_open)")
+    p.add_argument("--bcs", nargs="+", metavar="DIR", help="train.py output folder(s) holding learned BCs")
+    p.add_argument("--methods", help="comma-separated methods (default: all that the given BCs allow)")
+    p.add_argument("--tasks", type=int, help="run on the first N test tasks (default 100; the paper used 5,000)")
+    p.add_argument("--test-seeds", metavar="A:B", help="run on test tasks A to B-1 of the test range (which holds "
+                   f"{len(TEST):,} tasks), so separate experiments can use separate tasks")
+    p.add_argument("--max-evals", type=int, help="evaluation budget per run (default 10,000)")
+    p.add_argument("--out", default="runs/evaluate", help="output folder; new or empty unless --resume (default runs/evaluate)")
+    p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
+    p.add_argument("--seed", type=int, help="experiment seed: each run's random stream comes from (seed, task seed)")
+    p.add_argument("--batch-runs", type=int, help="runs searched together; a checkpoint follows each batch (default 64)")
+    p.add_argument("--resume", action="store_true", help="finish the interrupted evaluation in --out with its saved settings")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _overrides(args: Any) -> dict:
+    first, tasks = None, args.tasks
+    if args.test_seeds is not None:
+        if args.tasks is not None:
+            raise UsageError("give --tasks N or --test-seeds A:B, not both")
+        r = parse_seed_range(args.test_seeds, "--test-seeds")
+        if r.stop > len(TEST):
+            raise UsageError(f"--test-seeds {args.test_seeds!r} goes past the test range; allowed: A:B with B <= {len(TEST)}")
+        first, tasks = r.start, len(r)
+    methods = None
+    if args.methods is not None:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        if not methods:
+            raise UsageError("--methods is empty; allowed: a comma-separated list from " + ", ".join(METHODS))
+    return {
+        "targets": [args.target] if args.target is not None else None,
+        "bcs": args.bcs,
+        "methods": methods,
+        "tasks": tasks,
+        "first_test": first,
+        "search.max_evals": args.max_evals,
+        "seed": args.seed,
+        "batch_runs": args.batch_runs,
+    }
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, prefix + k + ".") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+def result_settings(cfg: EvalConfig) -> dict:
+    return {k: v for k, v in _flat(to_dict(cfg)).items() if k not in NOT_RESULTS}
+
+
+def result_hash(cfg: EvalConfig) -> str:
+    return hashlib.sha256(json.dumps(result_settings(cfg), sort_keys=True).encode()).hexdigest()
+
+
+def resolve_config(args: Any) -> EvalConfig:
+    saved = os.path.join(args.out, CONFIG)
+    if args.resume and os.path.isfile(saved):
+        old = from_dict(EvalConfig, load_toml(saved))
+        cfg = load_config(EvalConfig, args.config or saved, _overrides(args))
+        a, b = result_settings(old), result_settings(cfg)
+        diff = [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        if diff:
+            raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
+        return cfg
+    return load_config(EvalConfig, args.config, _overrides(args))
+
+
+# ----------------------------------------------------------------------------- running
+
+
+class Results:
+    """Per-task outcomes so far, keyed by (target, label, task seed); saved atomically after each batch."""
+
+    def __init__(self, cfg: EvalConfig) -> None:
+        self.cfg = cfg
+        self.rows: dict[tuple[str, str, int], tuple[bool, int]] = {}
+        self.elapsed = 0.0
+
+    def save(self, path: str) -> None:
+        rows = [[t, m, s, int(v[0]), v[1]] for (t, m, s), v in self.rows.items()]
+        obj = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": result_hash(self.cfg),
+               "elapsed_s": self.elapsed, "rows": rows}
+        write_atomic(path, lambda f: f.write(json.dumps(obj)))
+
+    @classmethod
+    def load(cls, path: str, cfg: EvalConfig) -> "Results":
+        try:
+            with open(path, encoding="utf-8") as f:
+                obj = json.load(f)
+            if obj.get("format") != "torchbc.evaluate-checkpoint" or obj.get("hash") != result_hash(cfg):
+                raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
+            res = cls(cfg)
+            res.elapsed = float(obj["elapsed_s"])
+            for t, m, s, solved, ev in obj["rows"]:
+                res.rows[(str(t), str(m), int(s))] = (bool(solved), int(ev))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
+        return res
+
+
+def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any, quiet: bool) -> None:
+    """Every (target, method, task) not yet in `res`, batch by batch, checkpointing after each batch."""
+    from tqdm.auto import tqdm
+
+    from .search import run_search
+
+    seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
+    total = sum(len(p) for p in plans.values()) * len(seeds)
+    bar = tqdm(total=total, initial=len(res.rows), unit="run", desc="evaluate", disable=quiet)
+    search = {m: cfg.search.config(m) for m in ("fitness", "novelty")}
+    try:
+        for target, methods in plans.items():
+            mazes = get_domain(target).tasks(seeds, max_steps=cfg.search.max_steps)
+            maze_of = dict(zip(seeds, mazes))
+            for m in methods:
+                todo = [s for s in seeds if (target, m.label, s) not in res.rows]
+                if not todo:
+                    continue
+                kind, bc = m.search()
+                for lo in range(0, len(todo), cfg.batch_runs):
+                    batch = todo[lo : lo + cfg.batch_runs]
+                    t0 = time.perf_counter()
+                    out_runs = run_search(target, batch, method=kind, bc=bc, config=search[kind], seed=cfg.seed,
+                                          device=device, mazes=[maze_of[s] for s in batch])
+                    for r in out_runs:
+                        res.rows[(target, m.label, r.task_seed)] = (r.solved, r.evaluations)
+                    res.elapsed += time.perf_counter() - t0
+                    res.save(os.path.join(out, CHECKPOINT))
+                    solved = sum(res.rows[(target, m.label, s)][0] for s in seeds if (target, m.label, s) in res.rows)
+                    bar.set_description(f"{target} {m.label}")
+                    bar.update(len(batch))
+                    bar.set_postfix(solved=solved)
+    finally:
+        bar.close()
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def target_results(cfg: EvalConfig, target: str, methods: list[Method], res: Results) -> dict:
+    """Per method: solved and evaluations arrays over the test tasks (task order), curves and statistics."""
+    seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
+    grid = eval_grid(cfg.search.max_evals, cfg.curve_points)
+    out = {}
+    for m in methods:
+        solved = np.array([res.rows[(target, m.label, s)][0] for s in seeds], dtype=bool)
+        ev = np.array([res.rows[(target, m.label, s)][1] for s in seeds], dtype=np.int64)
+        frac, se = solved_curve(solved, ev, grid)
+        out[m.label] = {"method": m, "solved": solved, "evaluations": ev, "grid": grid, "fraction": frac, "stderr": se}
+    return out
+
+
+def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
+    """per_task.csv, curves.csv, figure6_<target>.png, TensorBoard curves and summary.json for one target."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from .figures import figure6
+    from .maze.render import save_figure
+
+    os.makedirs(folder, exist_ok=True)
+    seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
+    write_csv(os.path.join(folder, "per_task.csv"), PER_TASK_HEADER,
+              [(label, s, int(d["solved"][i]), int(d["evaluations"][i])) for label, d in data.items()
+               for i, s in enumerate(seeds)])
+    write_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, curve_rows(target, data))
+    curves = {label: (d["grid"], d["fraction"], d["stderr"]) for label, d in data.items()}
+    fig = figure6(curves, f"{target}: {cfg.tasks} test tasks")
+    write_atomic(os.path.join(folder, f"figure6_{target}.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    tb = os.path.join(folder, "tb")
+    shutil.rmtree(tb, ignore_errors=True)  # written whole from the results, so a resume never doubles a point
+    writer = SummaryWriter(tb)
+    for label, d in data.items():
+        for e, p in zip(d["grid"], d["fraction"]):
+            writer.add_scalar(f"{target}/{label}", 100.0 * float(p), int(e))
+    writer.close()
+    methods = {label: {"method": d["method"].method, "bcs": d["method"].folder.path if d["method"].folder else None,
+                       "source": d["method"].folder.source if d["method"].folder else None,
+                       **summary_stats(d["solved"], d["evaluations"])} for label, d in data.items()}
+    paired = [{"a": a, "b": b, **mcnemar(data[a]["solved"], data[b]["solved"])} for a, b in combinations(data, 2)]
+    return {"target": target, "tasks": cfg.tasks,
+            "test_seeds": {"range": TEST.name, "first": seeds[0], "last": seeds[-1]},
+            "methods": methods, "paired_tests": paired}
+
+
+def curve_rows(target: str, data: dict) -> list[tuple]:
+    return [(target, label, int(e), repr(float(p)), repr(float(s))) for label, d in data.items()
+            for e, p, s in zip(d["grid"], d["fraction"], d["stderr"])]
+
+
+def table_markdown(summaries: list[dict]) -> str:
+    """Solved fraction ± standard error per (target, method): the README / report table."""
+    labels: list[str] = []
+    for s in summaries:
+        labels += [m for m in s["methods"] if m not in labels]
+    head = "| method | " + " | ".join(f"{s['target']} (n={s['tasks']})" for s in summaries) + " |"
+    lines = [head, "|---|" + "---|" * len(summaries)]
+    for label in labels:
+        cells = []
+        for s in summaries:
+            m = s["methods"].get(label)
+            cells.append("" if m is None else f"{100 * m['solved_fraction']:.1f} ± {100 * m['stderr']:.1f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any) -> dict:
+    from .figures import figure6_panels
+    from .maze.render import save_figure
+
+    single = len(cfg.targets) == 1
+    summaries, panels, all_curves = [], {}, []
+    for target, methods in plans.items():
+        data = target_results(cfg, target, methods, res)
+        summaries.append(write_target(cfg, target, data, out if single else os.path.join(out, target)))
+        panels[target] = {label: (d["grid"], d["fraction"], d["stderr"]) for label, d in data.items()}
+        all_curves += curve_rows(target, data)
+    if not single:
+        fig = figure6_panels(panels)
+        write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+        write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER, all_curves)
+        write_csv(os.path.join(out, "table.csv"), ("target", "method", "tasks", "solved", "solved_fraction", "stderr",
+                                                   "mean_evaluations_to_solve", "median_evaluations_to_solve"),
+                  [(s["target"], label, m["tasks"], m["solved"], repr(m["solved_fraction"]), repr(m["stderr"]),
+                    m["mean_evaluations_to_solve"], m["median_evaluations_to_solve"])
+                   for s in summaries for label, m in s["methods"].items()])
+    table = table_markdown(summaries)
+    write_atomic(os.path.join(out, "table.md"), lambda f: f.write(table))
+    common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
+              "search_s": round(res.elapsed, 2), "device": str(device), "versions": versions()}
+    if single:
+        summary = {**summaries[0], **common}
+    else:
+        summary = {"targets": summaries, **common}
+    write_json(os.path.join(out, SUMMARY), summary)  # last: marks a finished evaluation
+    try:
+        os.unlink(os.path.join(out, CHECKPOINT))
+    except OSError:
+        pass
+    return summary
+
+
+def _main(argv: "list[str] | None") -> int:
+    args = build_parser().parse_args(argv)
+    cfg = resolve_config(args)
+    device = pick_device(args.device)
+    folders = [load_bc_folder(p) for p in cfg.bcs]
+    plans = {t: plan_methods(cfg, t, folders) for t in cfg.targets}
+    prepare_out(args.out, args.resume, CONFIG)
+    if args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
+        print(f"{args.out}: evaluation already finished (summary.json exists); nothing to do")
+        return 0
+    ckpt = os.path.join(args.out, CHECKPOINT)
+    if args.resume and os.path.isfile(ckpt):
+        res = Results.load(ckpt, cfg)
+    else:
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        res = Results(cfg)
+    if not args.quiet:
+        for t, ms in plans.items():
+            print(f"evaluate: {t}: {', '.join(m.label for m in ms)} on test tasks {TEST.name}[{cfg.first_test}:"
+                  f"{cfg.first_test + cfg.tasks}]", file=sys.stderr)
+    run_all(cfg, plans, res, args.out, device, args.quiet)
+    summary = write_outputs(cfg, plans, res, args.out, device)
+    print(table_markdown([summary] if "methods" in summary else summary["targets"]), end="")
+    return 0
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    return run_main(lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
