@@ -150,6 +150,8 @@ def build_parser() -> Parser:
     p.add_argument("--tasks", type=int, help="run on the first N test tasks (default 100; the paper used 5,000)")
     p.add_argument("--test-seeds", metavar="A:B", help="run on test tasks A to B-1 of the test range (which holds "
                    f"{len(TEST):,} tasks), so separate experiments can use separate tasks")
+    p.add_argument("--pairing", choices=("compatible", "paper"), help="which BC folders serve a target: every one whose "
+                   "sensors fit (compatible, the default) or only the target's sources in SPEC §7 (paper)")
     p.add_argument("--max-evals", type=int, help="evaluation budget per run (default 10,000)")
     p.add_argument("--out", default="runs/evaluate", help="output folder; new or empty unless --resume (default runs/evaluate)")
     p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
@@ -182,6 +184,7 @@ def _overrides(args: Any) -> dict:
         "tasks": tasks,
         "first_test": first,
         "search.max_evals": args.max_evals,
+        "pairing": args.pairing,
         "seed": args.seed,
         "batch_runs": args.batch_runs,
     }
@@ -354,38 +357,71 @@ def table_markdown(summaries: list[dict]) -> str:
 
 
 def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any) -> dict:
-    from .figures import figure6_panels
-    from .maze.render import save_figure
-
+    """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
-    summaries, panels, all_curves = [], {}, []
-    for target, methods in plans.items():
-        data = target_results(cfg, target, methods, res)
-        summaries.append(write_target(cfg, target, data, out if single else os.path.join(out, target)))
-        panels[target] = {label: (d["grid"], d["fraction"], d["stderr"]) for label, d in data.items()}
-        all_curves += curve_rows(target, data)
-    if not single:
-        fig = figure6_panels(panels)
-        write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-        write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER, all_curves)
-        write_csv(os.path.join(out, "table.csv"), ("target", "method", "tasks", "solved", "solved_fraction", "stderr",
-                                                   "mean_evaluations_to_solve", "median_evaluations_to_solve"),
-                  [(s["target"], label, m["tasks"], m["solved"], repr(m["solved_fraction"]), repr(m["stderr"]),
-                    m["mean_evaluations_to_solve"], m["median_evaluations_to_solve"])
-                   for s in summaries for label, m in s["methods"].items()])
-    table = table_markdown(summaries)
-    write_atomic(os.path.join(out, "table.md"), lambda f: f.write(table))
     common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
               "search_s": round(res.elapsed, 2), "device": str(device), "versions": versions()}
+    folders = []
+    for target, methods in plans.items():
+        data = target_results(cfg, target, methods, res)
+        folder = out if single else os.path.join(out, target)
+        summary = {**write_target(cfg, target, data, folder), **common}
+        write_atomic(os.path.join(folder, "table.md"), lambda f: f.write(table_markdown([summary])))
+        if not single:
+            write_json(os.path.join(folder, SUMMARY), summary)
+        folders.append(folder)
     if single:
-        summary = {**summaries[0], **common}
+        write_json(os.path.join(out, SUMMARY), summary)  # last: marks a finished evaluation
     else:
-        summary = {"targets": summaries, **common}
-    write_json(os.path.join(out, SUMMARY), summary)  # last: marks a finished evaluation
+        summary = combine(folders, out)
     try:
         os.unlink(os.path.join(out, CHECKPOINT))
     except OSError:
         pass
+    return summary
+
+
+def read_target(folder: str) -> tuple[dict, dict]:
+    """(summary, curves {label: (grid, fraction, stderr)}) of one finished single-target evaluation."""
+    path = os.path.join(folder, SUMMARY)
+    try:
+        with open(path, encoding="utf-8") as f:
+            s = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"{folder!r} is not a finished evaluation (cannot read summary.json: {type(e).__name__})") from None
+    if not isinstance(s, dict) or s.get("format") != "torchbc.evaluate" or "methods" not in s:
+        raise UsageError(f"{folder!r}: summary.json is not a single-target evaluate.py summary")
+    curves: dict[str, list] = {}
+    for r in read_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, "curves"):
+        curves.setdefault(r["method"], []).append((int(r["evaluations"]), float(r["solved_fraction"]), float(r["stderr"])))
+    return s, {m: tuple(np.array(c).T) for m, c in curves.items()}
+
+
+def combine(folders: list[str], out: str) -> dict:
+    """One figure (a panel per target, like the paper's Figure 6), table and summary over several evaluations."""
+    from .figures import figure6_panels
+    from .maze.render import save_figure
+
+    loaded = [read_target(f) for f in folders]
+    targets = [s["target"] for s, _ in loaded]
+    if len(set(targets)) != len(targets):
+        raise UsageError(f"cannot combine evaluations that repeat a target: {targets}")
+    summaries = [s for s, _ in loaded]
+    fig = figure6_panels({s["target"]: c for s, c in loaded})
+    write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER,
+              [(s["target"], m, int(e), repr(float(p)), repr(float(se))) for s, c in loaded
+               for m, (g, fr, st) in c.items() for e, p, se in zip(g, fr, st)])
+    write_csv(os.path.join(out, "table.csv"), ("target", "method", "source", "tasks", "solved", "solved_fraction", "stderr",
+                                               "mean_evaluations_to_solve", "median_evaluations_to_solve"),
+              [(s["target"], label, m.get("source") or "", m["tasks"], m["solved"], repr(m["solved_fraction"]),
+                repr(m["stderr"]), m["mean_evaluations_to_solve"], m["median_evaluations_to_solve"])
+               for s in summaries for label, m in s["methods"].items()])
+    table = table_markdown(summaries)
+    write_atomic(os.path.join(out, "table.md"), lambda f: f.write(table))
+    summary = {"format": "torchbc.evaluate-combined", "version": 1, "targets": summaries,
+               "folders": [os.path.relpath(f, out) for f in folders]}
+    write_json(os.path.join(out, SUMMARY), summary)
     return summary
 
 

@@ -1,0 +1,47 @@
+"""Every shipped config loads into its settings class, and the paper runner works end to end on a tiny budget."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from torchbc.config import load_config
+from torchbc.settings import EvalConfig, TrainConfig
+
+CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_shipped_configs_load(path: Path) -> None:
+    cls = TrainConfig if path.name.startswith("train_") else EvalConfig
+    cfg = load_config(cls, path)
+    if cls is TrainConfig:
+        assert cfg.source in path.name or path.name == "train_quick.toml"
+    else:
+        assert cfg.targets
+
+
+def test_paper_config_pairs_targets_with_the_papers_sources() -> None:
+    cfg = load_config(EvalConfig, Path(__file__).resolve().parents[1] / "configs" / "paper.toml")
+    assert len(cfg.targets) == 6 and cfg.pairing == "paper" and cfg.tasks >= 200
+
+
+def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> None:
+    from torchbc.paper import main
+
+    argv = ["run", "--tasks", "2", "--train-runs", "3", "--max-evals", "300", "--targets", "simple,simple_open_forest",
+            "--out", str(tmp_path / "p"), "--quiet"]
+    assert main(argv) == 0
+    out = tmp_path / "p"
+    s = json.loads((out / "summary.json").read_text())
+    assert [t["target"] for t in s["targets"]] == ["simple", "simple_open_forest"]
+    forest = s["targets"][1]["methods"]
+    assert {"ns_spirit_i2s@simple_forest", "ns_spirit_i2s@simple_open_forest"} <= set(forest)
+    assert (out / "figure6.png").is_file() and (out / "table.md").is_file()
+    # a second run finds every step finished and only recombines
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(["run", "--tasks", "0", "--out", str(tmp_path / "q")]) == 2
+    assert "--tasks=0 is out of range" in capsys.readouterr().err

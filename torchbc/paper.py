@@ -1,0 +1,109 @@
+"""The paper's whole experiment in one command (SPEC §7, Figure 6):
+
+    python -m torchbc.paper run --tasks 200 --out runs/paper
+
+trains BCs on the three sources (Complex; Simple Forest and Simple Open Forest),
+evaluates every method on the six targets with the right sources for each, and
+writes one combined figure (a panel per target) and one table. Every step is a
+`train.py` / `evaluate.py` run in its own folder under --out, so an interrupted
+experiment continues where it stopped when the same command is run again.
+
+    python -m torchbc.paper combine --out DIR EVAL_DIR [EVAL_DIR ...]
+
+makes the combined figure, table and summary from finished single-target
+evaluations (e.g. targets run on different machines).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from .cli_common import Parser, run_main
+from .errors import UsageError, check_int_range
+from .settings import PAPER_SOURCES
+
+# The paper's source-run counts: ~10,300 successes on Complex (20,649 behaviours);
+# for the forest sources the paper gives only the behaviours gathered (see configs/).
+PAPER_TRAIN_RUNS = {"complex": 11_000, "simple_forest": 2_000, "simple_open_forest": 2_000}
+TARGETS = tuple(PAPER_SOURCES)
+
+
+def _step(main, folder: str, fresh: list[str], quiet: bool) -> None:
+    """Run one train/evaluate step: skip it if finished, resume it if started, else start it."""
+    if os.path.isfile(os.path.join(folder, "summary.json")):
+        return
+    resume = os.path.isfile(os.path.join(folder, "config.toml"))
+    argv = ["--out", folder, "--resume"] if resume else [*fresh, "--out", folder]
+    code = main(argv + (["--quiet"] if quiet else []))
+    if code != 0:
+        raise UsageError(f"step {folder!r} failed (exit status {code}); fix the cause above and run the command again")
+
+
+def run(args) -> int:
+    from .evaluate import combine
+    from .evaluate import main as evaluate_main
+    from .train import main as train_main
+
+    os.makedirs(args.out, exist_ok=True)
+    targets = args.targets.split(",") if args.targets else list(TARGETS)
+    for t in targets:
+        if t not in PAPER_SOURCES:
+            raise UsageError(f"unknown target {t!r}; allowed: {', '.join(TARGETS)}")
+    sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_TRAIN_RUNS).index)
+    bcs = {}
+    for src in sources:
+        runs = args.train_runs or PAPER_TRAIN_RUNS[src]
+        check_int_range("--train-runs", runs, 1, None)
+        bcs[src] = os.path.join(args.out, f"train_{src}")
+        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device], args.quiet)
+    folders = []
+    for t in targets:
+        folder = os.path.join(args.out, t)
+        fresh = ["--target", t, "--bcs", *[bcs[s] for s in PAPER_SOURCES[t]], "--pairing", "paper",
+                 "--tasks", str(args.tasks), "--device", args.device]
+        if args.max_evals:
+            fresh += ["--max-evals", str(args.max_evals)]
+        _step(evaluate_main, folder, fresh, args.quiet)
+        folders.append(folder)
+    combine(folders, args.out)
+    print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
+    return 0
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="python -m torchbc.paper", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
+    r = sub.add_parser("run", help="train on the sources and evaluate the six targets")
+    r.add_argument("--tasks", type=int, default=200, help="test tasks per target (the paper used 5,000; default 200)")
+    r.add_argument("--train-runs", type=int, help="source runs per source (default the paper's: 11,000 complex, 2,000 forests)")
+    r.add_argument("--targets", help="comma-separated subset of the six targets (default all)")
+    r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
+    r.add_argument("--out", default="runs/paper", help="experiment folder (default runs/paper); rerun to continue")
+    r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+    c = sub.add_parser("combine", help="combine finished single-target evaluations into one figure and table")
+    c.add_argument("--out", required=True, help="folder for figure6.png, table.md, table.csv, curves.csv, summary.json")
+    c.add_argument("folders", nargs="+", help="evaluate.py output folders, one per target")
+    return p
+
+
+def _main(argv: "list[str] | None") -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "run":
+        check_int_range("--tasks", args.tasks, 1, None)
+        return run(args)
+    from .evaluate import combine
+
+    os.makedirs(args.out, exist_ok=True)
+    combine(args.folders, args.out)
+    print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
+    return 0
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    return run_main(lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
