@@ -40,6 +40,13 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     forest = s["targets"][1]["methods"]
     assert {"ns_spirit_i2s@simple_forest", "ns_spirit_i2s@simple_open_forest"} <= set(forest)
     assert (out / "figure6.png").is_file() and (out / "table.md").is_file()
+    from torchbc.claims import main as claims_main
+
+    assert claims_main(["--eval", str(out), "--train", str(out / "train_complex"), "--out", str(out / "claims.md")]) == 0
+    text = (out / "claims.md").read_text()
+    for claim in ("ns_spirit_i2s is best", "simple_forest beat those trained on simple_open_forest", "Figure 4", "Figure 5"):
+        assert claim in text
+    assert claims_main(["--eval", str(out / "simple")]) == 2  # a single-target folder is not a combined evaluation
     # a second run finds every step finished and only recombines
     assert main(argv) == 0
     capsys.readouterr()

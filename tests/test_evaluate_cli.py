@@ -20,6 +20,8 @@ import pytest
 
 from torchbc.tasks import TEST, TRAIN
 
+from cli_helpers import one_line_error, run_here
+
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TRAIN_TINY = """
@@ -166,27 +168,6 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
 # --------------------------------------------------------------------------- bad input
 
 
-def evaluate_here(*args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
-    from torchbc.evaluate import main
-
-    old = os.getcwd()
-    os.chdir(cwd)
-    try:
-        code = main(list(args))
-    finally:
-        os.chdir(old)
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(args, code, out, err)
-
-
-def one_line_error(r, *needles: str) -> None:
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-
-
 @pytest.mark.parametrize(
     "args,needles",
     [
@@ -202,13 +183,13 @@ def one_line_error(r, *needles: str) -> None:
     ],
 )
 def test_bad_arguments(tmp_path: Path, capsys, args, needles) -> None:
-    one_line_error(evaluate_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+    one_line_error(_evaluate_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
     assert not (tmp_path / "out").exists()
 
 
 def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Path, capsys, bcs) -> None:
     def check(folder: Path, *needles: str) -> None:
-        one_line_error(evaluate_here("--bcs", str(folder), "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+        one_line_error(_evaluate_here("--bcs", str(folder), "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
         assert not (tmp_path / "out").exists()
 
     (tmp_path / "empty").mkdir()
@@ -239,7 +220,7 @@ def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Pat
 
 
 def test_forest_bcs_cannot_serve_a_closed_maze_target(tmp_path: Path, capsys, bcs) -> None:
-    r = evaluate_here("--target", "complex", "--bcs", str(bcs["simple_forest"]), "--methods", "ns_spirit_xs",
+    r = _evaluate_here("--target", "complex", "--bcs", str(bcs["simple_forest"]), "--methods", "ns_spirit_xs",
                       "--out", "out", cwd=tmp_path, capsys=capsys)
     one_line_error(r, "'ns_spirit_xs' on target 'complex' (3072 SPIRIT features)", "196608 features")
 
@@ -250,3 +231,9 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
     for flag in ("--target", "--bcs", "--methods", "--tasks", "--test-seeds", "--max-evals", "--out", "--config",
                  "--device", "--seed", "--resume"):
         assert flag in r.stdout
+
+
+def _evaluate_here(*args: str, cwd: Path, capsys):
+    from torchbc.evaluate import main
+
+    return run_here(main, *args, cwd=cwd, capsys=capsys)

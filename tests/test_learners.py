@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
-from torchbc.bcs import SpiritBC, spirit_vectors
+from torchbc.bcs import spirit_vectors
 from torchbc.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner

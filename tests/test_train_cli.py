@@ -18,6 +18,8 @@ import pytest
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
+from cli_helpers import one_line_error, run_here
+
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -113,8 +115,8 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
     assert ckpt.exists(), "the run ended before its first checkpoint; cannot test resume"
     assert not (tmp_path / "out" / "summary.json").exists()
     # settings that differ from the saved ones are refused ...
-    r = train("--out", "out", "--resume", "--runs", "7", cwd=tmp_path)
-    assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "runs (was 6, now 7)" in r.stderr
+    r = train("--out", "out", "--resume", "--seed", "7", cwd=tmp_path)
+    assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "seed (was 0, now 7)" in r.stderr
     # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is saved)
     r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -139,27 +141,15 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
     assert r.returncode == 0 and "already finished" in r.stdout
 
 
-def train_here(*args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
-    """The same entry point as train.py, in this process (much faster than a new interpreter per case)."""
-    from torchbc.train import main
-
-    old = os.getcwd()
-    os.chdir(cwd)
-    try:
-        code = main(list(args))
-    finally:
-        os.chdir(old)
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(args, code, out, err)
-
-
-def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
-    assert "Traceback" not in r.stderr
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
+def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> None:
+    """Run i always uses training task i, so a training extended on resume equals a longer one from the start."""
+    cfg = tiny_config(tmp_path, "")
+    r = train("--config", str(cfg), "--runs", "2", "--out", "out", "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "none of the 2 source runs" in r.stderr  # its checkpoint stays
+    r = train("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]["runs"] == 6
 
 
 @pytest.mark.parametrize(
@@ -176,7 +166,7 @@ def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
     ],
 )
 def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, args, needles, capsys) -> None:
-    r = train_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys)
+    r = _train_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys)
     one_line_error(r, *needles)
     assert not (tmp_path / "out").exists()
 
@@ -194,13 +184,13 @@ def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, ar
 )
 def test_bad_configs_name_the_key(tmp_path: Path, text: str, needles, capsys) -> None:
     (tmp_path / "bad.toml").write_text(text)
-    one_line_error(train_here("--config", "bad.toml", "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
+    one_line_error(_train_here("--config", "bad.toml", "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
     assert not (tmp_path / "out").exists()
 
 
 def test_output_folder_checks(tmp_path: Path, capsys) -> None:
     def train(*args, cwd):
-        return train_here(*args, cwd=cwd, capsys=capsys)
+        return _train_here(*args, cwd=cwd, capsys=capsys)
 
     (tmp_path / "afile").write_text("x")
     one_line_error(train("--out", "afile", cwd=tmp_path), "--out 'afile' is a file")
@@ -225,3 +215,9 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
     assert r.returncode == 0
     for flag in ("--source", "--runs", "--out", "--config", "--device", "--seed", "--resume", "--learners"):
         assert flag in r.stdout
+
+
+def _train_here(*args: str, cwd: Path, capsys):
+    from torchbc.train import main
+
+    return run_here(main, *args, cwd=cwd, capsys=capsys)

@@ -4,10 +4,12 @@ errors, output-folder checks, device selection, and version facts for summaries.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import platform
 import sys
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import sklearn
@@ -86,3 +88,40 @@ def versions() -> dict:
         "scikit-learn": sklearn.__version__,
         "platform": platform.platform(),
     }
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """Nested settings as {dotted.key: value}."""
+    out = {}
+    for k, v in d.items():
+        out.update(flatten(v, prefix + k + ".") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
+    """The settings that determine a run's results: all but `not_results` (scheduling only), flattened."""
+    from .config import to_dict
+
+    return {k: v for k, v in flatten(to_dict(cfg)).items() if k not in not_results}
+
+
+def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
+    """What a checkpoint must match to be resumed."""
+    return hashlib.sha256(json.dumps(result_settings(cfg, not_results), sort_keys=True).encode()).hexdigest()
+
+
+def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
+    """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
+    and only the `not_results` keys may change."""
+    from .config import from_dict, load_config, load_toml
+
+    saved = os.path.join(args.out, saved_name)
+    if args.resume and os.path.isfile(saved):
+        old = from_dict(cls, load_toml(saved))
+        cfg = load_config(cls, args.config or saved, overrides)
+        a, b = result_settings(old, not_results), result_settings(cfg, not_results)
+        diff = [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        if diff:
+            raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
+        return cfg
+    return load_config(cls, args.config, overrides)

@@ -10,7 +10,6 @@ finishes an interrupted evaluation with the same results.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -22,14 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, pick_device, prepare_out, run_main, versions
-from .config import dump_toml, from_dict, load_config, load_toml, to_dict
+from .cli_common import Parser, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import result_hash as _result_hash
+from .config import dump_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
 from .errors import UsageError
 from .fileio import read_csv, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
 from .maze.cli import parse_seed_range
-from .settings import BASELINES, LEARNED, METHODS, PAPER_SOURCES, EvalConfig
+from .settings import LEARNED, METHODS, PAPER_SOURCES, EvalConfig
 from .tasks import TEST
 
 CONFIG = "config.toml"
@@ -190,32 +190,12 @@ def _overrides(args: Any) -> dict:
     }
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flat(v, prefix + k + ".") if isinstance(v, dict) else {prefix + k: v})
-    return out
-
-
-def result_settings(cfg: EvalConfig) -> dict:
-    return {k: v for k, v in _flat(to_dict(cfg)).items() if k not in NOT_RESULTS}
-
-
 def result_hash(cfg: EvalConfig) -> str:
-    return hashlib.sha256(json.dumps(result_settings(cfg), sort_keys=True).encode()).hexdigest()
+    return _result_hash(cfg, NOT_RESULTS)
 
 
 def resolve_config(args: Any) -> EvalConfig:
-    saved = os.path.join(args.out, CONFIG)
-    if args.resume and os.path.isfile(saved):
-        old = from_dict(EvalConfig, load_toml(saved))
-        cfg = load_config(EvalConfig, args.config or saved, _overrides(args))
-        a, b = result_settings(old), result_settings(cfg)
-        diff = [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-        if diff:
-            raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
-        return cfg
-    return load_config(EvalConfig, args.config, _overrides(args))
+    return resolve_settings(EvalConfig, args, _overrides(args), NOT_RESULTS, CONFIG)
 
 
 # ----------------------------------------------------------------------------- running

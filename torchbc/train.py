@@ -10,20 +10,19 @@ interrupted training without losing or repeating a source run.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 import shutil
 import sys
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, pick_device, prepare_out, run_main, versions
-from .config import dump_toml, from_dict, load_config, load_toml, to_dict
+from .cli_common import Parser, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import result_hash as _result_hash
+from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
 from .errors import UsageError
 from .fileio import load_npz, meta_string, save_npz, write_atomic, write_csv, write_json
@@ -75,45 +74,19 @@ def _overrides(args: Any) -> dict:
     }
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, prefix + k + "."))
-        else:
-            out[prefix + k] = v
-    return out
-
-
-# Settings that change how the work is scheduled, never its results (runs are
-# batch-independent), so a resume may change them.
-NOT_RESULTS = ("batch_runs",)
+# Settings a resume may change. batch_runs only schedules the work (runs are
+# batch-independent). runs may grow or shrink: source run i always uses training
+# task first_task + i, so the finished runs are a prefix of any longer training.
+NOT_RESULTS = ("batch_runs", "runs")
 
 
 def result_hash(cfg: TrainConfig) -> str:
     """Hash of the settings that determine the results (what a checkpoint must match)."""
-    text = json.dumps({k: v for k, v in to_dict(cfg).items() if k not in NOT_RESULTS}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def settings_differ(old: Any, new: Any) -> list[str]:
-    a, b = _flat(to_dict(old)), _flat(to_dict(new))
-    a = {k: v for k, v in a.items() if k not in NOT_RESULTS}
-    b = {k: v for k, v in b.items() if k not in NOT_RESULTS}
-    return [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return _result_hash(cfg, NOT_RESULTS)
 
 
 def resolve_config(args: Any) -> TrainConfig:
-    """Settings: defaults <- --config <- flags; with --resume the saved settings are the base and must not change."""
-    saved = os.path.join(args.out, CONFIG)
-    if args.resume and os.path.isfile(saved):
-        old = from_dict(TrainConfig, load_toml(saved))
-        cfg = load_config(TrainConfig, args.config or saved, _overrides(args))
-        diff = settings_differ(old, cfg)
-        if diff:
-            raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
-        return cfg
-    return load_config(TrainConfig, args.config, _overrides(args))
+    return resolve_settings(TrainConfig, args, _overrides(args), NOT_RESULTS, CONFIG)
 
 
 # ----------------------------------------------------------------------------- checkpoint
@@ -164,6 +137,12 @@ class Progress:
             raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
             raise UsageError(f"checkpoint {path!r} is inconsistent; start again in another --out")
+        if prog.done > cfg.runs:  # resumed with fewer runs: keep the first cfg.runs
+            keep = {r[0] for r in prog.rows[: cfg.runs]}
+            prog.rows = prog.rows[: cfg.runs]
+            d = prog.behaviours()
+            m = np.isin(d.task_seed, list(keep))
+            prog.parts = [BehaviourSet(cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
         return prog
 
 
@@ -343,6 +322,7 @@ def _main(argv: "list[str] | None") -> int:
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
         prog = Progress.load(ckpt, cfg)
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # runs may have changed
     else:
         write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
         prog = Progress(cfg)

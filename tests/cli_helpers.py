@@ -1,0 +1,37 @@
+"""Shared helpers for the command-line tests: run a CLI in-process or as a script,
+and check the one-line error contract (exit 2, `error: ...`, no traceback)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_script(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """`python <repo>/<name> args...` in a fresh interpreter, as a user runs it."""
+    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def run_here(main: Callable[[list[str]], int], *args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
+    """The script's entry point in this process (much faster than a new interpreter per case)."""
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main(list(args))
+    finally:
+        os.chdir(old)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])

@@ -1,0 +1,203 @@
+"""Each claim of the paper (SPEC §8) set beside what torchbc measured.
+
+    python -m torchbc.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
+
+reads a combined evaluation (`python -m torchbc.paper run` or `evaluate.py` over
+several targets) and the `train.py` summary of the Complex source, and writes a
+Markdown table: for every claim, the measured numbers with standard errors, the
+paired test behind the verdict (McNemar's exact test on the same test tasks), and
+the verdict. A difference counts as shown when its two-sided p < 0.05; otherwise
+the claim is "not shown at this task count", which is not the same as refuted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from .curves import mcnemar
+from .errors import UsageError
+from .evaluate import SUMMARY, read_csv
+from .fileio import write_atomic
+from .settings import PAPER_SOURCES
+
+ALPHA = 0.05
+BASELINES = ("fitness", "ns_xy", "ns_action_history")
+
+
+def _load(path: str) -> dict:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise UsageError(f"cannot read {path!r} ({type(e).__name__})") from None
+
+
+def per_task(folder: str) -> dict[str, np.ndarray]:
+    """label -> solved [tasks] in task order, from one target's per_task.csv."""
+    out: dict[str, list] = {}
+    for r in read_csv(os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"):
+        out.setdefault(r["method"], []).append((int(r["task_seed"]), r["solved"] == "1"))
+    return {m: np.array([s for _, s in sorted(v)]) for m, v in out.items()}
+
+
+def _i2s(target: str, labels, kind: str = "ns_spirit_i2s") -> str | None:
+    for src in PAPER_SOURCES.get(target, ()):
+        if f"{kind}@{src}" in labels:
+            return f"{kind}@{src}"
+    return kind if kind in labels else None
+
+
+def _fmt(p: float, se: float) -> str:
+    return f"{100 * p:.1f} ± {100 * se:.1f}"
+
+
+def _cmp(solved: dict, a: str, b: str) -> tuple[dict, str]:
+    t = mcnemar(solved[a], solved[b])
+    d = f"{100 * t['difference']:+.1f} ± {100 * t['difference_stderr']:.1f} pts (p = {t['p_value']:.2g})"
+    return t, d
+
+
+def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, str]]:
+    """(claim, measured, verdict) rows."""
+    combined = _load(os.path.join(eval_dir, SUMMARY))
+    if combined.get("format") != "torchbc.evaluate-combined":
+        raise UsageError(f"{eval_dir!r} does not hold a combined evaluation (summary.json of several targets)")
+    folders = {s["target"]: os.path.join(eval_dir, f) for s, f in zip(combined["targets"], combined["folders"])}
+    stats = {s["target"]: s["methods"] for s in combined["targets"]}
+    solved = {t: per_task(f) for t, f in folders.items()}
+    rows = []
+
+    # 1. I2S best everywhere; 2. I2S > XS everywhere
+    best, vs_xs = [], []
+    for t, m in stats.items():
+        a = _i2s(t, m)
+        if a is None:
+            continue
+        others = [o for o in m if not o.startswith("ns_spirit_i2s")]
+        worst_p = 0.0
+        lines = []
+        for o in others:
+            res, d = _cmp(solved[t], a, o)
+            worst_p = max(worst_p, res["p_value"] if res["difference"] > 0 else 1.0)
+            lines.append((o, res, d))
+        top = max(m, key=lambda k: m[k]["solved_fraction"])
+        close = min(lines, key=lambda x: x[1]["difference"])
+        best.append((t, a, top, close, worst_p))
+        x = _i2s(t, m, "ns_spirit_xs")
+        if x is not None:
+            vs_xs.append((t, *_cmp(solved[t], a, x)))
+    if best:
+        meas = "; ".join(f"{t}: {a} {_fmt(stats[t][a]['solved_fraction'], stats[t][a]['stderr'])}, "
+                         f"closest {c[0]} {c[2]}" for t, a, top, c, _ in best)
+        n_top = sum(top.startswith("ns_spirit_i2s") for _, _, top, _, _ in best)
+        n_sig = sum(p < ALPHA for *_, p in best)
+        verdict = (f"highest in {n_top}/{len(best)} targets; significantly above every other method in {n_sig}/{len(best)}")
+        rows.append(("ns_spirit_i2s is best in all six targets", meas, verdict))
+    if vs_xs:
+        meas = "; ".join(f"{t}: {d}" for t, _, d in vs_xs)
+        n_pos = sum(r["difference"] > 0 for _, r, _ in vs_xs)
+        n_sig = sum(r["difference"] > 0 and r["p_value"] < ALPHA for _, r, _ in vs_xs)
+        rows.append(("ns_spirit_i2s > ns_spirit_xs everywhere", meas,
+                     f"i2s ahead in {n_pos}/{len(vs_xs)}, significantly in {n_sig}/{len(vs_xs)}"))
+
+    # 3. SPIRIT vs baselines without trees / with trees
+    for forest in (False, True):
+        ts = [t for t in stats if ("forest" in t) == forest and "ns_spirit" in stats[t]]
+        parts, wins, sig = [], 0, 0
+        for t in ts:
+            for b in BASELINES:
+                if b in stats[t]:
+                    r, d = _cmp(solved[t], "ns_spirit", b)
+                    parts.append(f"{t} vs {b}: {d}")
+                    wins += r["difference"] > 0
+                    sig += r["p_value"] < ALPHA
+        if not parts:
+            continue
+        if forest:
+            rows.append(("In forest targets ns_spirit does about as well as the baselines", "; ".join(parts),
+                         f"{sig}/{len(parts)} comparisons differ significantly (spirit ahead in {wins})"))
+        else:
+            rows.append(("Without trees, ns_spirit beats every other baseline", "; ".join(parts),
+                         f"spirit ahead in {wins}/{len(parts)}, significantly in {sig}/{len(parts)}"))
+
+    # 4. gain of learned BCs grows with difficulty, largest in complex_open_forest
+    gains = {}
+    for t, m in stats.items():
+        a = _i2s(t, m)
+        base = [b for b in (*BASELINES, "ns_spirit") if b in m]
+        if a is None or not base:
+            continue
+        b = max(base, key=lambda k: m[k]["solved_fraction"])
+        r = mcnemar(solved[t][a], solved[t][b])
+        gains[t] = (r["difference"], r["difference_stderr"], b)
+    if gains:
+        order = sorted(gains, key=lambda t: -gains[t][0])
+        meas = "; ".join(f"{t}: {100 * g:+.1f} ± {100 * se:.1f} pts over {b}" for t, (g, se, b) in
+                         sorted(gains.items(), key=lambda x: -x[1][0]))
+        rows.append(("The gain of learned BCs grows with difficulty; largest in complex_open_forest", meas,
+                     f"largest gain in {order[0]}" + (" (as claimed)" if order[0] == "complex_open_forest" else " (not as claimed)")))
+
+    # 5. forest targets: simple_forest-trained beat simple_open_forest-trained
+    parts, pos, sig = [], 0, 0
+    for t, m in stats.items():
+        for kind in ("ns_spirit_i2s", "ns_spirit_xs", "ns_autoencoder"):
+            a, b = f"{kind}@simple_forest", f"{kind}@simple_open_forest"
+            if a in m and b in m:
+                r, d = _cmp(solved[t], a, b)
+                parts.append(f"{t} {kind}: {d}")
+                pos += r["difference"] > 0
+                sig += r["difference"] > 0 and r["p_value"] < ALPHA
+    if parts:
+        rows.append(("In forest targets, learners trained on simple_forest beat those trained on simple_open_forest",
+                     "; ".join(parts), f"closed-source ahead in {pos}/{len(parts)}, significantly in {sig}/{len(parts)}"))
+
+    # 6, 7: figures 4 and 5 from the Complex training
+    if train_summary is not None:
+        f4 = train_summary.get("figure4", {})
+        if "i2s λ=1" in f4 and "i2s λ=8" in f4:
+            meas = "; ".join(f"{k}: top 200 hold {100 * v['top_200']:.1f} % of the weight (of {v['nonzero']} non-zero features)"
+                             for k, v in f4.items() if "top_200" in v)
+            conc = all(f4[f"{n} λ=8"]["top_200"] > f4[f"{n} λ=1"]["top_200"] for n in ("i2s", "xs") if f"{n} λ=8" in f4)
+            rows.append(("Figure 4: weight mass concentrates in the top couple hundred features, more for λ = 8", meas,
+                         "reproduced" if conc and f4["i2s λ=8"]["top_200"] > 0.8 else "not reproduced"))
+        g = train_summary.get("figure5_against_greedy", {}).get("i2s λ=1")
+        if g:
+            meas = (f"against the greedy move: {100 * g['top_10']:.0f} % of the 10 strongest, {100 * g['top_50']:.0f} % of "
+                    f"the 50 strongest, {100 * g['base_rate']:.0f} % of all {g['n_positive']} non-zero features")
+            rows.append(("Figure 5: most of the strongest I2S features go against the greedy move", meas,
+                         "reproduced" if g["top_10"] > 0.5 and g["top_10"] > g["base_rate"] else "not reproduced"))
+    return rows
+
+
+def markdown(rows: list[tuple[str, str, str]]) -> str:
+    lines = ["| claim (SPEC §8) | measured (solved %, ± standard error; paired differences) | verdict |", "|---|---|---|"]
+    lines += [f"| {c} | {m} | {v} |" for c, m, v in rows]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m torchbc.claims", description=__doc__.split("\n\n")[0])
+    p.add_argument("--eval", required=True, help="a combined evaluation folder")
+    p.add_argument("--train", help="the train.py folder of the Complex source (for Figures 4 and 5)")
+    p.add_argument("--out", help="write the table here (default: print it)")
+    args = p.parse_args(argv)
+    try:
+        train = _load(os.path.join(args.train, SUMMARY)) if args.train else None
+        text = markdown(claims(args.eval, train))
+        if args.out:
+            write_atomic(args.out, lambda f: f.write(text))
+        else:
+            print(text, end="")
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
