@@ -155,14 +155,36 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
     assert ckpt.exists(), "finished before the first checkpoint; cannot test resume"
     done = len(json.loads(ckpt.read_text())["rows"])
     assert 0 < done < 35
-    r = script("evaluate.py", "--out", "out", "--resume", "--tasks", "6", cwd=tmp_path)
-    assert r.returncode == 2 and "tasks (was 5, now 6)" in r.stderr
+    r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
+    assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
     r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     for f in ("per_task.csv", "curves.csv", "table.md"):
         assert (tmp_path / "out" / f).read_text() == (single / f).read_text(), f
     tb = tb_scalars(tmp_path / "out" / "tb")
     assert all(len(v) == 101 for v in tb.values())
+
+
+def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_path: Path, single: Path, bcs) -> None:
+    """Test task i is always first_test + i: `--resume --tasks M` adds tasks and keeps the finished ones."""
+    r = script("evaluate.py", "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "3", "--max-evals", "800",
+               "--methods", "fitness,ns_spirit_i2s", "--out", "out", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "out"
+    # mark one finished row, so that a recomputation would show
+    lines = (out / "per_task.csv").read_text().splitlines()
+    assert lines[1].startswith("fitness,")
+    lines[1] = ",".join(lines[1].split(",")[:2] + ["0", "777"])
+    (out / "per_task.csv").write_text("\n".join(lines) + "\n")
+    r = script("evaluate.py", "--out", "out", "--resume", "--tasks", "5", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rows_now = rows(out / "per_task.csv")
+    assert len(rows_now) == 10 and json.loads((out / "summary.json").read_text())["tasks"] == 5
+    assert rows_now[0]["evaluations"] == "777"  # kept, not recomputed
+    want = [r for r in rows(single / "per_task.csv") if r["method"] in ("fitness", "ns_spirit_i2s")]
+    assert rows_now[1:] == want[1:]
+    r = script("evaluate.py", "--out", "out", "--resume", cwd=tmp_path)
+    assert r.returncode == 0 and "already finished" in r.stdout
 
 
 # --------------------------------------------------------------------------- bad input

@@ -150,6 +150,15 @@ def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> 
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]["runs"] == 6
+    # a finished training extends too (runs.csv and dataset.npz are read back), and shrinks to a prefix
+    r = train("--out", "out", "--resume", "--runs", "3", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "runs.csv").read_text().splitlines() == (trained / "runs.csv").read_text().splitlines()[:4]
+    r = train("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
+    np.testing.assert_array_equal(load_learner(tmp_path / "out/bcs/i2s.safetensors").weights_,
+                                  load_learner(trained / "bcs/i2s.safetensors").weights_)
 
 
 @pytest.mark.parametrize(

@@ -23,7 +23,7 @@ import numpy as np
 
 from .cli_common import Parser, pick_device, prepare_out, resolve_settings, run_main, versions
 from .cli_common import result_hash as _result_hash
-from .config import dump_toml, to_dict
+from .config import dump_toml, from_dict, load_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
 from .errors import UsageError
 from .fileio import read_csv, write_atomic, write_csv, write_json
@@ -37,7 +37,11 @@ CHECKPOINT = "checkpoint.json"
 SUMMARY = "summary.json"
 PER_TASK_HEADER = ("method", "task_seed", "solved", "evaluations")
 CURVES_HEADER = ("target", "method", "evaluations", "solved_fraction", "stderr")
-NOT_RESULTS = ("batch_runs",)  # scheduling only: runs are batch-independent
+# Settings a resume may change: batch_runs only schedules the work (runs are
+# batch-independent); tasks may grow or shrink, since test task i is always
+# first_test + i and each (method, task) result stands on its own, so a finished
+# evaluation can be extended to more tasks without redoing any.
+NOT_RESULTS = ("batch_runs", "tasks")
 BASELINE_BC = {"ns_xy": "xy", "ns_action_history": "action_history", "ns_spirit": "spirit"}
 
 
@@ -214,6 +218,16 @@ class Results:
         obj = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": result_hash(self.cfg),
                "elapsed_s": self.elapsed, "rows": rows}
         write_atomic(path, lambda f: f.write(json.dumps(obj)))
+
+    @classmethod
+    def from_outputs(cls, cfg: EvalConfig, out: str) -> "Results":
+        """The results of a finished evaluation in `out`, read back from its per_task.csv files."""
+        res = cls(cfg)
+        for t in cfg.targets:
+            folder = out if len(cfg.targets) == 1 else os.path.join(out, t)
+            for r in read_csv(os.path.join(folder, "per_task.csv"), PER_TASK_HEADER, "per_task"):
+                res.rows[(t, r["method"], int(r["task_seed"]))] = (r["solved"] == "1", int(r["evaluations"]))
+        return res
 
     @classmethod
     def load(cls, path: str, cfg: EvalConfig) -> "Results":
@@ -412,12 +426,18 @@ def _main(argv: "list[str] | None") -> int:
     folders = [load_bc_folder(p) for p in cfg.bcs]
     plans = {t: plan_methods(cfg, t, folders) for t in cfg.targets}
     prepare_out(args.out, args.resume, CONFIG)
-    if args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
-        print(f"{args.out}: evaluation already finished (summary.json exists); nothing to do")
-        return 0
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
         res = Results.load(ckpt, cfg)
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # tasks may have changed
+    elif args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
+        res = Results.from_outputs(cfg, args.out)
+        seeds = TEST.seeds(cfg.first_test, cfg.tasks)
+        if all((t, m.label, s) in res.rows for t, ms in plans.items() for m in ms for s in seeds) and \
+                from_dict(EvalConfig, load_toml(os.path.join(args.out, CONFIG))).tasks == cfg.tasks:
+            print(f"{args.out}: evaluation already finished (summary.json exists); nothing to do")
+            return 0
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
     else:
         write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
         res = Results(cfg)

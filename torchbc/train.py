@@ -25,7 +25,7 @@ from .cli_common import result_hash as _result_hash
 from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
 from .errors import UsageError
-from .fileio import load_npz, meta_string, save_npz, write_atomic, write_csv, write_json
+from .fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
 from .settings import LEARNER_NAMES, TrainConfig
 from .tasks import TRAIN
@@ -121,6 +121,33 @@ class Progress:
                         "actions": data.actions, "success": data.success, "task_seed": data.task_seed})
 
     @classmethod
+    def from_outputs(cls, cfg: TrainConfig, out: str) -> "Progress":
+        """A finished training's runs and behaviours, read back from runs.csv and dataset.npz (to extend it)."""
+        prog = cls(cfg)
+        for r in read_csv(os.path.join(out, "runs.csv"), RUNS_HEADER, "runs.csv"):
+            prog.rows.append((int(r["task_seed"]), r["solved"] == "1", int(r["evaluations"]), float(r["best_fitness"])))
+        data = BehaviourSet.load(os.path.join(out, "dataset.npz"))
+        if data.n_success != prog.successes or data.domain != cfg.source:
+            raise UsageError(f"{out!r}: dataset.npz and runs.csv disagree; start again in another --out")
+        prog.parts = [data]
+        try:
+            with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
+                prog.elapsed = float(json.load(f).get("search_s", 0.0))
+        except (OSError, ValueError, TypeError):
+            pass
+        return prog.truncated(cfg.runs)
+
+    def truncated(self, runs: int) -> "Progress":
+        """Only the first `runs` source runs (a resume with fewer runs)."""
+        if self.done > runs:
+            keep = {r[0] for r in self.rows[:runs]}
+            self.rows = self.rows[:runs]
+            d = self.behaviours()
+            m = np.isin(d.task_seed, list(keep))
+            self.parts = [BehaviourSet(self.cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
+        return self
+
+    @classmethod
     def load(cls, path: str, cfg: TrainConfig) -> "Progress":
         z = load_npz(path, "checkpoint")
         try:
@@ -137,13 +164,7 @@ class Progress:
             raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
             raise UsageError(f"checkpoint {path!r} is inconsistent; start again in another --out")
-        if prog.done > cfg.runs:  # resumed with fewer runs: keep the first cfg.runs
-            keep = {r[0] for r in prog.rows[: cfg.runs]}
-            prog.rows = prog.rows[: cfg.runs]
-            d = prog.behaviours()
-            m = np.isin(d.task_seed, list(keep))
-            prog.parts = [BehaviourSet(cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
-        return prog
+        return prog.truncated(cfg.runs)
 
 
 # ----------------------------------------------------------------------------- stages
@@ -316,13 +337,21 @@ def _main(argv: "list[str] | None") -> int:
     cfg = resolve_config(args)
     device = pick_device(args.device)
     prepare_out(args.out, args.resume, CONFIG)
-    if args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
-        print(f"{args.out}: training already finished (summary.json exists); nothing to do")
-        return 0
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
         prog = Progress.load(ckpt, cfg)
         write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # runs may have changed
+    elif args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
+        try:
+            with open(os.path.join(args.out, SUMMARY), encoding="utf-8") as f:
+                finished = json.load(f).get("runs")
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            raise UsageError(f"--resume: {args.out!r} has an unreadable summary.json; start again in another --out") from None
+        if finished == cfg.runs:
+            print(f"{args.out}: training already finished (summary.json exists); nothing to do")
+            return 0
+        prog = Progress.from_outputs(cfg, args.out)
+        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
     else:
         write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
         prog = Progress(cfg)
