@@ -125,3 +125,16 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
             raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
         return cfg
     return load_config(cls, args.config, overrides)
+
+
+def add_threads_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice, all cores). With "
+                   "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here")
+
+
+def apply_threads(n: "int | None") -> None:
+    if n is None:
+        return
+    if isinstance(n, bool) or n < 1 or n > 4096:
+        raise UsageError(f"--threads {n} is out of range; allowed: 1 to 4096")
+    torch.set_num_threads(n)

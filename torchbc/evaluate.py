@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import Parser, add_threads_flag, apply_threads, pick_device, prepare_out, resolve_settings, run_main, versions
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, from_dict, load_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
@@ -163,6 +163,7 @@ def build_parser() -> Parser:
     p.add_argument("--seed", type=int, help="experiment seed: each run's random stream comes from (seed, task seed)")
     p.add_argument("--batch-runs", type=int, help="runs searched together; a checkpoint follows each batch (default 64)")
     p.add_argument("--resume", action="store_true", help="finish the interrupted evaluation in --out with its saved settings")
+    add_threads_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -423,6 +424,7 @@ def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
     device = pick_device(args.device)
+    apply_threads(args.threads)
     folders = [load_bc_folder(p) for p in cfg.bcs]
     plans = {t: plan_methods(cfg, t, folders) for t in cfg.targets}
     prepare_out(args.out, args.resume, CONFIG)

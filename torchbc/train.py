@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import Parser, add_threads_flag, apply_threads, pick_device, prepare_out, resolve_settings, run_main, versions
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
@@ -56,6 +56,7 @@ def build_parser() -> Parser:
     p.add_argument("--learners", help=f"comma-separated learners to fit (default all: {','.join(LEARNER_NAMES)})")
     p.add_argument("--batch-runs", type=int, help="source runs searched together; a checkpoint follows each batch (default 64)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted training in --out with its saved settings")
+    add_threads_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -336,6 +337,7 @@ def _main(argv: "list[str] | None") -> int:
     t_start = time.perf_counter()
     cfg = resolve_config(args)
     device = pick_device(args.device)
+    apply_threads(args.threads)
     prepare_out(args.out, args.resume, CONFIG)
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
