@@ -228,6 +228,12 @@ class Results:
             folder = out if len(cfg.targets) == 1 else os.path.join(out, t)
             for r in read_csv(os.path.join(folder, "per_task.csv"), PER_TASK_HEADER, "per_task"):
                 res.rows[(t, r["method"], int(r["task_seed"]))] = (r["solved"] == "1", int(r["evaluations"]))
+        try:
+            with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
+                s = json.load(f)
+            res.elapsed = float(s.get("search_s", 0.0))  # a combined summary has no total: extend from 0
+        except (OSError, ValueError, TypeError, AttributeError):
+            pass
         return res
 
     @classmethod
