@@ -37,12 +37,25 @@ def _load(path: str) -> dict:
         raise UsageError(f"cannot read {path!r} ({type(e).__name__})") from None
 
 
-def per_task(folder: str) -> dict[str, np.ndarray]:
-    """label -> solved [tasks] in task order, from one target's per_task.csv."""
+def per_task(folder: str, budget: "int | None" = None) -> dict[str, np.ndarray]:
+    """label -> per task, in task order: solved (bool), or with `budget` the speed score
+    1 − evaluations / budget if solved, else 0 (its mean is the area under the percent-solved curve)."""
     out: dict[str, list] = {}
     for r in read_csv(os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"):
-        out.setdefault(r["method"], []).append((int(r["task_seed"]), r["solved"] == "1"))
+        ok = r["solved"] == "1"
+        v = ok if budget is None else (1 - int(r["evaluations"]) / budget if ok else 0.0)
+        out.setdefault(r["method"], []).append((int(r["task_seed"]), v))
     return {m: np.array([s for _, s in sorted(v)]) for m, v in out.items()}
+
+
+def paired_mean(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """Mean of a − b over tasks, its standard error, and the two-sided paired t-test p-value."""
+    from scipy.stats import ttest_rel
+
+    d = np.asarray(a, float) - np.asarray(b, float)
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+    p = 1.0 if not np.any(d) else float(ttest_rel(a, b).pvalue)
+    return float(d.mean()), se, p
 
 
 def _i2s(target: str, labels, kind: str = "ns_spirit_i2s") -> str | None:
@@ -104,6 +117,23 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         n_sig = sum(r["difference"] > 0 and r["p_value"] < ALPHA for _, r, _ in vs_xs)
         rows.append(("ns_spirit_i2s > ns_spirit_xs everywhere", meas,
                      f"i2s ahead in {n_pos}/{len(vs_xs)}, significantly in {n_sig}/{len(vs_xs)}"))
+
+    # 2b. speed: does I2S solve sooner than plain SPIRIT (area under the curve, paired per task)?
+    speed = []
+    for t, m in stats.items():
+        a = _i2s(t, m)
+        if a is None or "ns_spirit" not in m:
+            continue
+        budget = int(next(s for s in combined["targets"] if s["target"] == t)["settings"]["search"]["max_evals"])
+        sc = per_task(folders[t], budget)
+        speed.append((t, *paired_mean(sc[a], sc["ns_spirit"])))
+    if speed:
+        meas = "; ".join(f"{t}: {100 * d:+.1f} ± {100 * se:.1f} pts (p = {p:.2g})" for t, d, se, p in speed)
+        n_pos = sum(d > 0 for _, d, _, _ in speed)
+        n_sig = sum(d > 0 and p < ALPHA for _, d, _, p in speed)
+        rows.append(("(speed, not a paper claim) ns_spirit_i2s solves sooner than ns_spirit: area under the "
+                     "percent-solved curve, paired per task", meas,
+                     f"i2s ahead in {n_pos}/{len(speed)}, significantly in {n_sig}/{len(speed)}"))
 
     # 3. SPIRIT vs baselines without trees / with trees
     for forest in (False, True):

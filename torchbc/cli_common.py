@@ -138,3 +138,11 @@ def apply_threads(n: "int | None") -> None:
     if isinstance(n, bool) or n < 1 or n > 4096:
         raise UsageError(f"--threads {n} is out of range; allowed: 1 to 4096")
     torch.set_num_threads(n)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, in MB (Linux: ru_maxrss is in KiB)."""
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(kb / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)

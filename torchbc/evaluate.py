@@ -21,7 +21,17 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, add_threads_flag, apply_threads, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import (
+    Parser,
+    add_threads_flag,
+    apply_threads,
+    peak_rss_mb,
+    pick_device,
+    prepare_out,
+    resolve_settings,
+    run_main,
+    versions,
+)
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, from_dict, load_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
@@ -361,7 +371,7 @@ def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results,
     """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
     common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
-              "search_s": round(res.elapsed, 2), "device": str(device), "versions": versions()}
+              "search_s": round(res.elapsed, 2), "device": str(device), "peak_rss_mb": peak_rss_mb(), "versions": versions()}
     folders = []
     for target, methods in plans.items():
         data = target_results(cfg, target, methods, res)

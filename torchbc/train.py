@@ -20,7 +20,17 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import Parser, add_threads_flag, apply_threads, pick_device, prepare_out, resolve_settings, run_main, versions
+from .cli_common import (
+    Parser,
+    add_threads_flag,
+    apply_threads,
+    peak_rss_mb,
+    pick_device,
+    prepare_out,
+    resolve_settings,
+    run_main,
+    versions,
+)
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
@@ -320,6 +330,7 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
         "learn_s": round(learn_s, 2),
         "wall_time_s": round(prog.elapsed + learn_s, 2),
         "device": str(device),
+        "peak_rss_mb": peak_rss_mb(),
         "versions": versions(),
         "files": ["dataset.npz", *[learners[n]["file"] for n in learners], "runs.csv", "figure4.png", "figure5.png",
                   "tb/", CONFIG, SUMMARY],
