@@ -141,6 +141,25 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
     assert r.returncode == 0 and "already finished" in r.stdout
 
 
+def test_ctrl_c_stops_cleanly_and_says_how_to_resume(tmp_path: Path, trained: Path) -> None:
+    cfg = tiny_config(tmp_path, "")
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet",
+                             "--batch-runs", "2"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ckpt = tmp_path / "out" / "checkpoint.npz"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert ckpt.exists()
+    if proc.returncode == 0:
+        pytest.skip("the training finished before the interrupt arrived")
+    assert proc.returncode == 130 and "Traceback" not in err and "--resume" in err.strip().splitlines()[-1]
+    r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
+
+
 def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> None:
     """Run i always uses training task i, so a training extended on resume equals a longer one from the start."""
     cfg = tiny_config(tmp_path, "")
