@@ -18,7 +18,7 @@ import pytest
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
-from cli_helpers import one_line_error, run_here
+from cli_helpers import one_line_error, run_here, run_script
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -249,3 +249,21 @@ def _train_here(*args: str, cwd: Path, capsys):
     from torchbc.train import main
 
     return run_here(main, *args, cwd=cwd, capsys=capsys)
+
+
+def test_two_runs_never_share_an_output_folder(tmp_path: Path, capsys) -> None:
+    """While one run holds --out (here: this process, via the same lock), another is refused."""
+    from torchbc.cli_common import _held, prepare_out
+
+    prepare_out(str(tmp_path / "busy"), resume=False, marker="config.toml")
+    try:
+        (tmp_path / "busy" / "config.toml").write_text("")
+        r = run_script("train.py", "--out", "busy", "--resume", cwd=tmp_path)
+        one_line_error(r, "--out 'busy' is in use by another torchbc run")
+    finally:
+        _held.pop().close()
+    # a folder holding only a stale lock file counts as empty
+    (tmp_path / "stale").mkdir()
+    (tmp_path / "stale" / ".lock").write_text("")
+    prepare_out(str(tmp_path / "stale"), resume=False, marker="config.toml")
+    _held.pop().close()

@@ -62,7 +62,7 @@ def prepare_out(path: str, resume: bool, marker: str) -> None:
     if resume:
         if not os.path.isfile(os.path.join(path, marker)):
             raise UsageError(f"--resume: {path!r} holds no run to resume (no {marker}); drop --resume to start one")
-    elif os.path.isdir(path) and os.listdir(path):
+    elif os.path.isdir(path) and set(os.listdir(path)) - {LOCK}:
         raise UsageError(f"--out {path!r} is not empty; use --resume to continue the run in it, or another folder")
     try:
         os.makedirs(path, exist_ok=True)
@@ -75,6 +75,24 @@ def prepare_out(path: str, resume: bool, marker: str) -> None:
         os.unlink(probe)
     except OSError as e:
         raise UsageError(f"cannot write in --out {path!r}: {e.strerror}") from None
+    _lock(path)
+
+
+LOCK = ".lock"
+_held: list = []  # open lock files: released when the process ends, however it ends
+
+
+def _lock(path: str) -> None:
+    """Take an exclusive lock on the folder, so two runs never write into one --out at once."""
+    import fcntl
+
+    f = open(os.path.join(path, LOCK), "a+")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise UsageError(f"--out {path!r} is in use by another torchbc run; wait for it or use another folder") from None
+    _held.append(f)
 
 
 def versions() -> dict:
