@@ -263,37 +263,46 @@ class Results:
 
 
 def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any, quiet: bool) -> None:
-    """Every (target, method, task) not yet in `res`, batch by batch, checkpointing after each batch."""
+    """Every (target, method, task) not yet in `res`, checkpointing after each batch of runs.
+
+    Tasks are taken a block of `batch_runs` at a time, every method on the block
+    before the next: only one block's mazes are held in memory (forest mazes are
+    large), and an interrupted evaluation already has paired results for its
+    first blocks.
+    """
     from tqdm.auto import tqdm
 
     from .search import run_search
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
-    total = sum(len(p) for p in plans.values()) * len(seeds)
-    bar = tqdm(total=total, initial=len(res.rows), unit="run", desc="evaluate", disable=quiet)
+    wanted = [(t, m.label, s) for t, ms in plans.items() for m in ms for s in seeds]
+    bar = tqdm(total=len(wanted), initial=sum(k in res.rows for k in wanted), unit="run", desc="evaluate", disable=quiet)
     search = {m: cfg.search.config(m) for m in ("fitness", "novelty")}
+    bcs = {}
     try:
         for target, methods in plans.items():
-            mazes = get_domain(target).tasks(seeds, max_steps=cfg.search.max_steps)
-            maze_of = dict(zip(seeds, mazes))
-            for m in methods:
-                todo = [s for s in seeds if (target, m.label, s) not in res.rows]
-                if not todo:
-                    continue
-                kind, bc = m.search()
-                for lo in range(0, len(todo), cfg.batch_runs):
-                    batch = todo[lo : lo + cfg.batch_runs]
+            for lo in range(0, len(seeds), cfg.batch_runs):
+                block = seeds[lo : lo + cfg.batch_runs]
+                mazes = None
+                for m in methods:
+                    todo = [s for s in block if (target, m.label, s) not in res.rows]
+                    if not todo:
+                        continue
+                    if mazes is None:
+                        mazes = dict(zip(block, get_domain(target).tasks(block, max_steps=cfg.search.max_steps)))
+                    if (target, m.label) not in bcs:
+                        bcs[(target, m.label)] = m.search()
+                    kind, bc = bcs[(target, m.label)]
                     t0 = time.perf_counter()
-                    out_runs = run_search(target, batch, method=kind, bc=bc, config=search[kind], seed=cfg.seed,
-                                          device=device, mazes=[maze_of[s] for s in batch])
-                    for r in out_runs:
+                    runs = run_search(target, todo, method=kind, bc=bc, config=search[kind], seed=cfg.seed,
+                                      device=device, mazes=[mazes[s] for s in todo])
+                    for r in runs:
                         res.rows[(target, m.label, r.task_seed)] = (r.solved, r.evaluations)
                     res.elapsed += time.perf_counter() - t0
                     res.save(os.path.join(out, CHECKPOINT))
-                    solved = sum(res.rows[(target, m.label, s)][0] for s in seeds if (target, m.label, s) in res.rows)
                     bar.set_description(f"{target} {m.label}")
-                    bar.update(len(batch))
-                    bar.set_postfix(solved=solved)
+                    bar.update(len(todo))
+                    bar.set_postfix(solved=sum(res.rows.get((target, m.label, s), (False,))[0] for s in seeds))
     finally:
         bar.close()
 
