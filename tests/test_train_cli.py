@@ -267,3 +267,39 @@ def test_two_runs_never_share_an_output_folder(tmp_path: Path, capsys) -> None:
     (tmp_path / "stale" / ".lock").write_text("")
     prepare_out(str(tmp_path / "stale"), resume=False, marker="config.toml")
     _held.pop().close()
+
+
+def test_repeated_kills_at_any_moment_lose_and_repeat_nothing(tmp_path: Path, trained: Path) -> None:
+    """SIGKILL at growing delays (during start-up, searching, checkpointing, fitting, writing),
+    resuming each time, until the training finishes: the files equal an uninterrupted run's."""
+    cfg = tiny_config(tmp_path, "")
+    args = [sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "1"]
+    out = tmp_path / "out"
+    delays = [0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0, 13.0]
+    kills = 0
+    for delay in delays:
+        resume = ["--resume"] if (out / "config.toml").exists() else []
+        proc = subprocess.Popen(args + resume, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            kills += 1
+            continue
+        assert proc.returncode == 0, proc.stderr.read()
+        if (out / "summary.json").exists():
+            break
+    else:
+        r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    assert kills >= 3
+    assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
+    a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")
+    np.testing.assert_array_equal(a.states, b.states)
+    for name in ("i2s", "xs"):
+        np.testing.assert_array_equal(load_learner(out / f"bcs/{name}.safetensors").weights_,
+                                      load_learner(trained / f"bcs/{name}.safetensors").weights_)
+    assert [st for st, _ in scalars(out / "tb/collect", "collect/successes")] == list(range(1, 7))
+    leftovers = [p.name for p in out.rglob("*.tmp")]
+    assert not leftovers, leftovers

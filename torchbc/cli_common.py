@@ -76,6 +76,19 @@ def prepare_out(path: str, resume: bool, marker: str) -> None:
     except OSError as e:
         raise UsageError(f"cannot write in --out {path!r}: {e.strerror}") from None
     _lock(path)
+    if resume:
+        _remove_stale_temporaries(path)
+
+
+def _remove_stale_temporaries(path: str) -> None:
+    """Temporary files of atomic writes that a killed run left behind (never trusted; just clutter)."""
+    for folder, _, files in os.walk(path):
+        for name in files:
+            if name.startswith(".") and name.endswith(".tmp"):
+                try:
+                    os.unlink(os.path.join(folder, name))
+                except OSError:
+                    pass
 
 
 LOCK = ".lock"
