@@ -35,3 +35,27 @@ def one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in r.stderr, r.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
+
+
+def run_with_kills(fresh: list[str], resume: list[str], delays, cwd: Path, started: Path) -> int:
+    """Run a command, SIGKILL it after each delay in turn and restart it (with `resume` once
+    `started` exists) until one attempt finishes; then one last uninterrupted resume if none did.
+    Returns how many kills happened."""
+    import signal
+
+    kills = 0
+    for delay in delays:
+        cmd = [sys.executable, *(resume if started.exists() else fresh)]
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            kills += 1
+            continue
+        assert proc.returncode == 0, proc.stderr.read()
+        return kills
+    r = subprocess.run([sys.executable, *resume], cwd=cwd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return kills

@@ -20,7 +20,7 @@ import pytest
 
 from torchbc.tasks import TEST, TRAIN
 
-from cli_helpers import one_line_error, run_here
+from cli_helpers import one_line_error, run_here, run_with_kills
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -262,27 +262,12 @@ def _evaluate_here(*args: str, cwd: Path, capsys):
 
 
 def test_repeated_kills_during_an_evaluation_lose_and_repeat_nothing(tmp_path: Path, single: Path, bcs) -> None:
-    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5",
-            "--max-evals", "800", "--methods", "fitness,ns_spirit,ns_autoencoder", "--batch-runs", "2", "--out", "out",
-            "--quiet"]
+    fresh = [str(ROOT / "evaluate.py"), "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5",
+             "--max-evals", "800", "--methods", "fitness,ns_spirit,ns_autoencoder", "--batch-runs", "2", "--out", "out",
+             "--quiet"]
+    resume = [str(ROOT / "evaluate.py"), "--out", "out", "--resume", "--quiet"]
     out = tmp_path / "out"
-    kills = 0
-    for delay in [0.5, 2.0, 3.5, 5.0, 6.5, 8.0, 10.0, 12.0]:
-        resume = ["--resume"] if (out / "config.toml").exists() else []
-        proc = subprocess.Popen(args[:2] + (resume + ["--out", "out", "--quiet"] if resume else args[2:]), cwd=tmp_path,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        try:
-            proc.wait(timeout=delay)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            kills += 1
-            continue
-        assert proc.returncode == 0, proc.stderr.read()
-        break
-    else:
-        r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
-        assert r.returncode == 0, r.stderr
+    kills = run_with_kills(fresh, resume, [0.5, 2.0, 3.5, 5.0, 6.5, 8.0, 10.0, 12.0], tmp_path, out / "config.toml")
     assert kills >= 2
     want = [r for r in rows(single / "per_task.csv") if r["method"] in ("fitness", "ns_spirit", "ns_autoencoder")]
     assert rows(out / "per_task.csv") == want

@@ -18,7 +18,7 @@ import pytest
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
-from cli_helpers import one_line_error, run_here, run_script
+from cli_helpers import one_line_error, run_here, run_script, run_with_kills
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -273,26 +273,10 @@ def test_repeated_kills_at_any_moment_lose_and_repeat_nothing(tmp_path: Path, tr
     """SIGKILL at growing delays (during start-up, searching, checkpointing, fitting, writing),
     resuming each time, until the training finishes: the files equal an uninterrupted run's."""
     cfg = tiny_config(tmp_path, "")
-    args = [sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "1"]
+    fresh = [str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "1"]
+    resume = [str(ROOT / "train.py"), "--out", "out", "--resume", "--quiet"]
     out = tmp_path / "out"
-    delays = [0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0, 13.0]
-    kills = 0
-    for delay in delays:
-        resume = ["--resume"] if (out / "config.toml").exists() else []
-        proc = subprocess.Popen(args + resume, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        try:
-            proc.wait(timeout=delay)
-        except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            kills += 1
-            continue
-        assert proc.returncode == 0, proc.stderr.read()
-        if (out / "summary.json").exists():
-            break
-    else:
-        r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
-        assert r.returncode == 0, r.stderr
+    kills = run_with_kills(fresh, resume, [0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0, 13.0], tmp_path, out / "config.toml")
     assert kills >= 3
     assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")
