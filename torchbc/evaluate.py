@@ -251,12 +251,16 @@ class Results:
         try:
             with open(path, encoding="utf-8") as f:
                 obj = json.load(f)
+            if obj.get("format") == "torchbc.evaluate-checkpoint" and obj.get("version") != 1:
+                raise UsageError(f"checkpoint {path!r} has format version {obj.get('version')!r}; this torchbc reads 1")
             if obj.get("format") != "torchbc.evaluate-checkpoint" or obj.get("hash") != result_hash(cfg):
                 raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
             res = cls(cfg)
             res.elapsed = float(obj["elapsed_s"])
             for t, m, s, solved, ev in obj["rows"]:
                 res.rows[(str(t), str(m), int(s))] = (bool(solved), int(ev))
+        except UsageError:
+            raise
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
             raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
         return res

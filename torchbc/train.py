@@ -163,6 +163,8 @@ class Progress:
         z = load_npz(path, "checkpoint")
         try:
             header = json.loads(meta_string(z, "header", path, "checkpoint"))
+            if header.get("format") == CHECKPOINT_FORMAT and header.get("version") != 1:
+                raise UsageError(f"checkpoint {path!r} has format version {header.get('version')!r}; this torchbc reads 1")
             if header.get("format") != CHECKPOINT_FORMAT or header.get("config_hash") != result_hash(cfg):
                 raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
             prog = cls(cfg)
@@ -171,6 +173,8 @@ class Progress:
             prog.elapsed = float(header.get("elapsed_s", 0.0))
             prog.parts = [BehaviourSet(cfg.source, z["states"].astype(np.int32), z["actions"].astype(np.int8),
                                        z["success"].astype(bool), z["task_seed"].astype(np.int64))]
+        except UsageError:
+            raise
         except (KeyError, ValueError, TypeError) as e:
             raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
