@@ -59,3 +59,15 @@ def run_with_kills(fresh: list[str], resume: list[str], delays, cwd: Path, start
     r = subprocess.run([sys.executable, *resume], cwd=cwd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     return kills
+
+
+def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int) -> subprocess.Popen:
+    """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
+    import time
+
+    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not checkpoint.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(sig)
+    return proc

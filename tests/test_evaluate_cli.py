@@ -12,7 +12,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ import pytest
 
 from torchbc.tasks import TEST, TRAIN
 
-from cli_helpers import one_line_error, run_here, run_with_kills
+from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -144,14 +143,8 @@ max_evals = 500
 def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs) -> None:
     args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
             "--quiet", "--batch-runs", "2"]
-    proc = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     ckpt = tmp_path / "out" / "checkpoint.json"
-    deadline = time.time() + 300
-    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGKILL).wait()
     assert ckpt.exists(), "finished before the first checkpoint; cannot test resume"
     done = len(json.loads(ckpt.read_text())["rows"])
     assert 0 < done < 35

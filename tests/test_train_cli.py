@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ import pytest
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
-from cli_helpers import one_line_error, run_here, run_script, run_with_kills
+from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -104,14 +103,9 @@ def test_train_logs_collection_and_autoencoder_loss_to_tensorboard(trained: Path
 
 def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: Path) -> None:
     cfg = tiny_config(tmp_path, "")
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet",
-                             "--batch-runs", "2"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     ckpt = tmp_path / "out" / "checkpoint.npz"
-    deadline = time.time() + 300
-    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    signal_at_checkpoint([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
+                         tmp_path, ckpt, signal.SIGKILL).wait()
     assert ckpt.exists(), "the run ended before its first checkpoint; cannot test resume"
     assert not (tmp_path / "out" / "summary.json").exists()
     # settings that differ from the saved ones are refused ...
@@ -143,13 +137,9 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
 
 def test_ctrl_c_stops_cleanly_and_says_how_to_resume(tmp_path: Path, trained: Path) -> None:
     cfg = tiny_config(tmp_path, "")
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet",
-                             "--batch-runs", "2"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ckpt = tmp_path / "out" / "checkpoint.npz"
-    deadline = time.time() + 300
-    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
+    proc = signal_at_checkpoint([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
+                                tmp_path, ckpt, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert ckpt.exists()
     if proc.returncode == 0:

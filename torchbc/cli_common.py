@@ -12,7 +12,6 @@ import sys
 from typing import Any, Callable
 
 import numpy as np
-import sklearn
 import torch
 
 from .errors import UsageError
@@ -109,6 +108,8 @@ def _lock(path: str) -> None:
 
 
 def versions() -> dict:
+    import sklearn
+
     from . import __version__
 
     return {

@@ -301,7 +301,7 @@ def reference_action(cfg: DNNConfig, genome: Genomes, states: "list[int]") -> "l
 
     w = genome.weight[0].tolist()
     mask = genome.mask[0].tolist()
-    h, ni = cfg.max_hidden, cfg.n_sensors + 1
+    h = cfg.max_hidden
     hid = [0.0] * h
     out = []
     for s in states:

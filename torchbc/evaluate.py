@@ -339,8 +339,8 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
     write_csv(os.path.join(folder, "per_task.csv"), PER_TASK_HEADER,
               [(label, s, int(d["solved"][i]), int(d["evaluations"][i])) for label, d in data.items()
                for i, s in enumerate(seeds)])
-    write_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, curve_rows(target, data))
     curves = {label: (d["grid"], d["fraction"], d["stderr"]) for label, d in data.items()}
+    write_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, curve_rows(target, curves))
     fig = figure6(curves, f"{target}: {cfg.tasks} test tasks")
     write_atomic(os.path.join(folder, f"figure6_{target}.png"), lambda f: save_figure(fig, f, "png"), binary=True)
     tb = os.path.join(folder, "tb")
@@ -359,9 +359,10 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
             "methods": methods, "paired_tests": paired}
 
 
-def curve_rows(target: str, data: dict) -> list[tuple]:
-    return [(target, label, int(e), repr(float(p)), repr(float(s))) for label, d in data.items()
-            for e, p, s in zip(d["grid"], d["fraction"], d["stderr"])]
+def curve_rows(target: str, curves: dict) -> list[tuple]:
+    """curves.csv rows from {label: (grid, fraction, stderr)}."""
+    return [(target, label, int(e), repr(float(p)), repr(float(s))) for label, (g, fr, se) in curves.items()
+            for e, p, s in zip(g, fr, se)]
 
 
 def table_markdown(summaries: list[dict]) -> str:
@@ -433,9 +434,7 @@ def combine(folders: list[str], out: str) -> dict:
     summaries = [s for s, _ in loaded]
     fig = figure6_panels({s["target"]: c for s, c in loaded})
     write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-    write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER,
-              [(s["target"], m, int(e), repr(float(p)), repr(float(se))) for s, c in loaded
-               for m, (g, fr, st) in c.items() for e, p, se in zip(g, fr, st)])
+    write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER, [row for s, c in loaded for row in curve_rows(s["target"], c)])
     write_csv(os.path.join(out, "table.csv"), ("target", "method", "source", "tasks", "solved", "solved_fraction", "stderr",
                                                "mean_evaluations_to_solve", "median_evaluations_to_solve"),
               [(s["target"], label, m.get("source") or "", m["tasks"], m["solved"], repr(m["solved_fraction"]),

@@ -224,11 +224,10 @@ def collect(cfg: TrainConfig, out: str, device: Any, quiet: bool, prog: Progress
     return prog
 
 
-def fit_learners(cfg: TrainConfig, data: BehaviourSet, out: str, device: Any, quiet: bool) -> dict:
-    """Fit every configured learner on (I, S) and save it under bcs/; returns per-learner facts."""
+def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool) -> dict:
+    """Fit every configured learner on (I, S) (SPIRIT rows `x`, `y == 1` for S) and save it under bcs/."""
     from .learners import make_learner, save_learner
 
-    x, y = data.spirit(), data.success.astype(np.int64)
     os.makedirs(os.path.join(out, "bcs"), exist_ok=True)
     facts = {}
     extra = {"source": cfg.source, "n_states": data.n_states, "n_initial": data.n_initial, "n_success": data.n_success}
@@ -238,7 +237,7 @@ def fit_learners(cfg: TrainConfig, data: BehaviourSet, out: str, device: Any, qu
         if name == "autoencoder":
             tb = os.path.join(out, "tb", "autoencoder")
             shutil.rmtree(tb, ignore_errors=True)  # a refit after an interruption logs its loss afresh
-            est = make_learner(name, **{**params, "hidden": tuple(params["hidden"])}, device=str(device), log_dir=tb,
+            est = make_learner(name, **params, device=str(device), log_dir=tb,
                                progress=not quiet)
         else:
             est = make_learner(name, **params)
@@ -253,13 +252,12 @@ def fit_learners(cfg: TrainConfig, data: BehaviourSet, out: str, device: Any, qu
     return facts
 
 
-def make_figures(cfg: TrainConfig, data: BehaviourSet, out: str) -> dict:
+def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1)."""
     from .figures import against_greedy_stats, cumulative_weight, figure4, figure5
     from .learners import I2S, XS
     from .maze.render import save_figure
 
-    x, y = data.spirit(), data.success
     n_sensors = get_domain(cfg.source).n_sensors
     curves, stats = {}, {}
     for lam in (1.0, 8.0):
@@ -291,7 +289,7 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
     return m, se
 
 
-def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool, t_start: float) -> dict:
+def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool) -> dict:
     data = prog.behaviours()
     if data.n_success == 0:
         raise UsageError(
@@ -299,8 +297,9 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
             f"use more --runs or an easier source"
         )
     t0 = time.perf_counter()
-    learners = fit_learners(cfg, data, out, device, quiet)
-    figs = make_figures(cfg, data, out)
+    x, y = data.spirit(), data.success.astype(np.int64)
+    learners = fit_learners(cfg, data, x, y, out, device, quiet)
+    figs = make_figures(cfg, x, y, out)
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))
     write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER,
@@ -349,7 +348,6 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
 
 def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
-    t_start = time.perf_counter()
     cfg = resolve_config(args)
     device = pick_device(args.device)
     apply_threads(args.threads)
@@ -377,7 +375,7 @@ def _main(argv: "list[str] | None") -> int:
               f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
               file=sys.stderr)
     prog = collect(cfg, args.out, device, args.quiet, prog)
-    s = write_results(cfg, prog, args.out, device, args.quiet, t_start)
+    s = write_results(cfg, prog, args.out, device, args.quiet)
     print(f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
           f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {args.out}")
     return 0

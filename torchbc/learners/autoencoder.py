@@ -209,10 +209,14 @@ class EncoderBC(BC):
         self.n_global = int(n_features)
         self.spirit = SpiritBC()
         self._device = torch.device("cpu")
+        # global SPIRIT feature -> position in the vocabulary (-1: not in it), built once
+        self.lut = torch.full((self.n_global,), -1, dtype=torch.int64)
+        self.lut[self.vocab] = torch.arange(self.vocab.numel())
 
     def _to(self, device: torch.device) -> None:
         if device != self._device:
             self.encoder = self.encoder.to(device)
+            self.lut = self.lut.to(device)
             self._device = device
 
     def context(self, world: World, tasks: torch.Tensor) -> SpiritContext:
@@ -227,11 +231,9 @@ class EncoderBC(BC):
     def features(self, episodes: Episodes, ctx: SpiritContext, n_runs: int) -> torch.Tensor:
         dev = self.spirit.features(episodes, ctx, n_runs)  # [R, P, L]
         r, p, _ = dev.shape
-        lut = torch.full((self.n_global,), -1, dtype=torch.int64, device=dev.device)
-        lut[self.vocab.to(dev.device)] = torch.arange(self.vocab.numel(), device=dev.device)
         rr, pp, ll = dev.nonzero(as_tuple=True)
         state = ctx.states[rr, ll // 3]
-        pos = lut[(state.clamp_max(ctx.n_states - 1) * 3 + ll % 3)]
+        pos = self.lut[(state.clamp_max(ctx.n_states - 1) * 3 + ll % 3)]
         keep = (pos >= 0) & (state < ctx.n_states)
         first = self.encoder[0]
         x = torch.sparse_coo_tensor(

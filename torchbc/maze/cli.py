@@ -24,6 +24,7 @@ import re
 import sys
 from typing import IO, Callable, Iterable, Iterator
 
+from ..cli_common import Parser
 from ..errors import UsageError, check_choice, check_int_range
 from ..fileio import write_atomic
 from .domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, DOMAINS, HEADING_VECTORS, HEADINGS, get_domain
@@ -306,19 +307,14 @@ def cmd_render(args: argparse.Namespace) -> None:
 # --------------------------------------------------------------------------- parser
 
 
-class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one-line `UsageError`s (exit status 2 in `main`).
-
-    It also takes `-3:5` as a value rather than an option, so that a negative
-    seed range reaches `parse_seed_range` and gets a message about seeds.
+class _Parser(Parser):
+    """The shared one-line-error parser that also takes `-3:5` as a value rather than an
+    option, so that a negative seed range reaches `parse_seed_range` and gets a message about seeds.
     """
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._negative_number_matcher = re.compile(r"^-\d+(:[+-]?\d+)?$|^-\d*\.\d+$")
-
-    def error(self, message: str):  # type: ignore[override]
-        raise UsageError(f"{message} (see '{self.prog} --help')")
 
 
 def _domain_help() -> str:
