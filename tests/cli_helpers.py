@@ -12,9 +12,10 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_script(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+def run_script(name: str, *args: str, cwd: Path, env: "dict | None" = None) -> subprocess.CompletedProcess:
     """`python <repo>/<name> args...` in a fresh interpreter, as a user runs it."""
-    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600, env=env)
 
 
 def run_here(main: Callable[[list[str]], int], *args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
@@ -61,11 +62,13 @@ def run_with_kills(fresh: list[str], resume: list[str], delays, cwd: Path, start
     return kills
 
 
-def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int) -> subprocess.Popen:
+def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int,
+                         env: "dict | None" = None) -> subprocess.Popen:
     """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
     import time
 
-    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     deadline = time.time() + 300
     while not checkpoint.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)

@@ -134,7 +134,8 @@ def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
     """The settings that determine a run's results: all but `not_results` (scheduling only), flattened."""
     from .config import to_dict
 
-    return {k: v for k, v in flatten(to_dict(cfg)).items() if k not in not_results}
+    return {k: v for k, v in flatten(to_dict(cfg)).items()
+            if k not in not_results and not any(k.startswith(n + ".") for n in not_results)}
 
 
 def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
@@ -162,6 +163,13 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
 def add_threads_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice, all cores). With "
                    "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here")
+
+
+def add_ray_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the batches as shards on Ray: auto (the "
+                   "cluster started on this machine with 'ray start --head'), local (a private Ray instance), a head "
+                   "node's HOST:PORT or ray://HOST:PORT, or none (in this process; the default). Needs pip install "
+                   "'torchbc[ray]'. Results equal a run without Ray; a --resume keeps the saved choice unless given")
 
 
 def apply_threads(n: "int | None") -> None:

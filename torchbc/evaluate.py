@@ -23,10 +23,10 @@ import numpy as np
 
 from .cli_common import (
     Parser,
+    add_ray_flag,
     add_threads_flag,
     apply_threads,
     peak_rss_mb,
-    pick_device,
     prepare_out,
     resolve_settings,
     run_main,
@@ -35,6 +35,7 @@ from .cli_common import (
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, from_dict, load_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
+from .distributed import log, make_executor
 from .errors import UsageError
 from .fileio import read_csv, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
@@ -51,7 +52,7 @@ CURVES_HEADER = ("target", "method", "evaluations", "solved_fraction", "stderr")
 # batch-independent); tasks may grow or shrink, since test task i is always
 # first_test + i and each (method, task) result stands on its own, so a finished
 # evaluation can be extended to more tasks without redoing any.
-NOT_RESULTS = ("batch_runs", "tasks")
+NOT_RESULTS = ("batch_runs", "tasks", "ray")
 BASELINE_BC = {"ns_xy": "xy", "ns_action_history": "action_history", "ns_spirit": "spirit"}
 
 
@@ -173,6 +174,7 @@ def build_parser() -> Parser:
     p.add_argument("--seed", type=int, help="experiment seed: each run's random stream comes from (seed, task seed)")
     p.add_argument("--batch-runs", type=int, help="runs searched together; a checkpoint follows each batch (default 64)")
     p.add_argument("--resume", action="store_true", help="finish the interrupted evaluation in --out with its saved settings")
+    add_ray_flag(p)
     add_threads_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -202,6 +204,7 @@ def _overrides(args: Any) -> dict:
         "pairing": args.pairing,
         "seed": args.seed,
         "batch_runs": args.batch_runs,
+        "ray.address": args.ray,
     }
 
 
@@ -266,47 +269,50 @@ class Results:
         return res
 
 
-def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any, quiet: bool) -> None:
-    """Every (target, method, task) not yet in `res`, checkpointing after each batch of runs.
+def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, executor: Any, quiet: bool) -> None:
+    """Every (target, method, task) not yet in `res`, as shards of `batch_runs` runs, checkpointing after each.
 
     Tasks are taken a block of `batch_runs` at a time, every method on the block
     before the next: only one block's mazes are held in memory (forest mazes are
     large), and an interrupted evaluation already has paired results for its
-    first blocks.
+    first blocks. Shards may finish in any order (on Ray); results are keyed by
+    (target, method, task), so the order never shows in the files.
     """
     from tqdm.auto import tqdm
 
-    from .search import run_search
+    from .distributed import Shard
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
-    wanted = [(t, m.label, s) for t, ms in plans.items() for m in ms for s in seeds]
-    bar = tqdm(total=len(wanted), initial=sum(k in res.rows for k in wanted), unit="run", desc="evaluate", disable=quiet)
     search = {m: cfg.search.config(m) for m in ("fitness", "novelty")}
-    bcs = {}
+    bcs: dict[tuple[str, str], tuple[str, Any]] = {}
+    shards: list[Shard] = []
+    for target, methods in plans.items():
+        for lo in range(0, len(seeds), cfg.batch_runs):
+            block = seeds[lo : lo + cfg.batch_runs]
+            for m in methods:
+                todo = tuple(s for s in block if (target, m.label, s) not in res.rows)
+                if not todo:
+                    continue
+                if (target, m.label) not in bcs:
+                    bcs[(target, m.label)] = m.search()
+                kind, bc = bcs[(target, m.label)]
+                shards.append(Shard(len(shards), target, todo, kind, bc, search[kind], cfg.seed, tag=(target, m.label)))
+    wanted = len(seeds) * sum(len(ms) for ms in plans.values())
+    bar = tqdm(total=wanted, initial=wanted - sum(len(s.seeds) for s in shards), unit="run", desc="evaluate",
+               disable=quiet)
+    t_last = time.perf_counter()
     try:
-        for target, methods in plans.items():
-            for lo in range(0, len(seeds), cfg.batch_runs):
-                block = seeds[lo : lo + cfg.batch_runs]
-                mazes = None
-                for m in methods:
-                    todo = [s for s in block if (target, m.label, s) not in res.rows]
-                    if not todo:
-                        continue
-                    if mazes is None:
-                        mazes = dict(zip(block, get_domain(target).tasks(block, max_steps=cfg.search.max_steps)))
-                    if (target, m.label) not in bcs:
-                        bcs[(target, m.label)] = m.search()
-                    kind, bc = bcs[(target, m.label)]
-                    t0 = time.perf_counter()
-                    runs = run_search(target, todo, method=kind, bc=bc, config=search[kind], seed=cfg.seed,
-                                      device=device, mazes=[mazes[s] for s in todo])
-                    for r in runs:
-                        res.rows[(target, m.label, r.task_seed)] = (r.solved, r.evaluations)
-                    res.elapsed += time.perf_counter() - t0
-                    res.save(os.path.join(out, CHECKPOINT))
-                    bar.set_description(f"{target} {m.label}")
-                    bar.update(len(todo))
-                    bar.set_postfix(solved=sum(res.rows.get((target, m.label, s), (False,))[0] for s in seeds))
+        for shard, runs in executor.map(shards):
+            target, label = shard.tag
+            for r in runs:
+                res.rows[(target, label, r.task_seed)] = (r.solved, r.evaluations)
+            now = time.perf_counter()
+            res.elapsed += now - t_last
+            t_last = now
+            res.save(os.path.join(out, CHECKPOINT))
+            bar.set_description(f"{target} {label}")
+            bar.update(len(runs))
+            bar.set_postfix(solved=sum(res.rows.get((target, label, s), (False,))[0] for s in seeds))
     finally:
         bar.close()
 
@@ -381,11 +387,13 @@ def table_markdown(summaries: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any) -> dict:
+def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, device: Any,
+                  ran_on: str = "this process") -> dict:
     """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
     common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
-              "search_s": round(res.elapsed, 2), "device": str(device), "peak_rss_mb": peak_rss_mb(), "versions": versions()}
+              "search_s": round(res.elapsed, 2), "device": str(device), "ran_on": ran_on,
+              "peak_rss_mb": peak_rss_mb(), "versions": versions()}
     folders = []
     for target, methods in plans.items():
         data = target_results(cfg, target, methods, res)
@@ -451,10 +459,18 @@ def combine(folders: list[str], out: str) -> dict:
 def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
-    device = pick_device(args.device)
     apply_threads(args.threads)
     folders = [load_bc_folder(p) for p in cfg.bcs]
     plans = {t: plan_methods(cfg, t, folders) for t in cfg.targets}
+    executor = make_executor(cfg.ray, args.device)  # before any output: a bad device or cluster fails here
+    try:
+        return _evaluate(args, cfg, plans, executor)
+    finally:
+        executor.close()
+
+
+def _evaluate(args: Any, cfg: EvalConfig, plans: dict[str, list[Method]], executor: Any) -> int:
+    device = executor.local_device
     prepare_out(args.out, args.resume, CONFIG)
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
@@ -475,8 +491,9 @@ def _main(argv: "list[str] | None") -> int:
         for t, ms in plans.items():
             print(f"evaluate: {t}: {', '.join(m.label for m in ms)} on test tasks {TEST.name}[{cfg.first_test}:"
                   f"{cfg.first_test + cfg.tasks}]", file=sys.stderr)
-    run_all(cfg, plans, res, args.out, device, args.quiet)
-    summary = write_outputs(cfg, plans, res, args.out, device)
+    log(executor, args.quiet)
+    run_all(cfg, plans, res, args.out, executor, args.quiet)
+    summary = write_outputs(cfg, plans, res, args.out, device, executor.description)
     print(table_markdown([summary] if "methods" in summary else summary["targets"]), end="")
     return 0
 

@@ -95,6 +95,48 @@ class LearnerSettings:
         return {"lam": getattr(self, name).lam}
 
 
+RAY_ADDRESS_FORMS = "none or '' (no Ray), auto, local, HOST:PORT or ray://HOST:PORT"
+
+
+@dataclass(frozen=True)
+class RaySettings:
+    """Where shards of runs go (`--ray`); scheduling only, so a resume may change it.
+
+    address: '' or 'none' runs everything in this process; 'auto' joins the Ray cluster
+    running on this machine (`ray start --head`); 'local' starts a private Ray
+    instance inside this process; HOST:PORT (a head node's GCS address) or
+    ray://HOST:PORT (Ray Client) joins that cluster. A shard is one batch of
+    `batch_runs` runs. max_in_flight: shards submitted at once (0: twice the
+    cluster's CPUs / cpus_per_shard). retries: re-runs of a shard whose worker
+    died. gpus_per_shard: GPUs each shard asks for with --device cuda.
+    connect_timeout_s: how long to wait for the cluster to accept this process.
+    """
+
+    address: str = ""
+    max_in_flight: int = 0
+    retries: int = 3
+    cpus_per_shard: int = 1
+    gpus_per_shard: float = 1.0
+    connect_timeout_s: float = 60.0
+
+    @property
+    def enabled(self) -> bool:
+        return self.address not in ("", "none")
+
+    def __post_init__(self) -> None:
+        a = self.address
+        if a not in ("", "none", "auto", "local"):
+            hostport = a[len("ray://"):] if a.startswith("ray://") else a
+            host, _, port = hostport.rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536 or any(c.isspace() for c in hostport):
+                raise UsageError(f"ray address {a!r} is not valid; allowed: {RAY_ADDRESS_FORMS}")
+        check_int_range("ray.max_in_flight", self.max_in_flight, 0, 1_000_000)
+        check_int_range("ray.retries", self.retries, 0, 100)
+        check_int_range("ray.cpus_per_shard", self.cpus_per_shard, 1, 1024)
+        check_float_range("ray.gpus_per_shard", self.gpus_per_shard, 1e-3, 64.0)
+        check_float_range("ray.connect_timeout_s", self.connect_timeout_s, 0.1, 86400.0)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """`train.py`: gather I and S on a source domain and fit the learners.
@@ -103,6 +145,7 @@ class TrainConfig:
     on tasks `first_task` .. `first_task + runs − 1` of the training seed range.
     seed: the experiment seed (each run's random stream is (seed, task seed)).
     batch_runs: runs searched together as one batch; a checkpoint follows each.
+    ray: where the batches run (see RaySettings).
     """
 
     source: str = "complex"
@@ -112,6 +155,7 @@ class TrainConfig:
     batch_runs: int = 64
     search: SearchSettings = field(default_factory=SearchSettings)
     learners: LearnerSettings = field(default_factory=LearnerSettings)
+    ray: RaySettings = field(default_factory=RaySettings)
 
     def __post_init__(self) -> None:
         check_choice("source domain", self.source, tuple(DOMAINS))
@@ -161,6 +205,7 @@ class EvalConfig:
     batch_runs: int = 64
     curve_points: int = 101
     search: SearchSettings = field(default_factory=SearchSettings)
+    ray: RaySettings = field(default_factory=RaySettings)
 
     def __post_init__(self) -> None:
         if not self.targets:

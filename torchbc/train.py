@@ -22,10 +22,10 @@ import numpy as np
 
 from .cli_common import (
     Parser,
+    add_ray_flag,
     add_threads_flag,
     apply_threads,
     peak_rss_mb,
-    pick_device,
     prepare_out,
     resolve_settings,
     run_main,
@@ -34,6 +34,7 @@ from .cli_common import (
 from .cli_common import result_hash as _result_hash
 from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
+from .distributed import log, make_executor
 from .errors import UsageError
 from .fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
@@ -66,6 +67,7 @@ def build_parser() -> Parser:
     p.add_argument("--learners", help=f"comma-separated learners to fit (default all: {','.join(LEARNER_NAMES)})")
     p.add_argument("--batch-runs", type=int, help="source runs searched together; a checkpoint follows each batch (default 64)")
     p.add_argument("--resume", action="store_true", help="continue the interrupted training in --out with its saved settings")
+    add_ray_flag(p)
     add_threads_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -82,13 +84,15 @@ def _overrides(args: Any) -> dict:
         "first_task": args.first_task,
         "batch_runs": args.batch_runs,
         "learners.names": names,
+        "ray.address": args.ray,
     }
 
 
 # Settings a resume may change. batch_runs only schedules the work (runs are
 # batch-independent). runs may grow or shrink: source run i always uses training
 # task first_task + i, so the finished runs are a prefix of any longer training.
-NOT_RESULTS = ("batch_runs", "runs")
+# ray: where batches run never changes a result.
+NOT_RESULTS = ("batch_runs", "runs", "ray")
 
 
 def result_hash(cfg: TrainConfig) -> str:
@@ -185,39 +189,51 @@ class Progress:
 # ----------------------------------------------------------------------------- stages
 
 
-def collect(cfg: TrainConfig, out: str, device: Any, quiet: bool, prog: Progress) -> Progress:
-    """Run the remaining source runs batch by batch, checkpointing and logging after each batch."""
+def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progress) -> Progress:
+    """Run the remaining source runs shard by shard, checkpointing and logging each finished prefix of them.
+
+    Shards may finish out of order (on Ray); they are taken into the results, the
+    checkpoint and TensorBoard in task order, so the files never depend on it.
+    """
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
-    from .search import run_search
+    from .distributed import Shard
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
+    search = cfg.search.config("novelty")
+    shards = [Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", search, cfg.seed)
+              for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1 if prog.done else None)
     bar = tqdm(total=cfg.runs, initial=prog.done, unit="run", desc=f"source runs ({cfg.source})", disable=quiet)
     bar.set_postfix(successes=prog.successes)
-    search = cfg.search.config("novelty")
+    finished: dict[int, list] = {}
+    taken = 0  # shards taken into prog, in order
+    t_last = time.perf_counter()
     try:
-        while prog.done < cfg.runs:
-            t0 = time.perf_counter()
-            batch = seeds[prog.done : prog.done + cfg.batch_runs]
-            results = run_search(cfg.source, batch, method="novelty", bc="spirit", config=search, seed=cfg.seed, device=device)
-            before = prog.done
-            prog.rows += [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results]
-            prog.parts.append(BehaviourSet.from_runs(cfg.source, results))
-            prog.elapsed += time.perf_counter() - t0
-            prog.save(os.path.join(out, CHECKPOINT))
-            succ = sum(r[1] for r in prog.rows[:before])
-            for i, r in enumerate(results):
-                succ += r.solved
-                step = before + i + 1
-                writer.add_scalar("collect/successes", succ, step)
-                writer.add_scalar("collect/behaviours", 2 * succ, step)
-                writer.add_scalar("collect/success_rate", succ / step, step)
-            writer.flush()
+        for shard, results in executor.map(shards):
+            finished[shard.index] = results
             bar.update(len(results))
-            bar.set_postfix(successes=prog.successes)
+            while taken in finished:
+                results = finished.pop(taken)
+                taken += 1
+                before = prog.done
+                prog.rows += [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results]
+                prog.parts.append(BehaviourSet.from_runs(cfg.source, results))
+                now = time.perf_counter()
+                prog.elapsed += now - t_last
+                t_last = now
+                prog.save(os.path.join(out, CHECKPOINT))
+                succ = sum(r[1] for r in prog.rows[:before])
+                for i, r in enumerate(results):
+                    succ += r.solved
+                    step = before + i + 1
+                    writer.add_scalar("collect/successes", succ, step)
+                    writer.add_scalar("collect/behaviours", 2 * succ, step)
+                    writer.add_scalar("collect/success_rate", succ / step, step)
+                writer.flush()
+                bar.set_postfix(successes=prog.successes)
     finally:
         bar.close()
         writer.close()
@@ -289,7 +305,8 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
     return m, se
 
 
-def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool) -> dict:
+def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool,
+                  ran_on: str = "this process") -> dict:
     data = prog.behaviours()
     if data.n_success == 0:
         raise UsageError(
@@ -333,6 +350,7 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
         "learn_s": round(learn_s, 2),
         "wall_time_s": round(prog.elapsed + learn_s, 2),
         "device": str(device),
+        "ran_on": ran_on,
         "peak_rss_mb": peak_rss_mb(),
         "versions": versions(),
         "files": ["dataset.npz", *[learners[n]["file"] for n in learners], "runs.csv", "figure4.png", "figure5.png",
@@ -349,8 +367,16 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
 def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
-    device = pick_device(args.device)
     apply_threads(args.threads)
+    executor = make_executor(cfg.ray, args.device)  # before any output: a bad device or cluster fails here
+    try:
+        return _train(args, cfg, executor)
+    finally:
+        executor.close()
+
+
+def _train(args: Any, cfg: TrainConfig, executor: Any) -> int:
+    device = executor.local_device
     prepare_out(args.out, args.resume, CONFIG)
     ckpt = os.path.join(args.out, CHECKPOINT)
     if args.resume and os.path.isfile(ckpt):
@@ -374,8 +400,9 @@ def _main(argv: "list[str] | None") -> int:
         print(f"train: {cfg.runs} source runs on {cfg.source!r} (tasks {TRAIN.name}[{cfg.first_task}:"
               f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
               file=sys.stderr)
-    prog = collect(cfg, args.out, device, args.quiet, prog)
-    s = write_results(cfg, prog, args.out, device, args.quiet)
+    log(executor, args.quiet)
+    prog = collect(cfg, args.out, executor, args.quiet, prog)
+    s = write_results(cfg, prog, args.out, device, args.quiet, executor.description)
     print(f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
           f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {args.out}")
     return 0

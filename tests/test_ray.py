@@ -1,0 +1,155 @@
+"""`--ray`: train.py and evaluate.py on a real Ray cluster (bound to loopback on this machine).
+
+Sharded runs must write the same files as single-process runs; a worker killed
+mid-shard must cost nothing but time; a driver killed mid-way must resume (with
+or without Ray) to the same files; bad clusters and missing installs must end in
+one line before any compute.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli_helpers import ROOT, one_line_error, run_script, signal_at_checkpoint
+from ray_cluster import LoopbackCluster, free_port
+
+EVAL_FILES = ("per_task.csv", "curves.csv", "table.md")
+TRAIN_FILES = ("runs.csv", "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/autoencoder.safetensors")
+QUIET = ["--quiet", "--threads", "1"]
+
+
+def same_files(a: Path, b: Path, names) -> None:
+    for n in names:
+        assert (a / n).read_bytes() == (b / n).read_bytes(), n
+
+
+def same_dataset(a: Path, b: Path) -> None:
+    za, zb = np.load(a / "dataset.npz"), np.load(b / "dataset.npz")
+    for k in ("states", "actions", "success", "task_seed"):
+        np.testing.assert_array_equal(za[k], zb[k])
+
+
+# ----------------------------------------------------------------------------- on a cluster
+
+pytest.importorskip("ray", reason="Ray is not installed (pip install 'torchbc[ray]')")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    c = LoopbackCluster(cpus=2)
+    yield c
+    c.stop()
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("ray")
+
+
+@pytest.fixture(scope="module")
+def trained(cluster, work):
+    """The same tiny training twice: in this process and through Ray."""
+    args = ["--source", "simple", "--runs", "6", "--batch-runs", "2", *QUIET]
+    local = run_script("train.py", *args, "--out", str(work / "train_local"), cwd=work)
+    assert local.returncode == 0, local.stderr
+    sharded = run_script("train.py", *args, "--out", str(work / "train_ray"), "--ray", cluster.address, cwd=work,
+                         env=cluster.env)
+    assert sharded.returncode == 0, sharded.stderr
+    assert "Ray cluster" in json.loads((work / "train_ray" / "summary.json").read_text())["ran_on"]
+    return work / "train_local", work / "train_ray"
+
+
+def test_train_through_ray_equals_single_process(trained):
+    a, b = trained
+    same_files(a, b, TRAIN_FILES)
+    same_dataset(a, b)
+
+
+def test_evaluate_through_ray_equals_single_process(cluster, work, trained):
+    args = ["--target", "simple", "--bcs", str(trained[0]), "--methods", "fitness,ns_xy,ns_spirit_i2s,ns_autoencoder",
+            "--tasks", "4", "--batch-runs", "2", "--max-evals", "400", *QUIET]
+    a, b = work / "eval_local", work / "eval_ray"
+    r = run_script("evaluate.py", *args, "--out", str(a), cwd=work)
+    assert r.returncode == 0, r.stderr
+    # 'auto' finds the cluster that `ray start` registered on this machine
+    r = run_script("evaluate.py", *args, "--out", str(b), "--ray", "auto", cwd=work, env=cluster.env)
+    assert r.returncode == 0, r.stderr
+    assert "Ray cluster (auto): 1 node(s), 2 CPUs" in json.loads((b / "summary.json").read_text())["ran_on"]
+    same_files(a, b, EVAL_FILES)
+
+
+def test_worker_killed_mid_shard_is_rerun(cluster, work):
+    args = ["--target", "complex", "--methods", "fitness,ns_xy", "--tasks", "8", "--batch-runs", "4",
+            "--max-evals", "1500", *QUIET]
+    a, b = work / "kill_local", work / "kill_ray"
+    local = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(a)], cwd=work,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sharded = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(b), "--ray",
+                                cluster.address], cwd=work, env=cluster.env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    killed = None
+    deadline = time.time() + 120
+    while killed is None and sharded.poll() is None and time.time() < deadline:
+        busy = cluster.shard_workers()
+        if busy:
+            killed = busy[0]
+            os.kill(killed, signal.SIGKILL)
+        time.sleep(0.02)
+    out, err = sharded.communicate(timeout=600)
+    assert local.wait(timeout=600) == 0, local.stderr.read()
+    assert killed is not None, "no shard was seen running"
+    assert sharded.returncode == 0, err
+    same_files(a, b, EVAL_FILES)
+    rows = (b / "per_task.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 8  # every (method, task) once: none lost, none twice
+
+
+def test_driver_killed_resumes_without_ray_to_the_same_files(cluster, work):
+    args = [str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness,ns_xy", "--tasks", "6",
+            "--batch-runs", "1", "--max-evals", "400", *QUIET]
+    a, b = work / "resume_local", work / "resume_mixed"
+    r = subprocess.run([sys.executable, *args, "--out", str(a)], cwd=work, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    proc = signal_at_checkpoint([*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.json",
+                                signal.SIGKILL, env=cluster.env)
+    proc.wait(timeout=300)
+    assert (b / "checkpoint.json").exists() and not (b / "summary.json").exists()
+    r = subprocess.run([sys.executable, *args, "--out", str(b), "--resume", "--ray", "none"], cwd=work,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    same_files(a, b, EVAL_FILES)
+
+
+def test_unreachable_address_fails_fast(cluster, tmp_path):
+    t0 = time.time()
+    r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--ray", f"127.0.0.1:{free_port()}",
+                   "--out", str(tmp_path / "o"), cwd=tmp_path, env=cluster.env)
+    one_line_error(r, "cannot reach a Ray cluster")
+    assert time.time() - t0 < 60 and not (tmp_path / "o").exists()
+
+
+def test_cuda_on_a_cluster_without_gpus(cluster, tmp_path):
+    r = run_script("train.py", "--source", "simple", "--runs", "2", "--device", "cuda", "--ray", cluster.address,
+                   "--out", str(tmp_path / "o"), cwd=tmp_path, env=cluster.env)
+    one_line_error(r, "--device cuda", "0 GPUs")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cluster_without_torchbc_on_the_workers(tmp_path):
+    bare = LoopbackCluster(cpus=1, hide=("torchbc",))
+    try:
+        r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--ray", bare.address,
+                       "--out", str(tmp_path / "o"), cwd=tmp_path, env=bare.env)
+    finally:
+        bare.stop()
+    one_line_error(r, "cannot import torchbc", "install torchbc on every node")
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,289 @@
+"""Shards of search runs, run in this process or on a Ray cluster (`--ray`).
+
+A shard is one batch of runs: one domain, one search method and BC, a list of
+task seeds. `train.py` and `evaluate.py` cut their work into shards and merge
+what comes back; an executor decides where the shards run. Because every run's
+random stream comes from (experiment seed, task seed) alone, how runs are
+grouped or where they run never changes a result: a sharded run writes the same
+files as a single-process one.
+
+Ray is optional (`pip install 'torchbc[ray]'`). A shard whose worker dies is
+re-run by Ray (`RaySettings.retries` times); a shard reaches the caller exactly
+once, so nothing is lost or counted twice.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+from dataclasses import dataclass, replace
+from typing import Any, Iterator, Sequence
+
+import torch
+
+from .errors import UsageError
+from .search import RunResult, SearchConfig, run_search
+
+RAY_INSTALL = "pip install 'torchbc[ray]'"
+PROBE_TIMEOUT_S = 120.0
+CONNECT_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class Shard:
+    """One batch of runs. index: its place in the caller's list; tag: the caller's label for it."""
+
+    index: int
+    domain: str
+    seeds: tuple[int, ...]
+    method: str
+    bc: Any
+    config: SearchConfig
+    seed: int
+    tag: Any = None
+
+
+_mazes: dict = {}  # the last shard's mazes, so the methods of one block of tasks share them
+
+
+def run_shard(shard: Shard, device: "str | torch.device") -> list[RunResult]:
+    """The shard's runs (results in seed order), in this process."""
+    from .maze import get_domain
+
+    key = (shard.domain, shard.config.max_steps, shard.seeds)
+    if _mazes.get("key") != key:
+        _mazes.clear()
+        _mazes["mazes"] = get_domain(shard.domain).tasks(list(shard.seeds), max_steps=shard.config.max_steps)
+        _mazes["key"] = key
+    return run_search(shard.domain, list(shard.seeds), method=shard.method, bc=shard.bc, config=shard.config,
+                      seed=shard.seed, device=device, mazes=_mazes["mazes"])
+
+
+def _ray_shard(shard: Shard, bc: Any, device: str) -> list[RunResult]:
+    """A shard on a Ray worker (the BC travels separately, put once in the object store)."""
+    return run_shard(replace(shard, bc=bc), device)
+
+
+class LocalExecutor:
+    """Shards one after another in this process."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.local_device = device
+        self.description = f"this process ({device})"
+
+    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[RunResult]]]:
+        for s in shards:
+            yield s, run_shard(s, self.device)
+
+    def close(self) -> None:
+        pass
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise UsageError(f"--ray needs Ray, which is not installed here; install it with: {RAY_INSTALL}") from None
+    return ray
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def check_reachable(address: str) -> None:
+    """A quick TCP check of HOST:PORT, so an unreachable cluster fails in seconds, not after Ray's long retries."""
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, _, port = hostport.rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError as e:
+        why = e.strerror or type(e).__name__
+        raise UsageError(f"--ray {address}: cannot reach a Ray cluster there ({why}); start one with "
+                         "'ray start --head' and give its address, or use --ray local") from None
+
+
+# Sent by value (its module is not importable), so it runs even where torchbc is missing.
+_PROBE_SOURCE = """
+def probe():
+    import sys
+    try:
+        import torchbc
+    except Exception as e:
+        return None, type(e).__name__ + ": " + str(e), sys.executable
+    return torchbc.__version__, "", sys.executable
+"""
+
+
+def _probe_function() -> Any:
+    ns: dict = {"__name__": "__torchbc_probe__"}
+    exec(_PROBE_SOURCE, ns)
+    return ns["probe"]
+
+
+def _give_up(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+    os._exit(2)
+
+
+class RayExecutor:
+    """Shards as Ray tasks, `max_in_flight` at a time, yielded as they complete."""
+
+    def __init__(self, settings: Any, device: str) -> None:
+        ray = import_ray()
+        self.ray = ray
+        self.settings = settings
+        address = settings.address
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError):
+            raise UsageError(f"--device {device!r} is not a device; allowed: cpu, cuda, cuda:N") from None
+        if dev.type not in ("cpu", "cuda"):
+            raise UsageError(f"--device {device!r} is not supported; allowed: cpu, cuda, cuda:N")
+        self.started = False
+        if ray.is_initialized():
+            pass
+        elif address == "local":
+            self._init(num_cpus=os.cpu_count() or 1)
+            self.started = True
+        else:
+            if address != "auto":
+                check_reachable(address)
+            self._init(address=address)
+            self.started = True
+        try:
+            self._check_cluster(dev)
+        except BaseException:
+            self.close()
+            raise
+        # a worker sees only the GPUs Ray gave it, so shards name the device without an index
+        self.device = "cuda" if dev.type == "cuda" else "cpu"
+        self.local_device = dev if dev.type == "cpu" or torch.cuda.is_available() else torch.device("cpu")
+        self._remote = ray.remote(_ray_shard).options(
+            num_cpus=settings.cpus_per_shard, num_gpus=settings.gpus_per_shard if dev.type == "cuda" else 0,
+            max_retries=settings.retries, retry_exceptions=False)
+
+    def _init(self, **kw: Any) -> None:
+        import threading
+
+        # ray.init can wait without end on a GCS it reached but cannot use (e.g. a cluster that
+        # registered another IP of this machine); nothing is written yet, so give up cleanly.
+        wait = self.settings.connect_timeout_s
+        msg = (f"error: --ray {self.settings.address}: the Ray cluster did not accept this process within {wait:g} s "
+               "(for a cluster started on this machine try --ray auto; see ray.connect_timeout_s)")
+        timer = threading.Timer(wait, _give_up, args=(msg,))
+        timer.daemon = True
+        timer.start()
+        try:
+            self.ray.init(logging_level="ERROR", log_to_driver=False, include_dashboard=False, **kw)
+        except Exception as e:  # ConnectionError, AuthenticationError, ValueError, RuntimeError, ...
+            raise UsageError(f"--ray {self.settings.address}: cannot connect to a Ray cluster ({_first_line(e)}); "
+                             "--ray none runs without Ray") from None
+        finally:
+            timer.cancel()
+
+    def _check_cluster(self, dev: torch.device) -> None:
+        from . import __version__
+
+        ray, s = self.ray, self.settings
+        res = ray.cluster_resources()
+        cpus, gpus = float(res.get("CPU", 0)), float(res.get("GPU", 0))
+        where = f"the Ray cluster ({s.address})"
+        if cpus < s.cpus_per_shard:
+            raise UsageError(f"{where} has {cpus:g} CPUs; ray.cpus_per_shard = {s.cpus_per_shard} could never run")
+        if dev.type == "cuda" and gpus < s.gpus_per_shard:
+            raise UsageError(f"--device {dev}: {where} has {gpus:g} GPUs; ray.gpus_per_shard = {s.gpus_per_shard:g} "
+                             "could never run; use --device cpu or a cluster with GPUs")
+        slots = gpus / s.gpus_per_shard if dev.type == "cuda" else cpus / s.cpus_per_shard
+        self.slots = max(1, int(slots))
+        self.max_in_flight = s.max_in_flight or 2 * self.slots
+        self.nodes = [n for n in ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        probe = ray.remote(_probe_function())
+        refs = [probe.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote() for n in self.nodes]
+        try:
+            answers = ray.get(refs, timeout=PROBE_TIMEOUT_S)
+        except Exception as e:
+            raise UsageError(f"{where}: workers did not answer a check within {PROBE_TIMEOUT_S:.0f} s "
+                             f"({_first_line(e)})") from None
+        for n, (version, err, exe) in zip(self.nodes, answers):
+            ip = n.get("NodeManagerAddress", "?")
+            if version is None:
+                raise UsageError(f"{where}: workers on node {ip} cannot import torchbc ({err}; python {exe}); "
+                                 "install torchbc on every node (pip install 'torchbc[ray]') and restart the cluster")
+            if version != __version__:
+                raise UsageError(f"{where}: workers on node {ip} run torchbc {version}, this process {__version__}; "
+                                 "install the same version on every node")
+        self.description = (f"Ray cluster ({s.address}): {len(self.nodes)} node(s), {cpus:g} CPUs, {gpus:g} GPUs; "
+                            f"up to {self.max_in_flight} shards in flight")
+
+    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[RunResult]]]:
+        ray = self.ray
+        put: dict[int, Any] = {}
+        pending: dict[Any, Shard] = {}
+        todo = iter(shards)
+
+        def submit() -> bool:
+            s = next(todo, None)
+            if s is None:
+                return False
+            bc = s.bc
+            if bc is not None and not isinstance(bc, str):
+                if id(bc) not in put:
+                    put[id(bc)] = ray.put(bc)
+                bc = put[id(bc)]
+            pending[self._remote.remote(replace(s, bc=None), bc, self.device)] = s
+            return True
+
+        while len(pending) < self.max_in_flight and submit():
+            pass
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                s = pending.pop(done[0])
+                yield s, self._result(done[0], s)
+                submit()
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+
+    def _result(self, ref: Any, s: Shard) -> list[RunResult]:
+        ray = self.ray
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as e:
+            cause = getattr(e, "cause", None)
+            if isinstance(cause, UsageError):
+                raise cause from None
+            raise UsageError(f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) failed on a Ray worker: "
+                             f"{_first_line(cause or e)}") from None
+        except ray.exceptions.RayError as e:
+            raise UsageError(f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) was lost after "
+                             f"{self.settings.retries} retries ({_first_line(e)}); the checkpoint holds every shard "
+                             "finished before it: run again with --resume") from None
+
+    def close(self) -> None:
+        if self.started and self.ray.is_initialized():
+            self.ray.shutdown()
+        self.started = False
+
+
+def make_executor(settings: Any, device: str) -> "LocalExecutor | RayExecutor":
+    """Where shards run: this process (no address) or the Ray cluster that `settings.address` names."""
+    from .cli_common import pick_device
+
+    if not settings.enabled:
+        return LocalExecutor(pick_device(device))
+    return RayExecutor(settings, device)
+
+
+def log(executor: Any, quiet: bool) -> None:
+    if not quiet:
+        print(f"shards run in {executor.description}", file=sys.stderr)
