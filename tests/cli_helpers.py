@@ -62,15 +62,22 @@ def run_with_kills(fresh: list[str], resume: list[str], delays, cwd: Path, start
     return kills
 
 
-def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int,
-                         env: "dict | None" = None) -> subprocess.Popen:
-    """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
+def signal_when(args: list[str], cwd: Path, ready: Callable[[], bool], sig: int,
+                env: "dict | None" = None) -> subprocess.Popen:
+    """Start `python args...` and send `sig` as soon as `ready()` holds (or the run ends); the caller waits."""
     import time
 
     proc = subprocess.Popen([sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)
     deadline = time.time() + 300
-    while not checkpoint.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
+    while not ready() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
     proc.send_signal(sig)
     return proc
+
+
+def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int,
+                         env: "dict | None" = None) -> subprocess.Popen:
+    """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
+    return signal_when(args, cwd, checkpoint.exists, sig, env)
+

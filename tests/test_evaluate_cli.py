@@ -19,7 +19,7 @@ import pytest
 
 from torchbc.tasks import TEST, TRAIN
 
-from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint
+from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint, signal_when
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -140,22 +140,45 @@ max_evals = 500
     assert r.returncode == 2 and "'ns_spirit_i2s' on target 'simple_open'" in r.stderr
 
 
-def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs) -> None:
+KILL_POINTS = {  # see test_train_cli.KILL_POINTS
+    "early": lambda out: (out / "config.toml").exists(),
+    "mid-run": lambda out: (out / "checkpoint.json").exists(),
+    "near-the-end": lambda out: (out / "per_task.csv").exists(),
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs, point: str) -> None:
     args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
             "--quiet", "--batch-runs", "2"]
-    ckpt = tmp_path / "out" / "checkpoint.json"
-    signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGKILL).wait()
-    assert ckpt.exists(), "finished before the first checkpoint; cannot test resume"
-    done = len(json.loads(ckpt.read_text())["rows"])
-    assert 0 < done < 35
+    out = tmp_path / "out"
+    signal_when([str(ROOT / "evaluate.py"), *args], tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
+    assert KILL_POINTS[point](out), "finished before the kill point; cannot test resume"
+    assert not (out / "summary.json").exists()
+    if point == "mid-run":
+        assert 0 < len(json.loads((out / "checkpoint.json").read_text())["rows"]) < 35
     r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
     assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
     r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     for f in ("per_task.csv", "curves.csv", "table.md"):
-        assert (tmp_path / "out" / f).read_text() == (single / f).read_text(), f
-    tb = tb_scalars(tmp_path / "out" / "tb")
+        assert (out / f).read_text() == (single / f).read_text(), f
+    tb = tb_scalars(out / "tb")
     assert all(len(v) == 101 for v in tb.values())
+
+
+def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Path, single: Path, bcs) -> None:
+    args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
+            "--quiet", "--batch-runs", "2"]
+    ckpt = tmp_path / "out" / "checkpoint.json"
+    proc = signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the evaluation finished before the interrupt arrived")
+    assert proc.returncode == 130 and "Traceback" not in err and "--resume" in err.strip().splitlines()[-1]
+    r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "per_task.csv").read_text() == (single / "per_task.csv").read_text()
 
 
 def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_path: Path, single: Path, bcs) -> None:

@@ -27,6 +27,18 @@ TRAIN_FILES = ("runs.csv", "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/aut
 QUIET = ["--quiet", "--threads", "1"]
 
 
+def both(script: str, args: list[str], local: Path, sharded: Path, ray: list[str], env: dict) -> None:
+    """The same run in this process and through Ray, side by side (two cores)."""
+    cmd = [sys.executable, str(ROOT / script), *args]
+    a = subprocess.Popen([*cmd, "--out", str(local)], cwd=local.parent, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    b = subprocess.run([*cmd, "--out", str(sharded), "--ray", *ray], cwd=local.parent, env=env, capture_output=True,
+                       text=True, timeout=600)
+    _, err = a.communicate(timeout=600)
+    assert a.returncode == 0, err
+    assert b.returncode == 0, b.stderr
+
+
 def same_files(a: Path, b: Path, names) -> None:
     for n in names:
         assert (a / n).read_bytes() == (b / n).read_bytes(), n
@@ -59,11 +71,7 @@ def work(tmp_path_factory):
 def trained(cluster, work):
     """The same tiny training twice: in this process and through Ray."""
     args = ["--source", "simple", "--runs", "6", "--batch-runs", "2", *QUIET]
-    local = run_script("train.py", *args, "--out", str(work / "train_local"), cwd=work)
-    assert local.returncode == 0, local.stderr
-    sharded = run_script("train.py", *args, "--out", str(work / "train_ray"), "--ray", cluster.address, cwd=work,
-                         env=cluster.env)
-    assert sharded.returncode == 0, sharded.stderr
+    both("train.py", args, work / "train_local", work / "train_ray", [cluster.address], cluster.env)
     assert "Ray cluster" in json.loads((work / "train_ray" / "summary.json").read_text())["ran_on"]
     return work / "train_local", work / "train_ray"
 
@@ -78,11 +86,8 @@ def test_evaluate_through_ray_equals_single_process(cluster, work, trained):
     args = ["--target", "simple", "--bcs", str(trained[0]), "--methods", "fitness,ns_xy,ns_spirit_i2s,ns_autoencoder",
             "--tasks", "4", "--batch-runs", "2", "--max-evals", "400", *QUIET]
     a, b = work / "eval_local", work / "eval_ray"
-    r = run_script("evaluate.py", *args, "--out", str(a), cwd=work)
-    assert r.returncode == 0, r.stderr
     # 'auto' finds the cluster that `ray start` registered on this machine
-    r = run_script("evaluate.py", *args, "--out", str(b), "--ray", "auto", cwd=work, env=cluster.env)
-    assert r.returncode == 0, r.stderr
+    both("evaluate.py", args, a, b, ["auto"], cluster.env)
     assert "Ray cluster (auto): 1 node(s), 2 CPUs" in json.loads((b / "summary.json").read_text())["ran_on"]
     same_files(a, b, EVAL_FILES)
 
@@ -117,11 +122,12 @@ def test_driver_killed_resumes_without_ray_to_the_same_files(cluster, work):
     args = [str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness,ns_xy", "--tasks", "6",
             "--batch-runs", "1", "--max-evals", "400", *QUIET]
     a, b = work / "resume_local", work / "resume_mixed"
-    r = subprocess.run([sys.executable, *args, "--out", str(a)], cwd=work, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    local = subprocess.Popen([sys.executable, *args, "--out", str(a)], cwd=work, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
     proc = signal_at_checkpoint([*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.json",
                                 signal.SIGKILL, env=cluster.env)
     proc.wait(timeout=300)
+    assert local.wait(timeout=600) == 0, local.stderr.read()
     assert (b / "checkpoint.json").exists() and not (b / "summary.json").exists()
     r = subprocess.run([sys.executable, *args, "--out", str(b), "--resume", "--ray", "none"], cwd=work,
                        capture_output=True, text=True)

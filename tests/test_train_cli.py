@@ -17,7 +17,7 @@ import pytest
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
-from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint
+from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint, signal_when
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -101,20 +101,30 @@ def test_train_logs_collection_and_autoencoder_loss_to_tensorboard(trained: Path
     assert loss[-1][1] == pytest.approx(s["learners"]["autoencoder"]["final_loss"], rel=1e-6)
 
 
-def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: Path) -> None:
+# Where a kill lands, told by what has just appeared in the output folder: before any result
+# (only the saved settings), right after the first checkpoint, and while the final outputs
+# (learned BCs, figures, summary) are being written.
+KILL_POINTS = {
+    "early": lambda out: (out / "config.toml").exists(),
+    "mid-run": lambda out: (out / "checkpoint.npz").exists(),
+    "near-the-end": lambda out: any((out / "bcs").glob("*.safetensors")),
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: Path, point: str) -> None:
     cfg = tiny_config(tmp_path, "")
-    ckpt = tmp_path / "out" / "checkpoint.npz"
-    signal_at_checkpoint([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
-                         tmp_path, ckpt, signal.SIGKILL).wait()
-    assert ckpt.exists(), "the run ended before its first checkpoint; cannot test resume"
-    assert not (tmp_path / "out" / "summary.json").exists()
+    out = tmp_path / "out"
+    signal_when([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
+                tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
+    assert KILL_POINTS[point](out), "the run ended before the kill point; cannot test resume"
+    assert not (out / "summary.json").exists()
     # settings that differ from the saved ones are refused ...
     r = train("--out", "out", "--resume", "--seed", "7", cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "seed (was 0, now 7)" in r.stderr
     # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is saved)
     r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    out = tmp_path / "out"
     assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")
     for k in ("states", "actions", "success", "task_seed"):

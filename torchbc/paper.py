@@ -29,13 +29,16 @@ PAPER_TRAIN_RUNS = {"complex": 11_000, "simple_forest": 2_000, "simple_open_fore
 TARGETS = tuple(PAPER_SOURCES)
 
 
-def _step(main, folder: str, fresh: list[str], quiet: bool, threads: "int | None" = None) -> None:
+def _step(main, folder: str, fresh: list[str], args) -> None:
     """Run one train/evaluate step: skip it if finished, resume it if started, else start it."""
     if os.path.isfile(os.path.join(folder, "summary.json")):
         return
     resume = os.path.isfile(os.path.join(folder, "config.toml"))
     argv = ["--out", folder, "--resume"] if resume else [*fresh, "--out", folder]
-    code = main(argv + (["--quiet"] if quiet else []) + (["--threads", str(threads)] if threads else []))
+    argv += ["--quiet"] if args.quiet else []
+    argv += ["--threads", str(args.threads)] if args.threads else []
+    argv += ["--ray", args.ray] if args.ray else []
+    code = main(argv)
     if code != 0:
         raise UsageError(f"step {folder!r} failed (exit status {code}); fix the cause above and run the command again")
 
@@ -56,8 +59,7 @@ def run(args) -> int:
         runs = args.train_runs or PAPER_TRAIN_RUNS[src]
         check_int_range("--train-runs", runs, 1, None)
         bcs[src] = os.path.join(args.out, f"train_{src}")
-        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device], args.quiet,
-              args.threads)
+        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device], args)
     folders = []
     for t in targets:
         folder = os.path.join(args.out, t)
@@ -65,7 +67,7 @@ def run(args) -> int:
                  "--tasks", str(args.tasks), "--device", args.device]
         if args.max_evals:
             fresh += ["--max-evals", str(args.max_evals)]
-        _step(evaluate_main, folder, fresh, args.quiet, args.threads)
+        _step(evaluate_main, folder, fresh, args)
         folders.append(folder)
     combine(folders, args.out)
     print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
@@ -83,6 +85,7 @@ def build_parser() -> Parser:
     r.add_argument("--out", default="runs/paper", help="experiment folder (default runs/paper); rerun to continue")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     c = sub.add_parser("combine", help="combine finished single-target evaluations into one figure and table")
     c.add_argument("--out", required=True, help="folder for figure6.png, table.md, table.csv, curves.csv, summary.json")

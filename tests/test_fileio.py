@@ -1,0 +1,72 @@
+"""Atomic writes under the faults users meet: a process killed in the middle of writing a
+result or checkpoint leaves the previous file intact and no file a later run trusts."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from torchbc.cli_common import _held, prepare_out
+from torchbc.errors import UsageError
+from torchbc.fileio import read_csv, write_atomic, write_csv
+
+# writes half of the new content, then waits to be killed
+SLOW_WRITER = """
+import sys, time
+from torchbc.fileio import write_atomic
+
+def write(f):
+    f.write("task_seed,solved\\n" + "1,0\\n" * 50_000)
+    f.flush()
+    time.sleep(60)
+    f.write("never\\n")
+
+write_atomic(sys.argv[1], write)
+"""
+
+
+def test_a_kill_in_the_middle_of_a_write_leaves_the_old_file(tmp_path: Path) -> None:
+    target = tmp_path / "per_task.csv"
+    write_csv(target, ("task_seed", "solved"), [(7, 1)])
+    before = target.read_bytes()
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_WRITER, str(target)])
+    deadline = time.time() + 60
+    tmps: list[Path] = []
+    while time.time() < deadline and proc.poll() is None:
+        tmps = [p for p in tmp_path.glob(".per_task.csv.*.tmp") if p.stat().st_size > 100_000]
+        if tmps:
+            break
+        time.sleep(0.01)
+    assert tmps, "the writer never got half-way"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert target.read_bytes() == before  # the kill cost the new content, never the old
+    assert [r["task_seed"] for r in read_csv(target, ("task_seed", "solved"), "per_task")] == ["7"]
+    # the half-written temporary is clutter a resume removes (it is never read)
+    (tmp_path / "config.toml").write_text("")
+    prepare_out(str(tmp_path), resume=True, marker="config.toml")
+    _held.pop().close()
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_failing_writer_leaves_nothing_behind(tmp_path: Path) -> None:
+    target = tmp_path / "summary.json"
+    target.write_text("old")
+
+    def broken(f):
+        f.write("half")
+        raise RuntimeError("disk on fire")
+
+    with pytest.raises(RuntimeError):
+        write_atomic(target, broken)
+    assert target.read_text() == "old" and not list(tmp_path.glob("*.tmp"))
+
+
+def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match="cannot write --out .*missing"):
+        write_atomic(tmp_path / "missing" / "x.json", lambda f: f.write("{}"))
