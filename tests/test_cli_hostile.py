@@ -16,15 +16,17 @@ from torchbc.settings import METHODS
 text = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), min_size=0, max_size=12)
 bad_int = st.one_of(st.integers(max_value=0).map(str), text.filter(lambda t: not t.strip().lstrip("-").isdigit()))
 bad_name = text.filter(lambda t: t not in DOMAINS)
+bad_ray = text.filter(lambda t: t not in ("", "none", "auto", "local") and ":" not in t)
 
 # (flag, strategy of bad values) for each script; one bad flag per example, plus good ones around it
 TRAIN_BAD = [("--source", bad_name), ("--runs", bad_int), ("--batch-runs", bad_int), ("--threads", bad_int),
              ("--learners", text.filter(lambda t: t.strip(", ") and not set(t.split(",")) <= {"i2s", "xs", "autoencoder"})),
-             ("--seed", st.integers(max_value=-1).map(str)), ("--config", text.map(lambda t: t + "-missing.toml"))]
+             ("--seed", st.integers(max_value=-1).map(str)), ("--config", text.map(lambda t: t + "-missing.toml")),
+             ("--ray", bad_ray)]
 EVAL_BAD = [("--target", bad_name), ("--tasks", bad_int), ("--max-evals", bad_int), ("--batch-runs", bad_int),
             ("--methods", text.filter(lambda t: t.strip(", ") and not set(x.strip() for x in t.split(",") if x.strip()) <= set(METHODS))),
             ("--test-seeds", text.filter(lambda t: ":" not in t or t.count(":") > 1)), ("--bcs", text.map(lambda t: "no-" + t)),
-            ("--device", text.filter(lambda t: t not in ("cpu", "", "cpu:0")))]
+            ("--device", text.filter(lambda t: t not in ("cpu", "", "cpu:0"))), ("--ray", bad_ray)]
 
 
 def hostile(script: str, table, tmp: Path, capsys, data) -> None:

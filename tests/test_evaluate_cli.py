@@ -74,6 +74,23 @@ def single(tmp_path_factory, bcs) -> Path:
     return tmp / "out"
 
 
+def test_a_run_that_cannot_fit_in_memory_is_refused_up_front(tmp_path: Path, capsys) -> None:
+    r = _evaluate_here("--target", "complex_open_forest", "--methods", "fitness", "--tasks", "200000",
+                       "--batch-runs", "100000", "--out", "out", cwd=tmp_path, capsys=capsys)
+    one_line_error(r, "--batch-runs 100000 on 'complex_open_forest' needs about", "GB available", "would fit")
+    assert not (tmp_path / "out").exists()
+
+
+def test_measured_peak_memory_stays_within_the_estimate(single: Path) -> None:
+    from torchbc.config import from_dict, load_toml
+    from torchbc.resources import estimate
+    from torchbc.settings import EvalConfig
+
+    cfg = from_dict(EvalConfig, load_toml(single / "config.toml"))
+    peak = json.loads((single / "summary.json").read_text())["peak_rss_mb"]
+    assert 100 < peak <= estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks).total_mb
+
+
 def test_every_method_runs_on_the_same_held_out_tasks(single: Path) -> None:
     per = rows(single / "per_task.csv")
     methods = ["fitness", "ns_xy", "ns_action_history", "ns_spirit", "ns_spirit_i2s", "ns_spirit_xs", "ns_autoencoder"]

@@ -70,3 +70,30 @@ def test_a_failing_writer_leaves_nothing_behind(tmp_path: Path) -> None:
 def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="cannot write --out .*missing"):
         write_atomic(tmp_path / "missing" / "x.json", lambda f: f.write("{}"))
+
+
+# ----------------------------------------------------------------------------- memory
+
+
+def test_memory_estimate_names_the_batch_size_that_would_fit() -> None:
+    from torchbc.resources import check_fits, estimate
+    from torchbc.settings import SearchSettings
+
+    est = estimate(["complex_open_forest"], SearchSettings(), batch_runs=1000, total_runs=5000)
+    assert est.runs == 1000 and est.total_mb > 20_000
+    with pytest.raises(UsageError, match=r"--batch-runs 1000 on 'complex_open_forest' needs about .* GB .* 8.0 GB "
+                                         r"available; --batch-runs \d+ or less would fit"):
+        check_fits(est, 8 * 1024)
+    check_fits(est, est.total_mb + 1)  # fits: no error
+    check_fits(est, None)  # unknown: no check
+    # a batch never holds more runs than there are; bigger searches need more per run
+    assert estimate(["complex"], SearchSettings(), 64, 10).runs == 10
+    big = SearchSettings(pop_size=400, n_parents=100, archive_max=4000, max_evals=400_000)
+    assert estimate(["complex"], big, 64, 64).run_mb > estimate(["complex"], SearchSettings(), 64, 64).run_mb
+
+
+def test_available_memory_is_read_from_this_machine() -> None:
+    from torchbc.resources import available_mb
+
+    mb = available_mb()
+    assert mb is None or 16 < mb < 2**30

@@ -150,6 +150,14 @@ def test_cuda_on_a_cluster_without_gpus(cluster, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_shard_larger_than_any_node_is_refused(cluster, tmp_path):
+    r = run_script("evaluate.py", "--target", "complex_open_forest", "--methods", "fitness", "--tasks", "200000",
+                   "--batch-runs", "100000", "--ray", cluster.address, "--out", str(tmp_path / "o"), cwd=tmp_path,
+                   env=cluster.env)
+    one_line_error(r, "a shard needs about", "lower --batch-runs")
+    assert not (tmp_path / "o").exists()
+
+
 def test_cluster_without_torchbc_on_the_workers(tmp_path):
     bare = LoopbackCluster(cpus=1, hide=("torchbc",))
     try:

@@ -191,6 +191,9 @@ def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> 
         (["--device", "tpu"], ["--device 'tpu'"]),
         (["--config", "missing.toml"], ["config file 'missing.toml' not found"]),
         (["--first-task", "999999", "--runs", "5"], ["go past the train range"]),
+        (["--source", "complex_open_forest", "--runs", "100000", "--batch-runs", "100000"],
+         ["--batch-runs 100000 on 'complex_open_forest' needs about", "would fit"]),
+        (["--ray", "localhost"], ["ray address 'localhost' is not valid", "HOST:PORT"]),
     ],
 )
 def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, args, needles, capsys) -> None:

@@ -134,8 +134,11 @@ def _give_up(message: str) -> None:
 class RayExecutor:
     """Shards as Ray tasks, `max_in_flight` at a time, yielded as they complete."""
 
-    def __init__(self, settings: Any, device: str) -> None:
+    def __init__(self, settings: Any, device: str, shard_mb: float = 0.0) -> None:
+        if settings.address == "local":  # a private single-machine instance: keep every address on loopback
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         ray = import_ray()
+        self.shard_mb = shard_mb
         self.ray = ray
         self.settings = settings
         address = settings.address
@@ -149,7 +152,7 @@ class RayExecutor:
         if ray.is_initialized():
             pass
         elif address == "local":
-            self._init(num_cpus=os.cpu_count() or 1)
+            self._init(address="local", num_cpus=os.cpu_count() or 1)
             self.started = True
         else:
             if address != "auto":
@@ -166,7 +169,7 @@ class RayExecutor:
         self.local_device = dev if dev.type == "cpu" or torch.cuda.is_available() else torch.device("cpu")
         self._remote = ray.remote(_ray_shard).options(
             num_cpus=settings.cpus_per_shard, num_gpus=settings.gpus_per_shard if dev.type == "cuda" else 0,
-            max_retries=settings.retries, retry_exceptions=False)
+            memory=int(shard_mb * 2**20) or None, max_retries=settings.retries, retry_exceptions=False)
 
     def _init(self, **kw: Any) -> None:
         import threading
@@ -203,6 +206,10 @@ class RayExecutor:
         self.slots = max(1, int(slots))
         self.max_in_flight = s.max_in_flight or 2 * self.slots
         self.nodes = [n for n in ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
+        most = max((n["Resources"].get("memory", 0) / 2**20 for n in self.nodes), default=0.0)
+        if self.shard_mb and most < self.shard_mb:
+            raise UsageError(f"{where}: a shard needs about {self.shard_mb / 1024:.1f} GB but no node offers more than "
+                             f"{most / 1024:.1f} GB to Ray tasks; lower --batch-runs")
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         probe = ray.remote(_probe_function())
@@ -275,13 +282,21 @@ class RayExecutor:
         self.started = False
 
 
-def make_executor(settings: Any, device: str) -> "LocalExecutor | RayExecutor":
-    """Where shards run: this process (no address) or the Ray cluster that `settings.address` names."""
+def make_executor(settings: Any, device: str, need: Any = None) -> "LocalExecutor | RayExecutor":
+    """Where shards run: this process (no address) or the Ray cluster that `settings.address` names.
+
+    need: the memory estimate of one batch (torchbc.resources.Estimate): checked against
+    this machine's available memory, or asked of Ray for every shard.
+    """
     from .cli_common import pick_device
+    from .resources import available_mb, check_fits
 
     if not settings.enabled:
-        return LocalExecutor(pick_device(device))
-    return RayExecutor(settings, device)
+        dev = pick_device(device)
+        if need is not None and dev.type == "cpu":
+            check_fits(need, available_mb())
+        return LocalExecutor(dev)
+    return RayExecutor(settings, device, need.total_mb if need is not None else 0.0)
 
 
 def log(executor: Any, quiet: bool) -> None:

@@ -36,6 +36,7 @@ from .cli_common import result_hash as _result_hash
 from .config import dump_toml, from_dict, load_toml, to_dict
 from .curves import eval_grid, mcnemar, solved_curve, summary_stats
 from .distributed import log, make_executor
+from .resources import estimate
 from .errors import UsageError
 from .fileio import read_csv, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
@@ -462,7 +463,8 @@ def _main(argv: "list[str] | None") -> int:
     apply_threads(args.threads)
     folders = [load_bc_folder(p) for p in cfg.bcs]
     plans = {t: plan_methods(cfg, t, folders) for t in cfg.targets}
-    executor = make_executor(cfg.ray, args.device)  # before any output: a bad device or cluster fails here
+    need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
+    executor = make_executor(cfg.ray, args.device, need)  # before any output: bad device, cluster or memory fail here
     try:
         return _evaluate(args, cfg, plans, executor)
     finally:

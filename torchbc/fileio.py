@@ -13,7 +13,6 @@ import io
 import json
 import os
 import tempfile
-import zipfile
 from typing import IO, Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -105,8 +104,9 @@ def load_npz(path: "str | os.PathLike", what: str) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-        raise UsageError(f"{what} {path!r} is not a readable .npz file ({type(e).__name__}: {e})") from None
+    except Exception as e:  # a damaged zip can fail in many ways inside zipfile/zlib/numpy; all mean "unreadable"
+        why = (str(e).splitlines() or [""])[0][:200]
+        raise UsageError(f"{what} {path!r} is not a readable .npz file ({type(e).__name__}: {why})") from None
 
 
 def meta_string(arrays: Mapping[str, np.ndarray], key: str, path: str, what: str) -> str:

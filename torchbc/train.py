@@ -35,6 +35,7 @@ from .cli_common import result_hash as _result_hash
 from .config import dump_toml, to_dict
 from .dataset import BehaviourSet
 from .distributed import log, make_executor
+from .resources import estimate
 from .errors import UsageError
 from .fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
 from .maze import DOMAINS, get_domain
@@ -368,7 +369,8 @@ def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
     apply_threads(args.threads)
-    executor = make_executor(cfg.ray, args.device)  # before any output: a bad device or cluster fails here
+    need = estimate([cfg.source], cfg.search, cfg.batch_runs, cfg.runs)
+    executor = make_executor(cfg.ray, args.device, need)  # before any output: bad device, cluster or memory fail here
     try:
         return _train(args, cfg, executor)
     finally:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError, safe_open
+from safetensors import safe_open
 from safetensors.torch import save as st_save
 
 from ..errors import UsageError
@@ -61,8 +61,9 @@ def _open(path: str, what: str) -> tuple[dict, dict[str, torch.Tensor]]:
         with safe_open(path, framework="pt") as f:
             meta = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
-        raise UsageError(f"{what} {path!r} is not a readable safetensors file ({e})") from None
+    except Exception as e:  # SafetensorError, OSError, ... : whatever a damaged file raises means "unreadable"
+        why = (str(e).splitlines() or [""])[0][:200]
+        raise UsageError(f"{what} {path!r} is not a readable safetensors file ({why})") from None
     try:
         header = json.loads(meta.get("torchbc", ""))
     except json.JSONDecodeError:
@@ -106,7 +107,7 @@ def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
             est.n_initial_ = int(header["fitted"]["n_initial"])
     except UsageError as e:
         raise UsageError(f"{what} {path!r}: {e}") from None
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError) as e:
         raise UsageError(f"{what} {path!r} is damaged or foreign ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
     est.extra_ = dict(header.get("extra") or {})
     return est

@@ -1,0 +1,139 @@
+"""Broken files (hypothesis): every file torchbc reads — datasets, learned BCs, checkpoints,
+configs, result tables — truncated, overwritten or bit-flipped at random, either still
+loads (a harmless change) or is refused with a UsageError naming the file; nothing else
+(no IndexError from deep inside, no crash). And a resume from a damaged folder fails in
+one line without touching what the folder holds."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from torchbc.config import load_config
+from torchbc.dataset import BehaviourSet
+from torchbc.errors import UsageError
+from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
+from torchbc.settings import EvalConfig, TrainConfig
+
+from cli_helpers import ROOT, one_line_error
+
+TRAIN_CFG = TrainConfig(source="simple", runs=2)
+EVAL_CFG = EvalConfig(targets=("simple",), tasks=2)
+
+
+def _dataset() -> BehaviourSet:
+    rng = np.random.default_rng(0)
+    states = rng.integers(0, 1024, size=(6, 12)).astype(np.int32)
+    states[:, 9:] = -1
+    actions = rng.integers(0, 3, size=(6, 12)).astype(np.int8)
+    return BehaviourSet("simple", states, actions, np.array([False, True] * 3), np.array([1, 1, 2, 2, 3, 3]))
+
+
+def _loaders(folder: Path) -> dict:
+    """name -> (a valid file's bytes, a function loading a file of that kind)."""
+    from torchbc.evaluate import Results
+    from torchbc.train import Progress
+
+    d = _dataset()
+    d.save(folder / "dataset.npz")
+    save_learner(I2S().fit(d.spirit(), d.success), folder / "i2s.safetensors")
+    save_learner(SpiritAutoencoder(code_size=2, hidden=(4,), epochs=2).fit(d.spirit(), d.success),
+                 folder / "ae.safetensors")
+    prog = Progress(TRAIN_CFG)
+    prog.parts = [d]
+    prog.rows = [(1, True, 10, 0.0), (2, True, 20, 0.0), (3, True, 30, 0.0)]
+    prog.cfg = TrainConfig(source="simple", runs=3)
+    prog.save(str(folder / "checkpoint.npz"))
+    res = Results(EVAL_CFG)
+    res.rows = {("simple", "fitness", 1_000_000): (True, 12), ("simple", "fitness", 1_000_001): (False, 10_000)}
+    res.save(str(folder / "checkpoint.json"))
+    (folder / "config.toml").write_text('source = "simple"\nruns = 3\n[search]\nmax_evals = 500\n')
+    return {
+        "dataset.npz": lambda p: BehaviourSet.load(p),
+        "i2s.safetensors": lambda p: load_learner(p),
+        "ae.safetensors": lambda p: load_learner(p).to_bc(),
+        "checkpoint.npz": lambda p: Progress.load(str(p), TrainConfig(source="simple", runs=3)),
+        "checkpoint.json": lambda p: Results.load(str(p), EVAL_CFG),
+        "config.toml": lambda p: load_config(TrainConfig, str(p)),
+    }
+
+
+_ORIGINALS: dict = {}
+
+
+def originals(tmp_path_factory) -> dict:
+    """name -> (valid bytes, loader); made once (not a fixture, so hypothesis does not print it)."""
+    if not _ORIGINALS:
+        folder = tmp_path_factory.mktemp("valid")
+        loaders = _loaders(folder)
+        _ORIGINALS.update({name: ((folder / name).read_bytes(), load) for name, load in loaders.items()})
+    return _ORIGINALS
+
+
+mutation = st.one_of(
+    st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
+    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
+                                        min_size=1, max_size=8)),
+    st.tuples(st.just("replace"), st.binary(max_size=300)),
+    st.tuples(st.just("append"), st.binary(min_size=1, max_size=64)),
+)
+
+
+def mutate(blob: bytes, m) -> bytes:
+    kind, arg = m
+    if kind == "truncate":
+        return blob[: int(arg * len(blob))]
+    if kind == "flip":
+        b = bytearray(blob)
+        for where, bits in arg:
+            b[int(where * len(b))] ^= bits
+        return bytes(b)
+    if kind == "replace":
+        return arg
+    return blob + arg
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(["dataset.npz", "i2s.safetensors", "ae.safetensors", "checkpoint.npz",
+                             "checkpoint.json", "config.toml"]), m=mutation)
+def test_damaged_files_load_or_are_refused_by_name(tmp_path_factory, name, m) -> None:
+    blob, load = originals(tmp_path_factory)[name]
+    p = tmp_path_factory.mktemp("bad") / name
+    p.write_bytes(mutate(blob, m))
+    try:
+        load(p)
+    except UsageError as e:
+        assert "\n" not in str(e) and (name in str(e) or str(p) in str(e) or "config" in str(e)), str(e)
+
+
+def _digest(folder: Path) -> dict:
+    return {str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
+            for f in sorted(folder.rglob("*")) if f.is_file() and f.name != ".lock"}
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "other-settings"])
+def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, damage: str) -> None:
+    """An interrupted evaluation whose checkpoint was damaged: --resume refuses in one line and
+    leaves every file of the folder as it was (the user can still rescue it)."""
+    out = tmp_path / "out"
+    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
+            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
+    assert subprocess.run(args, capture_output=True).returncode == 0
+    (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
+    ck = out / "checkpoint.json"
+    good = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
+    ck.write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
+                   "other-settings": json.dumps(good)}[damage])
+    before = _digest(out)
+    r = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--out", str(out), "--resume", "--quiet"],
+                       capture_output=True, text=True)
+    one_line_error(r, "checkpoint", "another --out")
+    assert _digest(out) == before
