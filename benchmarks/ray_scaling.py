@@ -1,12 +1,14 @@
 """Ray scaling: the same shards of novelty-search runs in this process (one thread) and on a
 private Ray instance with one worker per core, measured side by side in one run.
 
-speedup = Ray evals/s ÷ single-process evals/s; efficiency = speedup ÷ workers. Every
-shard's results are compared too: the two executors must agree run for run.
+speedup = Ray evals/s ÷ single-process (1 thread) evals/s; efficiency = speedup ÷ workers.
+The single process with one thread per core is measured too, for comparison. Every
+shard's results are compared: all three must agree run for run.
 
     python benchmarks/ray_scaling.py [--shards 8] [--runs-per-shard 8] [--max-evals 2000] [--workers N]
 
-Last line: ray_scaling workers=<N> local_evals_per_s=<..> ray_evals_per_s=<..> speedup=<..> efficiency=<..>
+Last line: ray_scaling workers=<N> local_evals_per_s=<..> threads_evals_per_s=<..> ray_evals_per_s=<..>
+speedup=<..> efficiency=<..>
 """
 
 from __future__ import annotations
@@ -46,9 +48,14 @@ def main() -> None:
     p.add_argument("--domain", default="complex")
     a = p.parse_args()
     work = shards(a.shards, a.runs_per_shard, a.max_evals, a.domain)
+    list(LocalExecutor(torch.device("cpu")).map(work[:1]))  # untimed warm-up (imports, first allocations)
+    torch.set_num_threads(a.workers)
+    threads_rate, threaded = measure(LocalExecutor(torch.device("cpu")), work)
+    print(f"this process, {a.workers} threads: {threads_rate:,.0f} evals/s")
     torch.set_num_threads(1)
     local_rate, local = measure(LocalExecutor(torch.device("cpu")), work)
     print(f"this process, 1 thread: {local_rate:,.0f} evals/s")
+    assert threaded == local, "results differ between thread counts"
     ray_ex = RayExecutor(RaySettings(address="local", max_in_flight=a.shards), "cpu")
     try:
         # workers start lazily: one untimed warm-up shard per worker
@@ -59,8 +66,8 @@ def main() -> None:
     assert sharded == local, "Ray and single-process results differ"
     speedup = ray_rate / local_rate
     print(f"Ray, {a.workers} workers: {ray_rate:,.0f} evals/s (results identical run for run)")
-    print(f"ray_scaling workers={a.workers} local_evals_per_s={local_rate:.4g} ray_evals_per_s={ray_rate:.4g} "
-          f"speedup={speedup:.2f} efficiency={speedup / a.workers:.2f}")
+    print(f"ray_scaling workers={a.workers} local_evals_per_s={local_rate:.4g} threads_evals_per_s={threads_rate:.4g} "
+          f"ray_evals_per_s={ray_rate:.4g} speedup={speedup:.2f} efficiency={speedup / a.workers:.2f}")
 
 
 if __name__ == "__main__":

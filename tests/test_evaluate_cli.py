@@ -176,7 +176,8 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
         assert 0 < len(json.loads((out / "checkpoint.json").read_text())["rows"]) < 35
     r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
     assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
-    r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    # the fixture ran with torch's default threads (a thread per core), the resume with one
+    r = script("evaluate.py", "--out", "out", "--resume", "--quiet", "--threads", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     for f in ("per_task.csv", "curves.csv", "table.md"):
         assert (out / f).read_text() == (single / f).read_text(), f

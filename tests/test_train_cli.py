@@ -122,8 +122,9 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
     # settings that differ from the saved ones are refused ...
     r = train("--out", "out", "--resume", "--seed", "7", cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "seed (was 0, now 7)" in r.stderr
-    # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is saved)
-    r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
+    # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is
+    # saved); the fixture ran with torch's default threads (a thread per core), the resume runs with one
+    r = train("--out", "out", "--resume", "--quiet", "--threads", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")

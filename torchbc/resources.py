@@ -17,12 +17,14 @@ from dataclasses import dataclass
 
 from .errors import UsageError
 
-BASE_MB = 700.0  # one train.py / evaluate.py process without its runs (measured 250-600 MB)
+# one train.py / evaluate.py process without its runs: 250-600 MB measured with one thread; the
+# largest measured peaks (README "Memory", torch's default threads, 200-task evaluations) imply ~1.2 GB
+BASE_MB = 1200.0
 # measured slope of peak memory per concurrent run, by kind of domain (the largest of its domains;
 # open domains simulate a 403 x 403 world, forests carry 196,608 SPIRIT features)
 PER_RUN_MB = {(False, False): 5.5, (True, False): 14.0, (False, True): 8.0, (True, True): 23.0}
 MARGIN = 1.5
-DEFAULT_LOAD = 300  # the individuals whose BCs live at once at the paper's settings (100 + 100 + 100 archived)
+DEFAULT_LOAD = 400  # individuals whose BCs live at once at the paper's settings (200 population + 200 archive bound)
 
 
 def per_run_mb(domain: str, search) -> float:
