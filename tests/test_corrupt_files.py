@@ -137,3 +137,17 @@ def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, damage
                        capture_output=True, text=True)
     one_line_error(r, "checkpoint", "another --out")
     assert _digest(out) == before
+
+
+def test_bad_input_on_a_finished_folder_leaves_it_untouched(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
+            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
+    assert subprocess.run(args, capture_output=True).returncode == 0
+    before = _digest(out)
+    for flags, needle in ((["--seed", "5"], "seed (was 0, now 5)"), (["--target", "mars"], "mars"),
+                          (["--ray", "nowhere"], "'nowhere' is not valid"), (["--config", "missing.toml"], "not found")):
+        r = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--out", str(out), "--resume", *flags],
+                           capture_output=True, text=True, cwd=tmp_path)
+        one_line_error(r, needle)
+        assert _digest(out) == before, flags
