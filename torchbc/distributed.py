@@ -166,7 +166,9 @@ class RayExecutor:
             raise
         # a worker sees only the GPUs Ray gave it, so shards name the device without an index
         self.device = "cuda" if dev.type == "cuda" else "cpu"
-        self.local_device = dev if dev.type == "cpu" or torch.cuda.is_available() else torch.device("cpu")
+        # (this process trains the autoencoder: a GPU index it lacks falls back to the CPU, as no CUDA does)
+        local_ok = torch.cuda.is_available() and (dev.index or 0) < torch.cuda.device_count()
+        self.local_device = dev if dev.type == "cpu" or local_ok else torch.device("cpu")
         self._remote = ray.remote(_ray_shard).options(
             num_cpus=settings.cpus_per_shard, num_gpus=settings.gpus_per_shard if dev.type == "cuda" else 0,
             memory=int(shard_mb * 2**20) or None, max_retries=settings.retries, retry_exceptions=False)

@@ -206,7 +206,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     shards = [Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", search, cfg.seed)
               for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
-    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1 if prog.done else None)
+    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
     bar = tqdm(total=cfg.runs, initial=prog.done, unit="run", desc=f"source runs ({cfg.source})", disable=quiet)
     bar.set_postfix(successes=prog.successes)
     finished: dict[int, list] = {}
@@ -225,7 +225,8 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
                 now = time.perf_counter()
                 prog.elapsed += now - t_last
                 t_last = now
-                prog.save(os.path.join(out, CHECKPOINT))
+                # TensorBoard first, then the checkpoint: a kill between the two leaves logged steps
+                # past the checkpoint, which the resume's purge_step drops; never a checkpointed run unlogged
                 succ = sum(r[1] for r in prog.rows[:before])
                 for i, r in enumerate(results):
                     succ += r.solved
@@ -234,6 +235,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
                     writer.add_scalar("collect/behaviours", 2 * succ, step)
                     writer.add_scalar("collect/success_rate", succ / step, step)
                 writer.flush()
+                prog.save(os.path.join(out, CHECKPOINT))
                 bar.set_postfix(successes=prog.successes)
     finally:
         bar.close()

@@ -16,6 +16,7 @@ shuffling use their own generators; no global random state is touched).
 
 from __future__ import annotations
 
+import copy
 from numbers import Integral, Real
 from typing import Any
 
@@ -215,7 +216,9 @@ class EncoderBC(BC):
 
     def _to(self, device: torch.device) -> None:
         if device != self._device:
-            self.encoder = self.encoder.to(device)
+            # a copy: nn.Module.to moves in place, and the encoder is the learner's `encoder_`,
+            # which transform(), reconstruction_error() and the next to_bc() expect on the CPU
+            self.encoder = copy.deepcopy(self.encoder).to(device)
             self.lut = self.lut.to(device)
             self._device = device
 
