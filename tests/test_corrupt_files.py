@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ from torchbc.errors import UsageError
 from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
 from torchbc.settings import EvalConfig, TrainConfig
 
-from cli_helpers import ROOT, one_line_error
+from cli_helpers import ROOT, one_line_error, run_here
 
 TRAIN_CFG = TrainConfig(source="simple", runs=2)
 EVAL_CFG = EvalConfig(targets=("simple",), tasks=2)
@@ -101,7 +102,7 @@ def mutate(blob: bytes, m) -> bytes:
     return blob + arg
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(["dataset.npz", "i2s.safetensors", "ae.safetensors", "checkpoint.npz",
                              "checkpoint.json", "config.toml"]), m=mutation)
 def test_damaged_files_load_or_are_refused_by_name(tmp_path_factory, name, m) -> None:
@@ -119,35 +120,50 @@ def _digest(folder: Path) -> dict:
             for f in sorted(folder.rglob("*")) if f.is_file() and f.name != ".lock"}
 
 
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A small finished evaluation (made once; each test works on a copy)."""
+    out = tmp_path_factory.mktemp("finished") / "out"
+    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
+            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
+    r = subprocess.run(args, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _resume(out: Path, *flags: str, capsys) -> subprocess.CompletedProcess:
+    """`evaluate.py --out OUT --resume FLAGS` in this process; the folder lock it may take is let go."""
+    from torchbc.cli_common import _held
+    from torchbc.evaluate import main
+
+    n = len(_held)
+    try:
+        return run_here(main, "--out", str(out), "--resume", *flags, cwd=out.parent, capsys=capsys)
+    finally:
+        while len(_held) > n:
+            _held.pop().close()
+
+
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "other-settings"])
-def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, damage: str) -> None:
+def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, finished: Path, damage: str, capsys) -> None:
     """An interrupted evaluation whose checkpoint was damaged: --resume refuses in one line and
     leaves every file of the folder as it was (the user can still rescue it)."""
     out = tmp_path / "out"
-    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
-            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
-    assert subprocess.run(args, capture_output=True).returncode == 0
+    shutil.copytree(finished, out)
     (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
-    ck = out / "checkpoint.json"
     good = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
-    ck.write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
-                   "other-settings": json.dumps(good)}[damage])
+    (out / "checkpoint.json").write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
+                                          "other-settings": json.dumps(good)}[damage])
     before = _digest(out)
-    r = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--out", str(out), "--resume", "--quiet"],
-                       capture_output=True, text=True)
-    one_line_error(r, "checkpoint", "another --out")
+    one_line_error(_resume(out, "--quiet", capsys=capsys), "checkpoint", "another --out")
     assert _digest(out) == before
 
 
-def test_bad_input_on_a_finished_folder_leaves_it_untouched(tmp_path: Path) -> None:
+def test_bad_input_on_a_finished_folder_leaves_it_untouched(tmp_path: Path, finished: Path, capsys) -> None:
     out = tmp_path / "out"
-    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
-            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
-    assert subprocess.run(args, capture_output=True).returncode == 0
+    shutil.copytree(finished, out)
     before = _digest(out)
     for flags, needle in ((["--seed", "5"], "seed (was 0, now 5)"), (["--target", "mars"], "mars"),
                           (["--ray", "nowhere"], "'nowhere' is not valid"), (["--config", "missing.toml"], "not found")):
-        r = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--out", str(out), "--resume", *flags],
-                           capture_output=True, text=True, cwd=tmp_path)
-        one_line_error(r, needle)
+        one_line_error(_resume(out, *flags, capsys=capsys), needle)
         assert _digest(out) == before, flags

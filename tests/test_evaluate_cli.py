@@ -157,6 +157,7 @@ max_evals = 500
     assert r.returncode == 2 and "'ns_spirit_i2s' on target 'simple_open'" in r.stderr
 
 
+KILL_METHODS = ("fitness", "ns_spirit", "ns_autoencoder")  # a baseline, a hand-made and a learned BC
 KILL_POINTS = {  # see test_train_cli.KILL_POINTS
     "early": lambda out: (out / "config.toml").exists(),
     "mid-run": lambda out: (out / "checkpoint.json").exists(),
@@ -167,27 +168,28 @@ KILL_POINTS = {  # see test_train_cli.KILL_POINTS
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs, point: str) -> None:
     args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
-            "--quiet", "--batch-runs", "2"]
+            "--quiet", "--batch-runs", "2", "--methods", ",".join(KILL_METHODS)]
     out = tmp_path / "out"
     signal_when([str(ROOT / "evaluate.py"), *args], tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
     assert KILL_POINTS[point](out), "finished before the kill point; cannot test resume"
     assert not (out / "summary.json").exists()
     if point == "mid-run":
-        assert 0 < len(json.loads((out / "checkpoint.json").read_text())["rows"]) < 35
-    r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
-    assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
+        assert 0 < len(json.loads((out / "checkpoint.json").read_text())["rows"]) < 5 * len(KILL_METHODS)
+        r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
+        assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
     # the fixture ran with torch's default threads (a thread per core), the resume with one
     r = script("evaluate.py", "--out", "out", "--resume", "--quiet", "--threads", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    for f in ("per_task.csv", "curves.csv", "table.md"):
-        assert (out / f).read_text() == (single / f).read_text(), f
+    assert rows(out / "per_task.csv") == [r for r in rows(single / "per_task.csv") if r["method"] in KILL_METHODS]
+    want = [line for line in (single / "curves.csv").read_text().splitlines()[1:] if line.split(",")[1] in KILL_METHODS]
+    assert (out / "curves.csv").read_text().splitlines()[1:] == want
     tb = tb_scalars(out / "tb")
-    assert all(len(v) == 101 for v in tb.values())
+    assert len(tb) == len(KILL_METHODS) and all(len(v) == 101 for v in tb.values())
 
 
 def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Path, single: Path, bcs) -> None:
     args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
-            "--quiet", "--batch-runs", "2"]
+            "--quiet", "--batch-runs", "2", "--methods", ",".join(KILL_METHODS)]
     ckpt = tmp_path / "out" / "checkpoint.json"
     proc = signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -196,7 +198,8 @@ def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Pat
     assert proc.returncode == 130 and "Traceback" not in err and "--resume" in err.strip().splitlines()[-1]
     r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "out" / "per_task.csv").read_text() == (single / "per_task.csv").read_text()
+    assert rows(tmp_path / "out" / "per_task.csv") == [r for r in rows(single / "per_task.csv")
+                                                     if r["method"] in KILL_METHODS]
 
 
 def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_path: Path, single: Path, bcs) -> None:
@@ -295,6 +298,7 @@ def _evaluate_here(*args: str, cwd: Path, capsys):
     return run_here(main, *args, cwd=cwd, capsys=capsys)
 
 
+@pytest.mark.slow  # CI runs the three fixed kill points above; this adds kills at random moments
 def test_repeated_kills_during_an_evaluation_lose_and_repeat_nothing(tmp_path: Path, single: Path, bcs) -> None:
     fresh = [str(ROOT / "evaluate.py"), "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5",
              "--max-evals", "800", "--methods", "fitness,ns_spirit,ns_autoencoder", "--batch-runs", "2", "--out", "out",

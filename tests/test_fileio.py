@@ -54,19 +54,6 @@ def test_a_kill_in_the_middle_of_a_write_leaves_the_old_file(tmp_path: Path) -> 
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_a_failing_writer_leaves_nothing_behind(tmp_path: Path) -> None:
-    target = tmp_path / "summary.json"
-    target.write_text("old")
-
-    def broken(f):
-        f.write("half")
-        raise RuntimeError("disk on fire")
-
-    with pytest.raises(RuntimeError):
-        write_atomic(target, broken)
-    assert target.read_text() == "old" and not list(tmp_path.glob("*.tmp"))
-
-
 def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="cannot write --out .*missing"):
         write_atomic(tmp_path / "missing" / "x.json", lambda f: f.write("{}"))

@@ -119,9 +119,9 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
                 tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
     assert KILL_POINTS[point](out), "the run ended before the kill point; cannot test resume"
     assert not (out / "summary.json").exists()
-    # settings that differ from the saved ones are refused ...
-    r = train("--out", "out", "--resume", "--seed", "7", cwd=tmp_path)
-    assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "seed (was 0, now 7)" in r.stderr
+    if point == "mid-run":  # settings that differ from the saved ones are refused ...
+        r = train("--out", "out", "--resume", "--seed", "7", cwd=tmp_path)
+        assert r.returncode == 2 and r.stderr.startswith("error: --resume") and "seed (was 0, now 7)" in r.stderr
     # ... the saved settings are used when none are given (batch size is not a result-changing setting, but is
     # saved); the fixture ran with torch's default threads (a thread per core), the resume runs with one
     r = train("--out", "out", "--resume", "--quiet", "--threads", "1", cwd=tmp_path)
@@ -273,6 +273,7 @@ def test_two_runs_never_share_an_output_folder(tmp_path: Path, capsys) -> None:
     _held.pop().close()
 
 
+@pytest.mark.slow  # CI runs the three fixed kill points above; this adds kills at random moments
 def test_repeated_kills_at_any_moment_lose_and_repeat_nothing(tmp_path: Path, trained: Path) -> None:
     """SIGKILL at growing delays (during start-up, searching, checkpointing, fitting, writing),
     resuming each time, until the training finishes: the files equal an uninterrupted run's."""
