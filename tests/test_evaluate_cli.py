@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from torchbc.tasks import TEST, TRAIN
 
@@ -239,6 +240,8 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
         (["--test-seeds", "5:2"], ["--test-seeds '5:2' is empty"]),
         (["--test-seeds", "0:2000000"], ["goes past the test range"]),
         (["--bcs", "nowhere"], ["--bcs 'nowhere' is not a folder"]),
+        pytest.param(["--device", "cuda", "--methods", "fitness"], ["--device 'cuda': CUDA is not available"],
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
 )
 def test_bad_arguments(tmp_path: Path, capsys, args, needles) -> None:

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from cli_helpers import one_line_error, run_script
+from cli_helpers import one_line_error, run_here, run_script
 from ray_cluster import without_modules
 
 
@@ -20,9 +20,11 @@ def test_ray_flag_without_ray_installed_says_how_to_install(tmp_path):
 
 
 @pytest.mark.parametrize("address", ["nonsense", "host:port", "127.0.0.1:0", "127.0.0.1:99999", "ray://", "a b:1"])
-def test_malformed_ray_address(tmp_path, address):
-    r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--ray", address, "--out", str(tmp_path / "o"),
-                   cwd=tmp_path)
+def test_malformed_ray_address(tmp_path, address, capsys):
+    from torchbc.evaluate import main
+
+    r = run_here(main, "--target", "simple", "--tasks", "2", "--ray", address, "--out", str(tmp_path / "o"),
+                 cwd=tmp_path, capsys=capsys)
     one_line_error(r, repr(address), "allowed:")
     assert not (tmp_path / "o").exists()
 

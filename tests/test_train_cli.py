@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from torchbc.dataset import BehaviourSet
 from torchbc.learners import load_learner
@@ -195,6 +196,8 @@ def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> 
         (["--source", "complex_open_forest", "--runs", "100000", "--batch-runs", "100000"],
          ["--batch-runs 100000 on 'complex_open_forest' needs about", "would fit"]),
         (["--ray", "localhost"], ["ray address 'localhost' is not valid", "HOST:PORT"]),
+        pytest.param(["--device", "cuda"], ["--device 'cuda': CUDA is not available"],
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
 )
 def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, args, needles, capsys) -> None:
