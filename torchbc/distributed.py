@@ -297,6 +297,12 @@ def make_executor(settings: Any, device: str, need: Any = None) -> "LocalExecuto
         dev = pick_device(device)
         if need is not None and dev.type == "cpu":
             check_fits(need, available_mb())
+        elif need is not None:  # the runs' tensors live on the GPU: check its free memory (not run on a GPU yet)
+            try:
+                free = torch.cuda.mem_get_info(dev)[0] / 2**20
+            except (RuntimeError, AttributeError):
+                free = None
+            check_fits(need, free, where=f"the GPU {dev}")
         return LocalExecutor(dev)
     return RayExecutor(settings, device, need.total_mb if need is not None else 0.0)
 
