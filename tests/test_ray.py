@@ -167,3 +167,38 @@ def test_cluster_without_torchbc_on_the_workers(tmp_path):
         bare.stop()
     one_line_error(r, "cannot import torchbc", "install torchbc on every node")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_port_that_is_not_ray_gives_up_after_the_connect_timeout(tmp_path):
+    """Something listens (so the TCP check passes) but never speaks Ray: the watchdog ends the
+    wait after ray.connect_timeout_s with one line, before anything is written."""
+    import socket
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(16)
+    server.settimeout(0.5)
+    held, stop = [], threading.Event()
+
+    def accept() -> None:
+        while not stop.is_set():
+            try:
+                held.append(server.accept()[0])
+            except OSError:
+                pass
+
+    threading.Thread(target=accept, daemon=True).start()
+    cfg = tmp_path / "ray.toml"
+    cfg.write_text(f'[ray]\naddress = "127.0.0.1:{server.getsockname()[1]}"\nconnect_timeout_s = 3.0\n')
+    try:
+        t0 = time.time()
+        r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--config", str(cfg),
+                       "--out", str(tmp_path / "o"), cwd=tmp_path, env={**os.environ, "RAY_AUTH_MODE": "disabled"})
+    finally:
+        stop.set()
+        server.close()
+        for c in held:
+            c.close()
+    one_line_error(r, "did not accept this process within 3 s")
+    assert time.time() - t0 < 60 and not (tmp_path / "o").exists()
