@@ -22,7 +22,9 @@ from typing import Any, Iterator, Sequence
 
 import torch
 
+from .cli_common import parse_device, pick_device
 from .errors import UsageError
+from .resources import available_mb, check_fits
 from .search import RunResult, SearchConfig, run_search
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
@@ -142,22 +144,15 @@ class RayExecutor:
         self.ray = ray
         self.settings = settings
         address = settings.address
-        try:
-            dev = torch.device(device)
-        except (RuntimeError, TypeError):
-            raise UsageError(f"--device {device!r} is not a device; allowed: cpu, cuda, cuda:N") from None
-        if dev.type not in ("cpu", "cuda"):
-            raise UsageError(f"--device {device!r} is not supported; allowed: cpu, cuda, cuda:N")
+        dev = parse_device(device)  # the cluster's GPUs are checked below, not this machine's
         self.started = False
-        if ray.is_initialized():
-            pass
-        elif address == "local":
-            self._init(address="local", num_cpus=os.cpu_count() or 1)
-            self.started = True
-        else:
-            if address != "auto":
-                check_reachable(address)
-            self._init(address=address)
+        if not ray.is_initialized():
+            if address == "local":
+                self._init(address="local", num_cpus=os.cpu_count() or 1)
+            else:
+                if address != "auto":
+                    check_reachable(address)
+                self._init(address=address)
             self.started = True
         try:
             self._check_cluster(dev)
@@ -290,8 +285,6 @@ def make_executor(settings: Any, device: str, need: Any = None) -> "LocalExecuto
     need: the memory estimate of one batch (torchbc.resources.Estimate): checked against
     this machine's available memory, or asked of Ray for every shard.
     """
-    from .cli_common import pick_device
-    from .resources import available_mb, check_fits
 
     if not settings.enabled:
         dev = pick_device(device)
