@@ -2,7 +2,7 @@
 
 import sys
 
-from torchbc.evaluate import main
+from torchbc.experiment.evaluate import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -2,7 +2,7 @@
 
 import sys
 
-from torchbc.train import main
+from torchbc.experiment.train import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -19,10 +19,10 @@ import time
 
 import torch
 
-from torchbc.distributed import LocalExecutor, RayExecutor, Shard
-from torchbc.search import SearchConfig
-from torchbc.settings import RaySettings
-from torchbc.tasks import TEST
+from torchbc.experiment.distributed import LocalExecutor, RayExecutor, Shard
+from torchbc.core.search import SearchConfig
+from torchbc.experiment.settings import RaySettings
+from torchbc.experiment.tasks import TEST
 
 
 def shards(n: int, per: int, max_evals: int, domain: str) -> list[Shard]:

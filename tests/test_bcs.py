@@ -1,4 +1,4 @@
-"""Behaviour characterizations (torchbc.bcs) against plain numpy references.
+"""Behaviour characterizations (torchbc.core.bcs) against plain numpy references.
 
 Episodes come from the real simulator (random table policies in `complex` and
 `simple_open_forest` mazes) and, to cover early ends and padding, from synthetic
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchbc.bcs import (
+from torchbc.core.bcs import (
     BC,
     BCS,
     ActionHistoryBC,
@@ -29,7 +29,7 @@ from torchbc.bcs import (
 )
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.sim import Episodes, TablePolicy, World, rollout
+from torchbc.core.sim import Episodes, TablePolicy, World, rollout
 
 DOMAINS = ["complex", "simple_open_forest"]
 N_TASKS = 3

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from cli_helpers import one_line_error, run_here
 from torchbc.maze import DOMAINS
-from torchbc.settings import METHODS
+from torchbc.experiment.settings import METHODS
 
 text = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), min_size=0, max_size=12)
 bad_int = st.one_of(st.integers(max_value=0).map(str), text.filter(lambda t: not t.strip().lstrip("-").isdigit()))
@@ -62,8 +62,8 @@ toml_value = st.one_of(st.integers(-5, 5), st.text(max_size=5), st.booleans(), s
                             "learners.i2s.lam", "learners.autoencoder.hidden", "source", "batch_runs", "seed"]),
        value=toml_value)
 def test_train_configs_with_wrong_values_are_refused_by_key(tmp_path: Path, capsys, key: str, value) -> None:
-    from torchbc.config import _toml_value
-    from torchbc.train import main
+    from torchbc.experiment.config import _toml_value
+    from torchbc.experiment.train import main
 
     section, _, name = key.rpartition(".")
     body = (f"[{section}]\n" if section else "") + f"{name} = {_toml_value(value)}\n"

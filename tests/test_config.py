@@ -1,4 +1,4 @@
-"""TOML -> typed dataclass configs (torchbc.config): defaults, files, overrides,
+"""TOML -> typed dataclass configs (torchbc.experiment.config): defaults, files, overrides,
 one-line errors that name the dotted key, and round trips through dicts, TOML
 text and the config hash.
 """
@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from torchbc.config import config_hash, dump_toml, from_dict, load_config, load_toml, to_dict
+from torchbc.experiment.config import config_hash, dump_toml, from_dict, load_config, load_toml, to_dict
 from torchbc.errors import UsageError
 
 
@@ -262,7 +262,7 @@ def test_read_error_is_a_usage_error(tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr("torchbc.config.open", refuse, raising=False)
+    monkeypatch.setattr("torchbc.experiment.config.open", refuse, raising=False)
     assert error(load_toml, path) == f"cannot read config file {path!r}: Permission denied"
 
 

@@ -1,4 +1,4 @@
-"""DNN controllers (torchbc.controllers, SPEC §3): the batched policy against the
+"""DNN controllers (torchbc.core.controllers, SPEC §3): the batched policy against the
 plain-Python oracle `reference_action`, and the properties of the mutation operator.
 """
 
@@ -11,7 +11,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.controllers import (
+from torchbc.core.controllers import (
     N_SCALAR_DRAWS,
     DNNConfig,
     DNNPolicy,
@@ -23,7 +23,7 @@ from torchbc.controllers import (
 )
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.sim import World, rollout
+from torchbc.core.sim import World, rollout
 
 # Mutation rates well above SPEC's so that a few rounds give rich topologies.
 WILD = dict(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1, p_weight=0.5, weight_step=2.0)

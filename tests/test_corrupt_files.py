@@ -18,11 +18,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.config import load_config
-from torchbc.dataset import BehaviourSet
+from torchbc.experiment.config import load_config
+from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
-from torchbc.settings import EvalConfig, TrainConfig
+from torchbc.experiment.settings import EvalConfig, TrainConfig
 
 from cli_helpers import ROOT, one_line_error, run_here
 
@@ -40,8 +40,8 @@ def _dataset() -> BehaviourSet:
 
 def _loaders(folder: Path) -> dict:
     """name -> (a valid file's bytes, a function loading a file of that kind)."""
-    from torchbc.evaluate import Results
-    from torchbc.train import Progress
+    from torchbc.experiment.evaluate import Results
+    from torchbc.experiment.train import Progress
 
     d = _dataset()
     d.save(folder / "dataset.npz")
@@ -133,8 +133,8 @@ def finished(tmp_path_factory) -> Path:
 
 def _resume(out: Path, *flags: str, capsys) -> subprocess.CompletedProcess:
     """`evaluate.py --out OUT --resume FLAGS` in this process; the folder lock it may take is let go."""
-    from torchbc.cli_common import _held
-    from torchbc.evaluate import main
+    from torchbc.cli.common import _held
+    from torchbc.experiment.evaluate import main
 
     n = len(_held)
     try:
@@ -151,7 +151,7 @@ def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, finish
     out = tmp_path / "out"
     shutil.copytree(finished, out)
     (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
-    good = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
+    good = {"format": "torchbc.experiment.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
     (out / "checkpoint.json").write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
                                           "other-settings": json.dumps(good)}[damage])
     before = _digest(out)

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_random_draws_are_the_cpus() -> None:
-    from torchbc.random import RunRandom
+    from torchbc.rng import RunRandom
 
     a, b = RunRandom([1, 2, 3], "cpu"), RunRandom([1, 2, 3], "cuda")
     for shape in ((4,), (2, 5)):
@@ -33,9 +33,9 @@ def test_random_draws_are_the_cpus() -> None:
 
 @pytest.mark.parametrize("bc", ["xy", "action_history", "spirit", "i2s", "autoencoder"])
 def test_every_bc_searches_on_cuda(bc: str) -> None:
-    from torchbc.dataset import BehaviourSet
+    from torchbc.learners.dataset import BehaviourSet
     from torchbc.learners import I2S, SpiritAutoencoder
-    from torchbc.search import SearchConfig, run_search
+    from torchbc.core.search import SearchConfig, run_search
 
     cfg = SearchConfig(max_evals=600)
     learner = None
@@ -55,7 +55,7 @@ def test_every_bc_searches_on_cuda(bc: str) -> None:
 
 
 def test_fitness_search_agrees_with_the_cpu_in_distribution() -> None:
-    from torchbc.search import SearchConfig, run_search
+    from torchbc.core.search import SearchConfig, run_search
 
     seeds = list(range(100, 116))
     cfg = SearchConfig(max_evals=2000)

@@ -1,4 +1,4 @@
-"""Percent-solved curves and paired tests (torchbc.curves) against direct computations."""
+"""Percent-solved curves and paired tests (torchbc.analysis.curves) against direct computations."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from torchbc.curves import eval_grid, mcnemar, solved_curve, summary_stats
+from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_stats
 from torchbc.errors import UsageError
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchbc.tasks import TEST, TRAIN
+from torchbc.experiment.tasks import TEST, TRAIN
 
 from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint, signal_when
 
@@ -83,9 +83,9 @@ def test_a_run_that_cannot_fit_in_memory_is_refused_up_front(tmp_path: Path, cap
 
 
 def test_measured_peak_memory_stays_within_the_estimate(single: Path) -> None:
-    from torchbc.config import from_dict, load_toml
-    from torchbc.resources import estimate
-    from torchbc.settings import EvalConfig
+    from torchbc.experiment.config import from_dict, load_toml
+    from torchbc.experiment.resources import estimate
+    from torchbc.experiment.settings import EvalConfig
 
     cfg = from_dict(EvalConfig, load_toml(single / "config.toml"))
     peak = json.loads((single / "summary.json").read_text())["peak_rss_mb"]
@@ -296,7 +296,7 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
 
 
 def _evaluate_here(*args: str, cwd: Path, capsys):
-    from torchbc.evaluate import main
+    from torchbc.experiment.evaluate import main
 
     return run_here(main, *args, cwd=cwd, capsys=capsys)
 

@@ -1,4 +1,4 @@
-"""Tests of torchbc.figures: feature decoding (SPEC §2, §5), greedy reading, Figures 4 and 5."""
+"""Tests of torchbc.analysis.figures: feature decoding (SPEC §2, §5), greedy reading, Figures 4 and 5."""
 
 from __future__ import annotations
 

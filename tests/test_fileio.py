@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from torchbc.cli_common import _held, prepare_out
+from torchbc.cli.common import _held, prepare_out
 from torchbc.errors import UsageError
 from torchbc.fileio import read_csv, write_atomic, write_csv
 
@@ -63,8 +63,8 @@ def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
 
 
 def test_memory_estimate_names_the_batch_size_that_would_fit() -> None:
-    from torchbc.resources import check_fits, estimate
-    from torchbc.settings import SearchSettings
+    from torchbc.experiment.resources import check_fits, estimate
+    from torchbc.experiment.settings import SearchSettings
 
     est = estimate(["complex_open_forest"], SearchSettings(), batch_runs=1000, total_runs=5000)
     assert est.runs == 1000 and est.total_mb > 20_000
@@ -80,7 +80,7 @@ def test_memory_estimate_names_the_batch_size_that_would_fit() -> None:
 
 
 def test_available_memory_is_read_from_this_machine() -> None:
-    from torchbc.resources import available_mb
+    from torchbc.experiment.resources import available_mb
 
     mb = available_mb()
     assert mb is None or 16 < mb < 2**30

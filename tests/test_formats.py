@@ -10,11 +10,11 @@ import pickle
 import numpy as np
 import pytest
 
-from torchbc.dataset import BehaviourSet
+from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.fileio import load_npz, save_npz
 from torchbc.learners import I2S, load_learner, save_learner
-from torchbc.settings import EvalConfig, TrainConfig
+from torchbc.experiment.settings import EvalConfig, TrainConfig
 
 
 def dataset() -> BehaviourSet:
@@ -50,8 +50,8 @@ def test_learned_bc_of_another_version_is_refused(tmp_path) -> None:
 
 
 def test_checkpoints_of_another_version_are_refused(tmp_path) -> None:
-    from torchbc.evaluate import Results
-    from torchbc.train import Progress
+    from torchbc.experiment.evaluate import Results
+    from torchbc.experiment.train import Progress
 
     cfg = TrainConfig(source="simple", runs=2)
     prog = Progress(cfg)
@@ -79,8 +79,8 @@ class Boom:
 
 
 def test_no_loader_runs_a_pickle_payload(tmp_path) -> None:
-    from torchbc.evaluate import Results
-    from torchbc.train import Progress
+    from torchbc.experiment.evaluate import Results
+    from torchbc.experiment.train import Progress
 
     marker = tmp_path / "pwned"
     payload = pickle.dumps(Boom(str(marker)))

@@ -16,13 +16,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
-from torchbc.bcs import spirit_vectors
-from torchbc.dataset import BehaviourSet
+from torchbc.core.bcs import spirit_vectors
+from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner
 from torchbc.maze import get_domain
-from torchbc.search import SearchConfig, run_search
-from torchbc.sim import TablePolicy, World, rollout
+from torchbc.core.search import SearchConfig, run_search
+from torchbc.core.sim import TablePolicy, World, rollout
 
 # --------------------------------------------------------------------------- scikit-learn checks
 

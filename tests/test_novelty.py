@@ -1,4 +1,4 @@
-"""kNN novelty and the archive (torchbc.novelty) against scikit-learn and a one-at-a-time reference."""
+"""kNN novelty and the archive (torchbc.core.novelty) against scikit-learn and a one-at-a-time reference."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.neighbors import NearestNeighbors
 
-from torchbc.bcs import pairwise_euclidean, pairwise_hamming
+from torchbc.core.bcs import pairwise_euclidean, pairwise_hamming
 from torchbc.errors import UsageError
-from torchbc.novelty import Archive, knn_novelty
+from torchbc.core.novelty import Archive, knn_novelty
 
 # --------------------------------------------------------------------------- knn novelty
 

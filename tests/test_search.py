@@ -1,4 +1,4 @@
-"""Batched search (torchbc.search, SPEC §3-4): sanity against random search,
+"""Batched search (torchbc.core.search, SPEC §3-4): sanity against random search,
 determinism and batch independence, the RunResult contract, and input checks.
 """
 
@@ -13,7 +13,7 @@ import torch
 
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.search import RunResult, SearchConfig, run_search
+from torchbc.core.search import RunResult, SearchConfig, run_search
 
 SMALL = SearchConfig(max_evals=1500)
 # A mix of runs that succeed early (8: within generation 0), later, or never (measured).
@@ -223,7 +223,7 @@ def test_search_config_rejects_bad_values(kwargs: dict) -> None:
     ],
 )
 def test_run_search_rejects_bad_input_before_compute(call: dict, monkeypatch) -> None:
-    import torchbc.search as search
+    import torchbc.core.search as search
 
     def boom(*a, **k):
         raise AssertionError("computed before checking its input")

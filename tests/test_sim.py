@@ -1,4 +1,4 @@
-"""The batched simulator (torchbc.sim.rollout) against the per-agent reference oracle.
+"""The batched simulator (torchbc.core.sim.rollout) against the per-agent reference oracle.
 
 Every test compares, agent by agent and step by step, what `rollout` recorded with
 what tests/reference_sim.py (written from SPEC §2, reading mazes only through
@@ -25,7 +25,7 @@ import reference_sim as ref  # noqa: E402
 
 from torchbc.errors import UsageError  # noqa: E402
 from torchbc.maze import DOMAINS, get_domain  # noqa: E402
-from torchbc.sim import Episodes, TablePolicy, World, rollout, sense_table  # noqa: E402
+from torchbc.core.sim import Episodes, TablePolicy, World, rollout, sense_table  # noqa: E402
 
 ALL_DOMAINS = sorted(DOMAINS)
 OPEN_DOMAINS = [d for d in ALL_DOMAINS if DOMAINS[d].open]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchbc.dataset import BehaviourSet
+from torchbc.learners.dataset import BehaviourSet
 from torchbc.learners import load_learner
 
 from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint, signal_when
@@ -253,14 +253,14 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
 
 
 def _train_here(*args: str, cwd: Path, capsys):
-    from torchbc.train import main
+    from torchbc.experiment.train import main
 
     return run_here(main, *args, cwd=cwd, capsys=capsys)
 
 
 def test_two_runs_never_share_an_output_folder(tmp_path: Path, capsys) -> None:
     """While one run holds --out (here: this process, via the same lock), another is refused."""
-    from torchbc.cli_common import _held, prepare_out
+    from torchbc.cli.common import _held, prepare_out
 
     prepare_out(str(tmp_path / "busy"), resume=False, marker="config.toml")
     try:

@@ -17,7 +17,7 @@ from typing import IO, Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 
 def write_atomic(path: "str | os.PathLike", write: Callable[[IO], None], binary: bool = False, what: str = "--out") -> None:

@@ -3,7 +3,7 @@
 Every learner is a scikit-learn transformer fitted on behaviours (rows of SPIRIT
 vectors, `y == 1` for the success set S, anything else for the initial set I):
 `fit(X, y)` returns the learner, `transform(X)` maps behaviours into the learned
-space, and `to_bc()` gives a `torchbc.bcs.BC` that `run_search` uses exactly like
+space, and `to_bc()` gives a `torchbc.core.bcs.BC` that `run_search` uses exactly like
 a hand-made one. `save_learner` / `load_learner` store them as safetensors (no
 code can run when a file is loaded).
 
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import UsageError, check_choice
-from .autoencoder import EncoderBC, SpiritAutoencoder
-from .store import load_learner, save_learner
-from .weights import I2S, XS
+from torchbc.errors import UsageError, check_choice
+from torchbc.learners.autoencoder import EncoderBC, SpiritAutoencoder
+from torchbc.learners.store import load_learner, save_learner
+from torchbc.learners.weights import I2S, XS
 
 LEARNERS: dict[str, type] = {"i2s": I2S, "xs": XS, "autoencoder": SpiritAutoencoder}
 

@@ -29,8 +29,8 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from torch import nn
 from tqdm.auto import tqdm
 
-from ..bcs import BC, SpiritBC, SpiritContext, pairwise_euclidean
-from ..sim import Episodes, World
+from torchbc.core.bcs import BC, SpiritBC, SpiritContext, pairwise_euclidean
+from torchbc.core.sim import Episodes, World
 
 
 def build_network(n_inputs: int, hidden: tuple[int, ...], code_size: int) -> tuple[nn.Sequential, nn.Sequential]:

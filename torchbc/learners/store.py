@@ -17,8 +17,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save as st_save
 
-from ..errors import UsageError
-from ..fileio import write_atomic
+from torchbc.errors import UsageError
+from torchbc.fileio import write_atomic
 
 FORMAT = "torchbc.learner"
 FORMAT_VERSION = 1
@@ -26,7 +26,7 @@ FORMAT_VERSION = 1
 
 def save_learner(est: Any, path: "str | os.PathLike", extra: "dict[str, Any] | None" = None) -> None:
     """Write a fitted learner (and `extra` JSON-able facts, e.g. the source domain) atomically."""
-    from . import SpiritAutoencoder, learner_name
+    from torchbc.learners import SpiritAutoencoder, learner_name
 
     name = learner_name(est)
     params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items()}
@@ -77,8 +77,8 @@ def _open(path: str, what: str) -> tuple[dict, dict[str, torch.Tensor]]:
 
 def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
     """The fitted learner stored at `path`; `.extra_` holds the facts saved with it."""
-    from . import SpiritAutoencoder, make_learner
-    from .autoencoder import build_network
+    from torchbc.learners import SpiritAutoencoder, make_learner
+    from torchbc.learners.autoencoder import build_network
 
     path = os.fspath(path)
     header, t = _open(path, what)

@@ -25,7 +25,7 @@ from sklearn.base import BaseEstimator, TransformerMixin, _fit_context
 from sklearn.utils._param_validation import Interval
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from ..bcs import WeightedBC
+from torchbc.core.bcs import WeightedBC
 
 MAX_LAMBDA = 32.0
 

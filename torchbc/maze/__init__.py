@@ -1,6 +1,6 @@
 """Generative maze domains (SPEC §1): registry, generation, export and rendering."""
 
-from .domains import (
+from torchbc.maze.domains import (
     ACTION_FORWARD,
     ACTION_LEFT,
     ACTION_NAMES,
@@ -13,7 +13,7 @@ from .domains import (
     get_domain,
     register_domain,
 )
-from .generate import FREE, TREE, WALL, Maze, generate_maze, shortest_path_length
+from torchbc.maze.generate import FREE, TREE, WALL, Maze, generate_maze, shortest_path_length
 
 __all__ = [
     "ACTION_FORWARD", "ACTION_LEFT", "ACTION_NAMES", "ACTION_RIGHT", "DOMAINS", "HEADINGS",

@@ -1,6 +1,6 @@
-"""`python -m torchbc.maze`: export, trace and render maze tasks (see `torchbc.maze.cli`)."""
+"""`python -m torchbc.maze`: export, trace and render maze tasks (see `torchbc.cli.maze`)."""
 
-from .cli import main
+from torchbc.cli.maze import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

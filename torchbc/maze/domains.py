@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..errors import UsageError, check_int_range
+from torchbc.errors import UsageError, check_int_range
 
 N_WALL_SENSORS = 6
 N_GOAL_SENSORS = 4
@@ -67,7 +67,7 @@ class Domain:
 
     def task(self, seed: int, max_steps: int = 200) -> "Maze":
         """The task (maze) for `seed`; the same (domain, seed) always gives the same maze."""
-        from .generate import generate_maze
+        from torchbc.maze.generate import generate_maze
 
         return generate_maze(self, seed, max_steps=max_steps)
 
@@ -107,4 +107,4 @@ for _d in (
 ):
     register_domain(_d)
 
-from .generate import Maze  # noqa: E402  (re-exported for type hints)
+from torchbc.maze.generate import Maze  # noqa: E402  (re-exported for type hints)

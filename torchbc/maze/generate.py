@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .._rng import SplitMix64, bernoulli_cells, stable_key
-from ..errors import UsageError, check_int_range
+from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
+from torchbc.errors import UsageError, check_int_range
 
 if TYPE_CHECKING:
-    from .domains import Domain
+    from torchbc.maze.domains import Domain
 
 FREE, WALL, TREE = 0, 1, 2
 START = (0, 0)

@@ -15,8 +15,8 @@ from typing import IO
 
 import numpy as np
 
-from ..errors import UsageError
-from .generate import TREE, WALL, Maze
+from torchbc.errors import UsageError
+from torchbc.maze.generate import TREE, WALL, Maze
 
 FORMATS = {".png": "png", ".svg": "svg", ".pdf": "pdf"}
 MARGIN = 3  # cells of open plane shown around the box of an open maze

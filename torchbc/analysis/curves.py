@@ -14,7 +14,7 @@ import math
 import numpy as np
 from scipy.stats import binomtest
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 
 def eval_grid(max_evals: int, points: int = 101) -> np.ndarray:

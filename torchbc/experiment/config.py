@@ -26,7 +26,7 @@ import types
 from collections.abc import Mapping
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 T = TypeVar("T")
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import (
+from torchbc.cli.common import (
     Parser,
     add_ray_flag,
     add_threads_flag,
@@ -31,23 +31,23 @@ from .cli_common import (
     run_main,
     versions,
 )
-from .cli_common import result_hash as _result_hash
-from .config import dump_toml, to_dict
-from .dataset import BehaviourSet
-from .distributed import log, make_executor
-from .resources import estimate
-from .errors import UsageError
-from .fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
-from .maze import DOMAINS, get_domain
-from .settings import LEARNER_NAMES, TrainConfig
-from .tasks import TRAIN
+from torchbc.cli.common import result_hash as _result_hash
+from torchbc.experiment.config import dump_toml, to_dict
+from torchbc.learners.dataset import BehaviourSet
+from torchbc.experiment.distributed import log, make_executor
+from torchbc.experiment.resources import estimate
+from torchbc.errors import UsageError
+from torchbc.fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
+from torchbc.maze import DOMAINS, get_domain
+from torchbc.experiment.settings import LEARNER_NAMES, TrainConfig
+from torchbc.experiment.tasks import TRAIN
 
 CONFIG = "config.toml"
 CHECKPOINT = "checkpoint.npz"
 SUMMARY = "summary.json"
 RUNS_HEADER = ("task_seed", "solved", "evaluations", "best_fitness")
-CHECKPOINT_FORMAT = "torchbc.train-checkpoint"
-SUMMARY_FORMAT = "torchbc.train"
+CHECKPOINT_FORMAT = "torchbc.experiment.train-checkpoint"
+SUMMARY_FORMAT = "torchbc.experiment.train"
 
 
 def build_parser() -> Parser:
@@ -199,7 +199,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
-    from .distributed import Shard
+    from torchbc.experiment.distributed import Shard
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
     search = cfg.search.config("novelty")
@@ -245,7 +245,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
 
 def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool) -> dict:
     """Fit every configured learner on (I, S) (SPIRIT rows `x`, `y == 1` for S) and save it under bcs/."""
-    from .learners import make_learner, save_learner
+    from torchbc.learners import make_learner, save_learner
 
     os.makedirs(os.path.join(out, "bcs"), exist_ok=True)
     facts = {}
@@ -273,9 +273,9 @@ def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, ou
 
 def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1)."""
-    from .figures import against_greedy_stats, cumulative_weight, figure4, figure5
-    from .learners import I2S, XS
-    from .maze.render import save_figure
+    from torchbc.analysis.figures import against_greedy_stats, cumulative_weight, figure4, figure5
+    from torchbc.learners import I2S, XS
+    from torchbc.maze.render import save_figure
 
     n_sensors = get_domain(cfg.source).n_sensors
     curves, stats = {}, {}

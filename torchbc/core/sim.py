@@ -18,9 +18,9 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 import torch
 
-from .errors import UsageError
-from .maze.domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, HEADING_VECTORS
-from .maze.generate import TREE, WALL, Maze
+from torchbc.errors import UsageError
+from torchbc.maze.domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, HEADING_VECTORS
+from torchbc.maze.generate import TREE, WALL, Maze
 
 PAD_ACTION = 3  # recorded after an episode ends
 PAD_STATE = -1

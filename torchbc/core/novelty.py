@@ -13,7 +13,7 @@ from typing import Callable
 
 import torch
 
-from .errors import UsageError, check_float_range, check_int_range
+from torchbc.errors import UsageError, check_float_range, check_int_range
 
 Distance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """[R, n, D], [R, m, D] -> [R, n, m]: pairwise distances within each run (a BC's `distance`)."""

@@ -28,10 +28,10 @@ from typing import Any, ClassVar
 
 import torch
 
-from .errors import UsageError, check_choice
-from .maze.domains import N_ACTIONS
-from .maze.generate import FREE
-from .sim import Episodes, World
+from torchbc.errors import UsageError, check_choice
+from torchbc.maze.domains import N_ACTIONS
+from torchbc.maze.generate import FREE
+from torchbc.core.sim import Episodes, World
 
 # Up to this many features, Euclidean distances are taken from explicit
 # differences; above it, from one float64 matrix product (see pairwise_euclidean).

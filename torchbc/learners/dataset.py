@@ -17,11 +17,11 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .bcs import spirit_sparse
-from .errors import UsageError
-from .fileio import load_npz, meta_string, save_npz
-from .maze import get_domain
-from .search import RunResult
+from torchbc.core.bcs import spirit_sparse
+from torchbc.errors import UsageError
+from torchbc.fileio import load_npz, meta_string, save_npz
+from torchbc.maze import get_domain
+from torchbc.core.search import RunResult
 
 FORMAT = "torchbc.behaviours"
 FORMAT_VERSION = 1

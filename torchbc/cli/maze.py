@@ -5,7 +5,7 @@ Subcommands:
 - `export`: the tasks of a domain for a half-open seed range, one JSON object a
   line (the keys of `Maze.to_json`).
 - `trace`: one episode of a seeded policy in one task, run through
-  `torchbc.sim.rollout`, with the pose before every action.
+  `torchbc.core.sim.rollout`, with the pose before every action.
 - `render`: a picture of one task (walls, trees, start, goal), optionally with
   a trace's trajectory drawn on it.
 
@@ -24,11 +24,11 @@ import re
 import sys
 from typing import IO, Callable, Iterable, Iterator
 
-from ..cli_common import Parser
-from ..errors import UsageError, check_choice, check_int_range
-from ..fileio import write_atomic
-from .domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, DOMAINS, HEADING_VECTORS, HEADINGS, get_domain
-from .generate import FREE, Maze
+from torchbc.cli.common import Parser
+from torchbc.errors import UsageError, check_choice, check_int_range
+from torchbc.fileio import write_atomic
+from torchbc.maze.domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, DOMAINS, HEADING_VECTORS, HEADINGS, get_domain
+from torchbc.maze.generate import FREE, Maze
 
 PROG = "python -m torchbc.maze"
 MAX_SEED = (1 << 63) - 1
@@ -156,14 +156,14 @@ def replay(maze: Maze, states: list[int], actions: list[int]) -> list[tuple[int,
 
 
 def run_trace(maze: Maze, policy: str = "random", policy_seed: int = 0, max_steps: int = 200) -> dict:
-    """One episode of `policy` in `maze`, through `torchbc.sim.rollout`, as the trace object.
+    """One episode of `policy` in `maze`, through `torchbc.core.sim.rollout`, as the trace object.
 
     The steps' poses are rebuilt from the recorded (state, action) pairs by
     `replay` and checked against the simulator's final cell and success.
     """
     import torch
 
-    from ..sim import World, rollout
+    from torchbc.core.sim import World, rollout
 
     check_choice("policy", policy, list(POLICIES))
     world = World.from_mazes([maze])
@@ -286,7 +286,7 @@ def cmd_trace(args: argparse.Namespace) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> None:
-    from .render import check_format, render_maze, save_figure
+    from torchbc.maze.render import check_format, render_maze, save_figure
 
     domain = get_domain(args.domain)
     seed = parse_seed(args.seed, "--seed")
@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser(
         "trace", formatter_class=fmt, epilog=_domain_help() + f"\n\npolicies: {', '.join(POLICIES)}",
         help="record one episode of a seeded policy",
-        description="Run one episode of a policy in the task (--domain, --seed) through torchbc.sim.rollout\n"
+        description="Run one episode of a policy in the task (--domain, --seed) through torchbc.core.sim.rollout\n"
         "and write {maze, policy, policy_seed, max_steps, steps, final, success} as JSON. Each step is\n"
         "{x, y, heading, state, action}: the pose at which the sensor state was read, before the\n"
         "action (0 left, 1 right, 2 forward). 'random' draws each action uniformly from {0, 1, 2}\n"

@@ -2,7 +2,7 @@
 
 Every field has the paper's value as its default (SPEC §3-7), so an empty
 config is the paper's setting. Unknown keys and wrong types are errors that
-name the key (see `torchbc.config`).
+name the key (see `torchbc.experiment.config`).
 """
 
 from __future__ import annotations
@@ -10,17 +10,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from .errors import UsageError, check_choice, check_float_range, check_int_range
-from .maze import DOMAINS
-from .search import SearchConfig
-from .tasks import TEST, TRAIN
+from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
+from torchbc.maze import DOMAINS
+from torchbc.core.search import SearchConfig
+from torchbc.experiment.tasks import TEST, TRAIN
 
 LEARNER_NAMES = ("i2s", "xs", "autoencoder")
 
 
 @dataclass(frozen=True)
 class SearchSettings:
-    """Novelty/objective search settings (SPEC §3-4); see `torchbc.search.SearchConfig`."""
+    """Novelty/objective search settings (SPEC §3-4); see `torchbc.core.search.SearchConfig`."""
 
     pop_size: int = 100
     n_parents: int = 25

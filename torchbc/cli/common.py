@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 
 class Parser(argparse.ArgumentParser):
@@ -116,7 +116,7 @@ def _lock(path: str) -> None:
 def versions() -> dict:
     import sklearn
 
-    from . import __version__
+    from torchbc import __version__
 
     return {
         "torchbc": __version__,
@@ -138,7 +138,7 @@ def flatten(d: dict, prefix: str = "") -> dict:
 
 def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
     """The settings that determine a run's results: all but `not_results` (scheduling only), flattened."""
-    from .config import to_dict
+    from torchbc.experiment.config import to_dict
 
     return {k: v for k, v in flatten(to_dict(cfg)).items()
             if k not in not_results and not any(k.startswith(n + ".") for n in not_results)}
@@ -152,7 +152,7 @@ def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
 def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
     """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
     and only the `not_results` keys may change."""
-    from .config import from_dict, load_config, load_toml
+    from torchbc.experiment.config import from_dict, load_config, load_toml
 
     saved = os.path.join(args.out, saved_name)
     if args.resume and os.path.isfile(saved):

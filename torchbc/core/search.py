@@ -6,7 +6,7 @@ its first success or when its evaluation budget is spent; finished runs are
 dropped from the batch as soon as they end, so they stop costing compute. A run's results depend only on (seed, task seed), never on
 which other runs share its batch.
 
-    from torchbc.search import SearchConfig, run_search
+    from torchbc.core.search import SearchConfig, run_search
     results = run_search("simple", task_seeds=range(8), method="novelty", bc="xy")
     print(sum(r.solved for r in results), "of", len(results), "solved")
 """
@@ -19,8 +19,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .bcs import BC, BCS, get_bc
-from .controllers import (
+from torchbc.core.bcs import BC, BCS, get_bc
+from torchbc.core.controllers import (
     N_SCALAR_DRAWS,
     DNNConfig,
     DNNPolicy,
@@ -28,11 +28,11 @@ from .controllers import (
     init_genomes,
     mutate,
 )
-from .errors import UsageError, check_choice, check_float_range, check_int_range
-from .maze import Domain, Maze, get_domain
-from .novelty import Archive
-from .random import RunRandom, run_seed
-from .sim import Episodes, World, rollout
+from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
+from torchbc.maze import Domain, Maze, get_domain
+from torchbc.core.novelty import Archive
+from torchbc.rng import RunRandom, run_seed
+from torchbc.core.sim import Episodes, World, rollout
 
 METHODS = ("novelty", "fitness", "random")
 
@@ -147,7 +147,7 @@ def run_search(
 
     domain: a registered domain name (or Domain); task_seeds: one run per seed;
     method: "novelty", "fitness" or "random"; bc: the BC for novelty (a name from
-    torchbc.bcs.BCS or a BC instance; ignored otherwise); config, dnn: settings
+    torchbc.core.bcs.BCS or a BC instance; ignored otherwise); config, dnn: settings
     (defaults: SPEC); seed: the experiment seed (a run's random stream comes from
     (seed, task seed)); mazes: the tasks, if already generated.
     """

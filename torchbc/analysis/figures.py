@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

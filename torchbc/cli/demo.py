@@ -1,4 +1,4 @@
-"""A small tour of what torchbc does today: `python -m torchbc.demo [--out DIR]`.
+"""A small tour of what torchbc does today: `python -m torchbc.cli.demo [--out DIR]`.
 
 Generates tasks of every domain, steps 16,384 random agents through 64 Complex
 mazes with the batched simulator, runs novelty search (SPIRIT BC) on 8 Simple
@@ -15,16 +15,16 @@ import time
 
 import torch
 
-from .errors import UsageError
-from .maze import DOMAINS, get_domain
-from .maze.cli import run_trace, write_atomic
-from .maze.render import render_maze, save_figure
-from .search import run_search
-from .sim import TablePolicy, World, rollout
+from torchbc.errors import UsageError
+from torchbc.maze import DOMAINS, get_domain
+from torchbc.cli.maze import run_trace, write_atomic
+from torchbc.maze.render import render_maze, save_figure
+from torchbc.core.search import run_search
+from torchbc.core.sim import TablePolicy, World, rollout
 
 
 def main(argv: "list[str] | None" = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m torchbc.demo", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m torchbc.cli.demo", description=__doc__)
     ap.add_argument("--out", default="runs/demo", help="folder for the picture and trace (created)")
     ap.add_argument("--tasks", type=int, default=8, help="Simple tasks for the novelty-search demo")
     args = ap.parse_args(argv)

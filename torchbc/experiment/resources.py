@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 # one train.py / evaluate.py process without its runs: 250-600 MB measured with one thread; the
 # largest measured peaks (README "Memory", torch's default threads, 200-task evaluations) imply ~1.2 GB
@@ -29,7 +29,7 @@ DEFAULT_LOAD = 400  # individuals whose BCs live at once at the paper's settings
 
 def per_run_mb(domain: str, search) -> float:
     """Estimated memory of one run of `domain` under `search` (a SearchSettings), with the margin."""
-    from .maze import get_domain
+    from torchbc.maze import get_domain
 
     dom = get_domain(domain)
     family = (dom.open, dom.forest)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .cli_common import (
+from torchbc.cli.common import (
     Parser,
     add_ray_flag,
     add_threads_flag,
@@ -32,17 +32,17 @@ from .cli_common import (
     run_main,
     versions,
 )
-from .cli_common import result_hash as _result_hash
-from .config import dump_toml, from_dict, load_toml, to_dict
-from .curves import eval_grid, mcnemar, solved_curve, summary_stats
-from .distributed import log, make_executor
-from .resources import estimate
-from .errors import UsageError
-from .fileio import read_csv, write_atomic, write_csv, write_json
-from .maze import DOMAINS, get_domain
-from .maze.cli import parse_seed_range
-from .settings import LEARNED, METHODS, PAPER_SOURCES, EvalConfig
-from .tasks import TEST
+from torchbc.cli.common import result_hash as _result_hash
+from torchbc.experiment.config import dump_toml, from_dict, load_toml, to_dict
+from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_stats
+from torchbc.experiment.distributed import log, make_executor
+from torchbc.experiment.resources import estimate
+from torchbc.errors import UsageError
+from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
+from torchbc.maze import DOMAINS, get_domain
+from torchbc.cli.maze import parse_seed_range
+from torchbc.experiment.settings import LEARNED, METHODS, PAPER_SOURCES, EvalConfig
+from torchbc.experiment.tasks import TEST
 
 CONFIG = "config.toml"
 CHECKPOINT = "checkpoint.json"
@@ -72,7 +72,7 @@ class BCFolder:
 
 def load_bc_folder(path: str) -> BCFolder:
     """Read a `train.py` folder: its summary and every learned BC in bcs/ (safetensors; no code runs)."""
-    from .learners import load_learner
+    from torchbc.learners import load_learner
 
     if not os.path.isdir(path):
         raise UsageError(f"--bcs {path!r} is not a folder; allowed: an output folder of train.py")
@@ -84,7 +84,7 @@ def load_bc_folder(path: str) -> BCFolder:
             summary = json.load(f)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UsageError(f"--bcs {path!r}: summary.json is unreadable ({type(e).__name__})") from None
-    if not isinstance(summary, dict) or summary.get("format") != "torchbc.train":
+    if not isinstance(summary, dict) or summary.get("format") != "torchbc.experiment.train":
         raise UsageError(f"--bcs {path!r}: summary.json is not from torchbc's train.py")
     source = summary.get("source")
     if source not in DOMAINS:
@@ -230,7 +230,7 @@ class Results:
 
     def save(self, path: str) -> None:
         rows = [[t, m, s, int(v[0]), v[1]] for (t, m, s), v in self.rows.items()]
-        obj = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": result_hash(self.cfg),
+        obj = {"format": "torchbc.experiment.evaluate-checkpoint", "version": 1, "hash": result_hash(self.cfg),
                "elapsed_s": self.elapsed, "rows": rows}
         write_atomic(path, lambda f: f.write(json.dumps(obj)))
 
@@ -255,9 +255,9 @@ class Results:
         try:
             with open(path, encoding="utf-8") as f:
                 obj = json.load(f)
-            if obj.get("format") == "torchbc.evaluate-checkpoint" and obj.get("version") != 1:
+            if obj.get("format") == "torchbc.experiment.evaluate-checkpoint" and obj.get("version") != 1:
                 raise UsageError(f"checkpoint {path!r} has format version {obj.get('version')!r}; this torchbc reads 1")
-            if obj.get("format") != "torchbc.evaluate-checkpoint" or obj.get("hash") != result_hash(cfg):
+            if obj.get("format") != "torchbc.experiment.evaluate-checkpoint" or obj.get("hash") != result_hash(cfg):
                 raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
             res = cls(cfg)
             res.elapsed = float(obj["elapsed_s"])
@@ -281,7 +281,7 @@ def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: 
     """
     from tqdm.auto import tqdm
 
-    from .distributed import Shard
+    from torchbc.experiment.distributed import Shard
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
     search = {m: cfg.search.config(m) for m in ("fitness", "novelty")}
@@ -338,8 +338,8 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
     """per_task.csv, curves.csv, figure6_<target>.png, TensorBoard curves and summary.json for one target."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from .figures import figure6
-    from .maze.render import save_figure
+    from torchbc.analysis.figures import figure6
+    from torchbc.maze.render import save_figure
 
     os.makedirs(folder, exist_ok=True)
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
@@ -392,7 +392,7 @@ def write_outputs(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results,
                   ran_on: str = "this process") -> dict:
     """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
-    common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
+    common = {"format": "torchbc.experiment.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash(cfg),
               "search_s": round(res.elapsed, 2), "device": str(device), "ran_on": ran_on,
               "peak_rss_mb": peak_rss_mb(), "versions": versions()}
     folders = []
@@ -423,7 +423,7 @@ def read_target(folder: str) -> tuple[dict, dict]:
             s = json.load(f)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UsageError(f"{folder!r} is not a finished evaluation (cannot read summary.json: {type(e).__name__})") from None
-    if not isinstance(s, dict) or s.get("format") != "torchbc.evaluate" or "methods" not in s:
+    if not isinstance(s, dict) or s.get("format") != "torchbc.experiment.evaluate" or "methods" not in s:
         raise UsageError(f"{folder!r}: summary.json is not a single-target evaluate.py summary")
     curves: dict[str, list] = {}
     for r in read_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, "curves"):
@@ -433,8 +433,8 @@ def read_target(folder: str) -> tuple[dict, dict]:
 
 def combine(folders: list[str], out: str) -> dict:
     """One figure (a panel per target, like the paper's Figure 6), table and summary over several evaluations."""
-    from .figures import figure6_panels
-    from .maze.render import save_figure
+    from torchbc.analysis.figures import figure6_panels
+    from torchbc.maze.render import save_figure
 
     loaded = [read_target(f) for f in folders]
     targets = [s["target"] for s, _ in loaded]
@@ -451,7 +451,7 @@ def combine(folders: list[str], out: str) -> dict:
                for s in summaries for label, m in s["methods"].items()])
     table = table_markdown(summaries)
     write_atomic(os.path.join(out, "table.md"), lambda f: f.write(table))
-    summary = {"format": "torchbc.evaluate-combined", "version": 1, "targets": summaries,
+    summary = {"format": "torchbc.experiment.evaluate-combined", "version": 1, "targets": summaries,
                "folders": [os.path.relpath(f, out) for f in folders]}
     write_json(os.path.join(out, SUMMARY), summary)
     return summary

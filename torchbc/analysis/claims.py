@@ -1,8 +1,8 @@
 """Each claim of the paper (SPEC §8) set beside what torchbc measured.
 
-    python -m torchbc.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
+    python -m torchbc.analysis.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
 
-reads a combined evaluation (`python -m torchbc.paper run` or `evaluate.py` over
+reads a combined evaluation (`python -m torchbc.experiment.paper run` or `evaluate.py` over
 several targets) and the `train.py` summary of the Complex source, and writes a
 Markdown table: for every claim, the measured numbers with standard errors, the
 paired test behind the verdict (McNemar's exact test on the same test tasks), and
@@ -19,11 +19,11 @@ import sys
 
 import numpy as np
 
-from .curves import mcnemar
-from .errors import UsageError
-from .evaluate import SUMMARY, read_csv
-from .fileio import write_atomic
-from .settings import PAPER_SOURCES
+from torchbc.analysis.curves import mcnemar
+from torchbc.errors import UsageError
+from torchbc.experiment.evaluate import SUMMARY, read_csv
+from torchbc.fileio import write_atomic
+from torchbc.experiment.settings import PAPER_SOURCES
 
 ALPHA = 0.05
 BASELINES = ("fitness", "ns_xy", "ns_action_history")
@@ -78,7 +78,7 @@ def _cmp(solved: dict, a: str, b: str) -> tuple[dict, str]:
 def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, str]]:
     """(claim, measured, verdict) rows."""
     combined = _load(os.path.join(eval_dir, SUMMARY))
-    if combined.get("format") != "torchbc.evaluate-combined":
+    if combined.get("format") != "torchbc.experiment.evaluate-combined":
         raise UsageError(f"{eval_dir!r} does not hold a combined evaluation (summary.json of several targets)")
     folders = {s["target"]: os.path.join(eval_dir, f) for s, f in zip(combined["targets"], combined["folders"])}
     stats = {s["target"]: s["methods"] for s in combined["targets"]}
@@ -211,7 +211,7 @@ def markdown(rows: list[tuple[str, str, str]]) -> str:
 
 
 def main(argv: "list[str] | None" = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m torchbc.claims", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m torchbc.analysis.claims", description=__doc__.split("\n\n")[0])
     p.add_argument("--eval", required=True, help="a combined evaluation folder")
     p.add_argument("--train", help="the train.py folder of the Complex source (for Figures 4 and 5)")
     p.add_argument("--out", help="write the table here (default: print it)")

@@ -22,10 +22,10 @@ from typing import Any, Iterator, Sequence
 
 import torch
 
-from .cli_common import parse_device, pick_device
-from .errors import UsageError
-from .resources import available_mb, check_fits
-from .search import RunResult, SearchConfig, run_search
+from torchbc.cli.common import parse_device, pick_device
+from torchbc.errors import UsageError
+from torchbc.experiment.resources import available_mb, check_fits
+from torchbc.core.search import RunResult, SearchConfig, run_search
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0
@@ -51,7 +51,7 @@ _mazes: dict = {}  # the last shard's mazes, so the methods of one block of task
 
 def run_shard(shard: Shard, device: "str | torch.device") -> list[RunResult]:
     """The shard's runs (results in seed order), in this process."""
-    from .maze import get_domain
+    from torchbc.maze import get_domain
 
     key = (shard.domain, shard.config.max_steps, shard.seeds)
     if _mazes.get("key") != key:
@@ -188,7 +188,7 @@ class RayExecutor:
             timer.cancel()
 
     def _check_cluster(self, dev: torch.device) -> None:
-        from . import __version__
+        from torchbc import __version__
 
         ray, s = self.ray, self.settings
         res = ray.cluster_resources()
@@ -282,7 +282,7 @@ class RayExecutor:
 def make_executor(settings: Any, device: str, need: Any = None) -> "LocalExecutor | RayExecutor":
     """Where shards run: this process (no address) or the Ray cluster that `settings.address` names.
 
-    need: the memory estimate of one batch (torchbc.resources.Estimate): checked against
+    need: the memory estimate of one batch (torchbc.experiment.resources.Estimate): checked against
     this machine's available memory, or asked of Ray for every shard.
     """
 

@@ -27,10 +27,10 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from .errors import check_float_range, check_int_range
+from torchbc.errors import check_float_range, check_int_range
 
 if TYPE_CHECKING:
-    from .sim import World
+    from torchbc.core.sim import World
 
 
 @dataclass(frozen=True)

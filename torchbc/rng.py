@@ -1,8 +1,15 @@
-"""Counter-based random numbers that are identical on every platform and version.
+"""Every random number torchbc draws comes from here.
 
-Maze generation must give the same maze for the same (domain, seed) everywhere,
-so it uses its own small generator (SplitMix64) keyed by a stable hash, instead
-of a library stream whose algorithm may change between releases.
+Two kinds, both explicit (no global random state is ever touched):
+
+- Maze generation must give the same maze for the same (domain, seed) everywhere,
+  so it uses its own small counter-based generator (SplitMix64) keyed by a stable
+  hash, instead of a library stream whose algorithm may change between releases.
+- Each search run owns a `torch.Generator` seeded from (experiment seed, task
+  seed), and every generation draws the same shapes from it in the same order
+  (design §5), so a run's random numbers never depend on how many other runs
+  share its batch, on their order, or on the device: draws are made on the CPU
+  and moved to the compute device.
 """
 
 from __future__ import annotations
@@ -10,6 +17,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import torch
 
 MASK64 = (1 << 64) - 1
 _GAMMA = 0x9E3779B97F4A7C15
@@ -81,3 +89,39 @@ def bernoulli_cells(key: int, xs: np.ndarray, ys: np.ndarray, p: float) -> np.nd
         return np.ones(np.broadcast(xs, ys).shape, dtype=bool)
     threshold = np.uint64(min(int(p * (1 << 64)), MASK64))
     return hash_cells(key, xs, ys) < threshold
+
+
+# ----------------------------------------------------------------- search streams
+
+
+def run_seed(seed: int, run_id: int) -> int:
+    """The 63-bit generator seed of run `run_id` in an experiment seeded by `seed`."""
+    return stable_key("torchbc-run-v1", seed, run_id) >> 1
+
+
+class RunRandom:
+    """One generator per run; `rand(*shape)` gives float32 [R, *shape] uniforms in [0, 1)."""
+
+    def __init__(self, seeds: "list[int]", device: "str | torch.device" = "cpu") -> None:
+        self.generators = [torch.Generator().manual_seed(s) for s in seeds]
+        self.device = torch.device(device)
+
+    def __len__(self) -> int:
+        return len(self.generators)
+
+    def rand(self, *shape: int) -> torch.Tensor:
+        out = torch.stack([torch.rand(shape, generator=g) for g in self.generators])
+        return out.to(self.device)
+
+    def subset(self, keep: "list[int]") -> "RunRandom":
+        """The streams of runs `keep` (they continue where they are)."""
+        new = RunRandom([], self.device)
+        new.generators = [self.generators[i] for i in keep]
+        return new
+
+    def get_state(self) -> list[torch.Tensor]:
+        return [g.get_state() for g in self.generators]
+
+    def set_state(self, states: list[torch.Tensor]) -> None:
+        for g, s in zip(self.generators, states):
+            g.set_state(s)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .errors import UsageError
+from torchbc.errors import UsageError
 
 
 @dataclass(frozen=True)
