@@ -11,16 +11,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.core.controllers import (
-    N_SCALAR_DRAWS,
-    DNNConfig,
-    DNNPolicy,
-    Genomes,
-    init_genomes,
-    mutate,
-    reference_action,
-    weight_draws,
-)
+from reference_controllers import reference_action
+
+from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
+from torchbc.core.policy import DNNPolicy
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
 from torchbc.core.sim import World, rollout
@@ -32,6 +26,11 @@ PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCh
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def weight_draws(parents: Genomes) -> int:
+    """How many connections a child of `parents` can have: two uniforms are drawn for each."""
+    return int(parents.n_connections().max()) + 2 if len(parents) else 2
 
 
 def draws(gen: torch.Generator, *shape: int) -> torch.Tensor:

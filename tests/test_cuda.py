@@ -35,7 +35,8 @@ def test_random_draws_are_the_cpus() -> None:
 def test_every_bc_searches_on_cuda(bc: str) -> None:
     from torchbc.learners.dataset import BehaviourSet
     from torchbc.learners import I2S, SpiritAutoencoder
-    from torchbc.core.search import SearchConfig, run_search
+    from torchbc.core.run import run_search
+    from torchbc.core.search import SearchConfig
 
     cfg = SearchConfig(max_evals=600)
     learner = None
@@ -55,7 +56,8 @@ def test_every_bc_searches_on_cuda(bc: str) -> None:
 
 
 def test_fitness_search_agrees_with_the_cpu_in_distribution() -> None:
-    from torchbc.core.search import SearchConfig, run_search
+    from torchbc.core.run import run_search
+    from torchbc.core.search import SearchConfig
 
     seeds = list(range(100, 116))
     cfg = SearchConfig(max_evals=2000)

@@ -21,7 +21,8 @@ from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner
 from torchbc.maze import get_domain
-from torchbc.core.search import SearchConfig, run_search
+from torchbc.core.run import run_search
+from torchbc.core.search import SearchConfig
 from torchbc.core.sim import TablePolicy, World, rollout
 
 # --------------------------------------------------------------------------- scikit-learn checks

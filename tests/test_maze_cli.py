@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from torchbc.maze import HEADING_VECTORS, HEADINGS, get_domain
+from torchbc.maze import get_domain
+from torchbc.sensors import HEADING_VECTORS, HEADINGS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EXPORT_KEYS = {"domain", "seed", "walls", "trees", "extent", "start", "heading", "goal", "complexity"}

@@ -13,7 +13,8 @@ import torch
 
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.core.search import RunResult, SearchConfig, run_search
+from torchbc.core.run import run_search
+from torchbc.core.search import RunResult, SearchConfig
 
 SMALL = SearchConfig(max_evals=1500)
 # A mix of runs that succeed early (8: within generation 0), later, or never (measured).
@@ -196,7 +197,6 @@ def test_evaluations_count_up_to_the_successful_individual() -> None:
 @pytest.mark.parametrize(
     "kwargs",
     [
-        dict(method="annealing"),
         dict(k=0),
         dict(pop_size=0),
         dict(max_evals=0),
@@ -223,12 +223,12 @@ def test_search_config_rejects_bad_values(kwargs: dict) -> None:
     ],
 )
 def test_run_search_rejects_bad_input_before_compute(call: dict, monkeypatch) -> None:
-    import torchbc.core.search as search
+    import torchbc.core.run as driver
 
     def boom(*a, **k):
         raise AssertionError("computed before checking its input")
 
-    monkeypatch.setattr(search, "rollout", boom)
+    monkeypatch.setattr(driver, "rollout", boom)
     args = dict(domain="simple", task_seeds=[0, 1], method="novelty", bc="spirit")
     args.update(call)
     with pytest.raises(UsageError):

@@ -118,10 +118,3 @@ class RunRandom:
         new = RunRandom([], self.device)
         new.generators = [self.generators[i] for i in keep]
         return new
-
-    def get_state(self) -> list[torch.Tensor]:
-        return [g.get_state() for g in self.generators]
-
-    def set_state(self, states: list[torch.Tensor]) -> None:
-        for g, s in zip(self.generators, states):
-            g.set_state(s)

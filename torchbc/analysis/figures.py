@@ -26,23 +26,27 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import numpy as np
 
 from torchbc.errors import UsageError
+from torchbc.sensors import (
+    FRONT,
+    GOAL_BIT0,
+    GOAL_NAMES,
+    N_ACTIONS,
+    N_TREE_SENSORS,
+    N_WALL_SENSORS,
+    SENSOR_COUNTS,
+    TREE_BIT0,
+    WALL_BIT0,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-N_ACTIONS = 3
 ACTIONS = ("turn left", "turn right", "forward")
-SENSOR_COUNTS = (10, 16)  # without / with the six tree sensors (SPEC §2)
 
-# Egocentric (dx, dy) of the six local sensors, bit order of SPEC §2: left,
-# front-left, front, front-right, right, back; the agent faces +y.
-LOCAL_NAMES = ("left", "front-left", "front", "front-right", "right", "back")
+# Egocentric (dx, dy) of the six local sensors in bit order (torchbc.sensors.LOCAL_NAMES); the agent faces +y.
 LOCAL_OFFSETS = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (0, -1))
-GOAL_NAMES = ("front", "right", "back", "left")  # bits 6-9
 GOAL_OFFSETS = {"front": (0.0, 2.0), "right": (2.0, 0.0), "back": (0.0, -2.0), "left": (-2.0, 0.0)}
-WALL_BIT0, GOAL_BIT0, TREE_BIT0 = 0, 6, 10
-FRONT = 2  # position of "front" among the local sensors
 
 _WALL = (0.55, 0.55, 0.57)
 _TREE = (0.2, 0.6, 0.25)
@@ -81,9 +85,9 @@ def decode_feature(index: int, n_sensors: int) -> dict:
     index = int(index)
     state, action = divmod(index, N_ACTIONS)
     bit = lambda i: bool((state >> i) & 1)  # noqa: E731
-    walls = tuple(bit(WALL_BIT0 + i) for i in range(6))
+    walls = tuple(bit(WALL_BIT0 + i) for i in range(N_WALL_SENSORS))
     goals = [name for i, name in enumerate(GOAL_NAMES) if bit(GOAL_BIT0 + i)]
-    trees = tuple(bit(TREE_BIT0 + i) for i in range(6)) if n_sensors == 16 else (False,) * 6
+    trees = tuple(bit(TREE_BIT0 + i) for i in range(N_TREE_SENSORS)) if n_sensors > TREE_BIT0 else (False,) * 6
     return {
         "state": state,
         "action": action,
@@ -142,7 +146,7 @@ def against_greedy_mask(n_sensors: int) -> np.ndarray:
     bits = ((states[:, None] >> np.arange(n_sensors)) & 1).astype(bool)
     goal = bits[:, GOAL_BIT0 : GOAL_BIT0 + 4]
     defined = goal.sum(axis=1) == 1
-    blocked = bits[:, WALL_BIT0 + FRONT] | (bits[:, TREE_BIT0 + FRONT] if n_sensors == 16 else False)
+    blocked = bits[:, WALL_BIT0 + FRONT] | (bits[:, TREE_BIT0 + FRONT] if n_sensors > TREE_BIT0 else False)
     g_front, g_right, g_back, g_left = (goal[:, i] & defined for i in range(4))
     greedy = np.zeros((len(states), N_ACTIONS), dtype=bool)
     greedy[:, 0] = g_left | g_back | (g_front & blocked)

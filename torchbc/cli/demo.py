@@ -19,7 +19,7 @@ from torchbc.errors import UsageError
 from torchbc.maze import DOMAINS, get_domain
 from torchbc.cli.maze import run_trace, write_atomic
 from torchbc.maze.render import render_maze, save_figure
-from torchbc.core.search import run_search
+from torchbc.core.run import run_search
 from torchbc.core.sim import TablePolicy, World, rollout
 
 

@@ -27,7 +27,8 @@ from typing import IO, Callable, Iterable, Iterator
 from torchbc.cli.common import Parser
 from torchbc.errors import UsageError, check_choice, check_int_range
 from torchbc.fileio import write_atomic
-from torchbc.maze.domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, DOMAINS, HEADING_VECTORS, HEADINGS, get_domain
+from torchbc.maze.domains import DOMAINS, get_domain
+from torchbc.sensors import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, HEADING_VECTORS, HEADINGS, N_ACTIONS, front_blocked
 from torchbc.maze.generate import FREE, Maze
 
 PROG = "python -m torchbc.maze"
@@ -114,7 +115,7 @@ class RandomPolicy:
         self.generator = torch.Generator().manual_seed(seed)
 
     def __call__(self, states, agents):
-        a = self._torch.randint(0, 3, (states.shape[0],), generator=self.generator, dtype=self._torch.int64)
+        a = self._torch.randint(0, N_ACTIONS, (states.shape[0],), generator=self.generator, dtype=self._torch.int64)
         return a.to(states.device)
 
 
@@ -126,7 +127,7 @@ def replay(maze: Maze, states: list[int], actions: list[int]) -> list[tuple[int,
     """Poses (x, y, heading index) before each action and after the last one.
 
     Starts at the maze's start pose. A forward move happens iff the recorded
-    state's front wall bit (2) and front tree bit (12) are both 0; the maze's
+    state says the cell ahead is free (`torchbc.sensors.front_blocked`); the maze's
     cell ahead is checked to agree with those bits.
 
     Returns len(actions) + 1 poses.
@@ -136,7 +137,7 @@ def replay(maze: Maze, states: list[int], actions: list[int]) -> list[tuple[int,
     poses = [(x, y, h)]
     for t, (s, a) in enumerate(zip(states, actions)):
         dx, dy = HEADING_VECTORS[h]
-        blocked = bool((s >> 2) & 1 or (s >> 12) & 1)
+        blocked = front_blocked(s)
         if blocked != (maze.cell(x + dx, y + dy) != FREE):
             raise RuntimeError(
                 f"step {t}: recorded state {s} says the cell ahead of ({x}, {y}) facing {HEADINGS[h]} is "

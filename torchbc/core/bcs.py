@@ -29,70 +29,9 @@ from typing import Any, ClassVar
 import torch
 
 from torchbc.errors import UsageError, check_choice
-from torchbc.maze.domains import N_ACTIONS
-from torchbc.maze.generate import FREE
+from torchbc.core.distance import PRECISIONS, pairwise_euclidean, pairwise_hamming
+from torchbc.sensors import N_ACTIONS, PAD_ACTION
 from torchbc.core.sim import Episodes, World
-
-# Up to this many features, Euclidean distances are taken from explicit
-# differences; above it, from one float64 matrix product (see pairwise_euclidean).
-_DIRECT_MAX_DIM = 16
-
-
-def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
-    if a.ndim != 3 or b.ndim != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[2]:
-        raise UsageError(
-            f"distance needs features [R, n, D] and [R, m, D] with the same R and D, "
-            f"got {tuple(a.shape)} and {tuple(b.shape)}"
-        )
-
-
-PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
-
-
-def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float64") -> torch.Tensor:
-    """Euclidean distances between the rows of `a` and `b` within each run.
-
-    a: [R, n, D], b: [R, m, D] -> float32 [R, n, m].
-
-    For a few features (D ≤ 16) the differences are formed explicitly, one
-    [R, n, m] slice per feature. Otherwise the distance is
-    `sqrt(max(|a|² + |b|² − 2 a·b, 0))` from one batched matrix product, done in
-    `precision`. In float64 (the default) it matches brute force to ~1e-6. In
-    float32 the cancellation leaves identical behaviours, which are common (a
-    random population of 100 SPIRIT behaviours has hundreds of duplicate pairs:
-    agents that spin in place or push into a wall), about 1e-3 apart instead of
-    0. float32 was about 4× faster on a 2-core CPU; on a GPU the gap depends on
-    the card's float64 rate (full on H100-class cards, low on consumer cards).
-    """
-    _check_pair(a, b)
-    dtype = PRECISIONS[check_choice("precision", precision, tuple(PRECISIONS))]
-    if a.shape[2] <= _DIRECT_MAX_DIM:
-        a32, b32 = a.to(torch.float32), b.to(torch.float32)
-        d2 = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
-        for j in range(a.shape[2]):  # one [R, n, m] difference per feature
-            d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
-        return d2.sqrt_()
-    ah, bh = a.to(dtype), b.to(dtype)
-    aa = ah.square().sum(-1)
-    bb = bh.square().sum(-1)
-    d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
-    return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
-
-
-def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = N_ACTIONS + 1) -> torch.Tensor:
-    """Number of positions at which two symbol sequences differ, within each run.
-
-    a: [R, n, S], b: [R, m, S], integer-valued symbols in [0, n_symbols) -> float32 [R, n, m].
-
-    Computed as `S − Σ_k onehot_k(a) · onehot_k(b)ᵀ`: one matrix product per symbol,
-    never an [R, n, m, S] intermediate. Exact (integer counts in float32).
-    """
-    _check_pair(a, b)
-    agree = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
-    for k in range(n_symbols):
-        agree.baddbmm_((a == k).to(torch.float32), (b == k).to(torch.float32).transpose(1, 2))
-    return a.shape[2] - agree
-
 
 def _n_per_run(episodes: Episodes, n_runs: int) -> int:
     b = episodes.states.shape[0]
@@ -114,7 +53,9 @@ class BC(ABC):
     def context(self, world: World, tasks: torch.Tensor) -> Any:
         """Fixed per-run data, computed once per search.
 
-        tasks: int64 [R], the World task index of each run's episodes.
+        tasks: int64 [R], the World task index of each run's episodes. A context
+        that holds per-run data must have `select(idx) -> context` keeping runs
+        `idx` (int64 [R']) only: the search calls it when runs end.
         """
         return None
 
@@ -168,7 +109,7 @@ class ActionHistoryBC(BC):
         return episodes.actions.to(torch.float32).reshape(n_runs, p, -1)
 
     def distance(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return pairwise_hamming(a, b, N_ACTIONS + 1)
+        return pairwise_hamming(a, b, PAD_ACTION + 1)
 
 
 # ---------------------------------------------------------------------- SPIRIT
@@ -274,14 +215,10 @@ class SpiritContext:
     def max_local(self) -> int:
         return self.states.shape[1]
 
-
-def task_states(world: World, task: int) -> torch.Tensor:
-    """int64 [S]: the distinct sensor states at the free-cell poses of one task, sorted."""
-    ppt = world.poses_per_task
-    sense = world.sense[task * ppt : (task + 1) * ppt]
-    free = torch.from_numpy(world.mazes[task].grid.reshape(-1) == FREE).to(sense.device)
-    free = free.repeat_interleave(4)  # poses are cell * 4 + heading
-    return torch.unique(sense[free & (sense >= 0)]).to(torch.int64)
+    def select(self, idx: torch.Tensor) -> "SpiritContext":
+        """The context of runs `idx` only; the local width stays, so archived features stay comparable."""
+        return SpiritContext(tasks=self.tasks[idx], states=self.states[idx], n_local=self.n_local[idx],
+                             n_states=self.n_states)
 
 
 class SpiritBC(BC):
@@ -304,7 +241,7 @@ class SpiritBC(BC):
         tasks = torch.as_tensor(tasks, dtype=torch.int64).reshape(-1)
         if tasks.numel() == 0 or int(tasks.min()) < 0 or int(tasks.max()) >= world.n_tasks:
             raise UsageError(f"tasks must be a non-empty list of indices in 0 to {world.n_tasks - 1}")
-        per_task = {t: task_states(world, t) for t in sorted(set(tasks.tolist()))}
+        per_task = {t: torch.from_numpy(world.state_sets[t]).to(torch.int64) for t in sorted(set(tasks.tolist()))}
         rows = [per_task[t] for t in tasks.tolist()]
         s_max = max(1, max(r.numel() for r in rows))
         states = torch.full((len(rows), s_max), world.n_states, dtype=torch.int64, device=world.device)
@@ -362,6 +299,10 @@ class WeightedContext:
     def n_runs(self) -> int:
         return self.weights.shape[0]
 
+    def select(self, idx: torch.Tensor) -> "WeightedContext":
+        """The context of runs `idx` only."""
+        return WeightedContext(base=select_context(self.base, idx), weights=self.weights[idx])
+
 
 class WeightedBC(BC):
     """`w ⊙ f(x)` of a Euclidean base BC, compared by Euclidean distance (SPEC §5).
@@ -414,6 +355,15 @@ class WeightedBC(BC):
 
     def weight_view(self, w: torch.Tensor, ctx: WeightedContext) -> torch.Tensor:
         return self.base.weight_view(w, ctx.base)
+
+
+def select_context(ctx: Any, idx: torch.Tensor) -> Any:
+    """A BC context restricted to runs `idx` (None stays None)."""
+    if ctx is None:
+        return None
+    if not hasattr(ctx, "select"):
+        raise TypeError(f"BC context {type(ctx).__name__} holds per-run data but has no select(idx) method")
+    return ctx.select(idx)
 
 
 # -------------------------------------------------------------------- registry

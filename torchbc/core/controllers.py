@@ -23,14 +23,10 @@ add-node mutation does nothing.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 
 from torchbc.errors import check_float_range, check_int_range
-
-if TYPE_CHECKING:
-    from torchbc.core.sim import World
 
 
 @dataclass(frozen=True)
@@ -125,11 +121,6 @@ _U_ADD_NODE, _U_ADD_NODE_PICK, _U_DEL_NODE, _U_DEL_NODE_PICK = range(5, 9)
 N_SCALAR_DRAWS = 9
 
 
-def weight_draws(parents: "Genomes") -> int:
-    """How many connections a child of `parents` can have: two uniforms are drawn for each."""
-    return int(parents.n_connections().max()) + 2 if len(parents) else 2
-
-
 def init_genomes(cfg: DNNConfig, u: torch.Tensor) -> Genomes:
     """Fully connected input(+bias) → output perceptrons with random weights.
 
@@ -165,7 +156,7 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     """Children of `parents`, one per row.
 
     u: float32 [G, N_SCALAR_DRAWS] uniforms for the structural mutations;
-    u_weight: float32 [G, 2, C] uniforms, C >= weight_draws(parents), for the
+    u_weight: float32 [G, 2, C] uniforms, C >= the child's connections + 2, for the
     weight perturbations of the child's connections in storage order.
 
     In order: add a connection, remove a connection, add a neuron (splitting a
@@ -227,87 +218,3 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     weight = torch.where(hit, weight + step, weight)
     weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
     return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
-
-
-class DNNPolicy:
-    """The batched controllers of `genomes` as a simulator policy (see module docstring).
-
-    Agent b of the rollout is genome b, running in World task `task[b]`. The
-    contribution of the inputs depends only on the sensor state, so it is
-    tabulated once per agent over the states that occur in its task; a step then
-    adds the recurrent part (only for hidden slots up to the highest live one in
-    the batch), or, when no genome has hidden neurons, is a pure table lookup.
-    Hidden activations persist across steps.
-    """
-
-    def __init__(self, cfg: DNNConfig, genomes: Genomes, world: "World", task: torch.Tensor) -> None:
-        dev = genomes.weight.device
-        b = len(genomes)
-        live = genomes.hidden.any(0).nonzero()
-        hmax = int(live.max()) + 1 if live.numel() else 0
-        h, ni = cfg.max_hidden, cfg.n_sensors + 1
-        w = genomes.weight
-        rows = torch.cat([w[:, :hmax], w[:, h:]], 1)  # [B, hmax + n_actions, n_sources]
-        utask, inverse = torch.unique(task, return_inverse=True)
-        states, lut = world.task_states(utask)  # [U, S] (-1 padded), [U, n_states]
-        s_max = states.shape[1]
-        shifts = torch.arange(cfg.n_sensors, device=dev)
-        bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
-        bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)  # [U, S, ni]
-        w_in = rows[:, :, :ni]
-        table = torch.empty(b, s_max, rows.shape[1], device=dev)
-        for lo in range(0, b, 1024):  # bound the memory of the expanded inputs
-            hi = min(b, lo + 1024)
-            table[lo:hi] = torch.bmm(bits[inverse[lo:hi]], w_in[lo:hi].transpose(1, 2))
-        self.hmax = hmax
-        self.s_max = s_max
-        self.n_states = world.n_states
-        self.lut = lut.reshape(-1)
-        self.lut_offset = (inverse * world.n_states).to(torch.int64)
-        if hmax == 0:
-            self.actions = table.argmax(2).reshape(-1)
-        else:
-            self.table = table.reshape(b * s_max, -1)
-            self.w_rec = rows[:, :, ni : ni + hmax].contiguous()
-            self.state = torch.zeros(b, hmax, device=dev)
-
-    def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-        local = self.lut[self.lut_offset[agents] + states.clamp(min=0).to(torch.int64)]
-        row = agents * self.s_max + local
-        if self.hmax == 0:
-            return self.actions[row]
-        full = agents.shape[0] == self.state.shape[0]
-        prev = self.state if full else self.state[agents]
-        w = self.w_rec if full else self.w_rec[agents]
-        pre = self.table[row] + (w * prev[:, None, :]).sum(2)
-        act = torch.tanh(pre[:, : self.hmax])
-        # Flush tiny activations (|a| < 1e-20) to zero: a decaying recurrent loop would
-        # otherwise make subnormal floats, which are ~100x slower on common CPUs.
-        act = torch.where(act.abs() < 1e-20, 0.0, act)
-        if full:
-            self.state = act
-        else:
-            self.state[agents] = act
-        return pre[:, self.hmax :].argmax(1)
-
-
-def reference_action(cfg: DNNConfig, genome: Genomes, states: "list[int]") -> "list[int]":
-    """Actions of one genome (a batch of one) for a sequence of states, neuron by neuron.
-
-    A plain-Python reading of the module docstring's semantics, the oracle for
-    `DNNPolicy` in the tests.
-    """
-    import math
-
-    w = genome.weight[0].tolist()
-    mask = genome.mask[0].tolist()
-    h = cfg.max_hidden
-    hid = [0.0] * h
-    out = []
-    for s in states:
-        x = [float((s >> i) & 1) for i in range(cfg.n_sensors)] + [1.0] + hid
-        pre = [sum(w[t][j] * x[j] for j in range(len(x)) if mask[t][j]) for t in range(h + cfg.n_actions)]
-        hid = [math.tanh(p) for p in pre[:h]]
-        o = pre[h:]
-        out.append(max(range(cfg.n_actions), key=lambda k: (o[k], -k)))
-    return out

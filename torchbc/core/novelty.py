@@ -121,6 +121,13 @@ class Archive:
     def capacity(self) -> int:
         return self.features.shape[1]
 
+    def select(self, idx: torch.Tensor) -> "Archive":
+        """A new archive holding only runs `idx` (int64 [R']), in that order."""
+        out = Archive.__new__(Archive)
+        out.max_size, out.chunk = self.max_size, self.chunk
+        out.features, out.size = self.features[idx], self.size[idx]
+        return out
+
     def members(self, run: int) -> torch.Tensor:
         """[size[run], D]: the archive of one run."""
         return self.features[run, : int(self.size[run])]

@@ -1,50 +1,56 @@
-"""Objective, novelty and random search over many independent runs at once (SPEC §3-4).
+"""Search as an explicit state over many independent runs: `ask` → evaluate → `tell` → `select`.
 
-Each run has its own task, population, archive and random stream; all runs'
-controllers are simulated in one batched rollout per generation. A run stops at
-its first success or when its evaluation budget is spent; finished runs are
-dropped from the batch as soon as they end, so they stop costing compute. A run's results depend only on (seed, task seed), never on
-which other runs share its batch.
+A `Search` holds R runs at once, each with its own task, population, novelty
+archive, random stream and counters (design §5). Its caller evaluates what
+`ask()` returns (the simulator and the BC live outside: see `torchbc.core.run`),
+reports the behaviours with `tell()`, and keeps the runs that go on with
+`select()`; a run stops at its first success or when its budget is spent.
 
-    from torchbc.core.search import SearchConfig, run_search
-    results = run_search("simple", task_seeds=range(8), method="novelty", bc="xy")
-    print(sum(r.solved for r in results), "of", len(results), "solved")
+Every run draws its random numbers from its own generator in one fixed order
+(design §5.4), written down here and nowhere else:
+
+1. when the run starts: the initial genomes, `rand(P, M·N)`;
+2. in each `tell`: `u_add = rand(P)`, `u_slot = rand(P)` (archive additions),
+   then `u_scalar = rand(P, N_SCALAR_DRAWS)` (structural mutations);
+3. in the next `ask`: `rand(P, M·N)` for a fresh population (random search)
+   or `u_weight = rand(P, 2, M·N)` (weight mutations of the children).
+
+So a run's results depend only on its own stream, never on which other runs
+share its batch, in which order, or when they end.
+
+    search = Search(SearchConfig(), dnn, "novelty", streams, task_seeds, distance=bc.distance)
+    while search.n_runs:
+        genomes = search.ask()                        # [R·P] genomes, run-major
+        ...evaluate them: episodes, fitness [R, P], features [R, P, D]...
+        ended = search.tell(episodes, fitness, features)
+        search.select([j for j in range(search.n_runs) if j not in ended])
+    search.results                                    # {key: RunResult}
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Hashable, Sequence
 
 import numpy as np
 import torch
 
-from torchbc.core.bcs import BC, BCS, get_bc
-from torchbc.core.controllers import (
-    N_SCALAR_DRAWS,
-    DNNConfig,
-    DNNPolicy,
-    Genomes,
-    init_genomes,
-    mutate,
-)
-from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
-from torchbc.maze import Domain, Maze, get_domain
+from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.novelty import Archive
-from torchbc.rng import RunRandom, run_seed
-from torchbc.core.sim import Episodes, World, rollout
-
-METHODS = ("novelty", "fitness", "random")
+from torchbc.core.scorers import Scorer, get_scorer
+from torchbc.core.sim import Episodes
+from torchbc.errors import UsageError, check_float_range, check_int_range
+from torchbc.rng import RunRandom
 
 
 @dataclass(frozen=True)
 class SearchConfig:
     """Settings of one search run (SPEC §3-4 defaults).
 
+    The method (novelty, fitness or random search) is not a setting of its own:
+    it is the scorer the search is built with (`torchbc.core.scorers`).
+
     Attributes:
-        method: "novelty" (score = kNN novelty under the BC), "fitness" (score =
-            minus the distance to the goal) or "random" (a control: every
-            generation is a fresh random population).
         pop_size: individuals per generation (= n_parents × children_per_parent).
         n_parents: the best-scoring individuals that reproduce.
         children_per_parent: children each parent produces.
@@ -55,7 +61,6 @@ class SearchConfig:
         max_steps: episode length.
     """
 
-    method: str = "novelty"
     pop_size: int = 100
     n_parents: int = 25
     children_per_parent: int = 4
@@ -66,7 +71,6 @@ class SearchConfig:
     max_steps: int = 200
 
     def __post_init__(self) -> None:
-        check_choice("search method", self.method, METHODS)
         check_int_range("pop_size", self.pop_size, 1, 100_000)
         check_int_range("n_parents", self.n_parents, 1, self.pop_size)
         check_int_range("children_per_parent", self.children_per_parent, 1, 100_000)
@@ -117,211 +121,191 @@ class RunResult:
     n_hidden: np.ndarray = field(repr=False)
 
 
-def _behaviour(ep: Episodes, i: int) -> Behaviour:
+def behaviour_of(episodes: Episodes, i: int) -> Behaviour:
+    """Episode `i` of a batch as a `Behaviour` (NumPy copies)."""
     return Behaviour(
-        states=ep.states[i].cpu().numpy().copy(),
-        actions=ep.actions[i].cpu().numpy().copy(),
-        final=(int(ep.final_xy[i, 0]), int(ep.final_xy[i, 1])),
-        success=bool(ep.success[i]),
+        states=episodes.states[i].cpu().numpy().copy(),
+        actions=episodes.actions[i].cpu().numpy().copy(),
+        final=(int(episodes.final_xy[i, 0]), int(episodes.final_xy[i, 1])),
+        success=bool(episodes.success[i]),
     )
 
 
-def _select(scores: torch.Tensor, n_parents: int) -> torch.Tensor:
+def select_parents(scores: torch.Tensor, n_parents: int) -> torch.Tensor:
     """int64 [R, n_parents]: the best-scoring indices per run, earlier index first on ties."""
     order = torch.sort(scores, dim=1, descending=True, stable=True).indices
     return order[:, :n_parents]
 
 
-def run_search(
-    domain: "str | Domain",
-    task_seeds: Sequence[int],
-    method: str = "novelty",
-    bc: "str | BC | None" = "spirit",
-    config: "SearchConfig | None" = None,
-    dnn: "DNNConfig | None" = None,
-    seed: int = 0,
-    device: "str | torch.device" = "cpu",
-    mazes: "Sequence[Maze] | None" = None,
-) -> list[RunResult]:
-    """Run one search per task seed, all batched together; results in task order.
+@dataclass
+class _Run:
+    """Counters and records of one run while it is searched."""
 
-    domain: a registered domain name (or Domain); task_seeds: one run per seed;
-    method: "novelty", "fitness" or "random"; bc: the BC for novelty (a name from
-    torchbc.core.bcs.BCS or a BC instance; ignored otherwise); config, dnn: settings
-    (defaults: SPEC); seed: the experiment seed (a run's random stream comes from
-    (seed, task seed)); mazes: the tasks, if already generated.
+    key: Hashable
+    task_seed: int
+    evals: int = 0
+    best: float = -float("inf")
+    first: "Behaviour | None" = None
+    success: "Behaviour | None" = None
+    done: bool = False
+
+
+@dataclass(eq=False)
+class Search:
+    """The state of R runs searched together; see the module docstring for the protocol.
+
+    Args:
+        config: population, selection, archive and budget settings.
+        dnn: the controllers' encoding and mutation settings.
+        scorer: a registered scorer's name ("novelty", "fitness", "random") or a Scorer.
+        streams: one generator seed per run (`torchbc.rng.run_seed(seed, task_seed)`).
+        task_seeds: each run's task seed (reported in its RunResult).
+        keys: how `results` names each run (default: its task seed); unique.
+        distance: the BC's pairwise distance, for scorers that need a BC.
+        device: where the genomes and the archive live.
+
+    Attributes (run-major, R = n_runs, P = pop_size):
+        genomes: the population last asked for, [R·P].
+        archive: the runs' novelty archives (None until a BC's features are told).
+        parents: int64 [R, n_parents], the indices selected in the last `tell`;
+            child c of run r (in the next `ask`) is a mutant of parents[r, c // children_per_parent].
+        results: {key: RunResult} of every run that has ended.
     """
-    cfg = replace(config or SearchConfig(), method=method) if method else (config or SearchConfig())
-    dom = get_domain(domain)
-    dnn = dnn or DNNConfig(n_sensors=dom.n_sensors)
-    if dnn.n_sensors != dom.n_sensors:
-        raise UsageError(f"dnn.n_sensors={dnn.n_sensors} but domain {dom.name!r} has {dom.n_sensors} sensors")
-    task_seeds = [int(s) for s in task_seeds]
-    if not task_seeds:
-        raise UsageError("task_seeds is empty; give at least one task seed")
-    if len(set(task_seeds)) != len(task_seeds):
-        raise UsageError("task_seeds has duplicates; each run needs its own task seed")
-    bc_obj: BC | None = None
-    if cfg.method == "novelty":
-        if bc is None:
-            raise UsageError("method 'novelty' needs a BC; known: " + ", ".join(sorted(BCS)))
-        bc_obj = get_bc(bc) if isinstance(bc, str) else bc
-    dev = torch.device(device)
-    if mazes is None:
-        mazes = dom.tasks(task_seeds, max_steps=cfg.max_steps)
-    world = World.from_mazes(mazes, device=dev)
-    return _Search(cfg, dnn, bc_obj, world, task_seeds, seed).run()
 
+    config: SearchConfig
+    dnn: DNNConfig
+    scorer: "str | Scorer"
+    streams: Sequence[int]
+    task_seeds: Sequence[int]
+    keys: "Sequence[Hashable] | None" = None
+    distance: Any = None
+    device: "str | torch.device" = "cpu"
+    genomes: Genomes = field(init=False)
+    archive: "Archive | None" = field(init=False, default=None)
+    parents: "torch.Tensor | None" = field(init=False, default=None)
+    results: dict = field(init=False, default_factory=dict)
 
-class _Search:
-    """The state of a batch of runs; `run` steps generations until every run ends."""
-
-    def __init__(self, cfg: SearchConfig, dnn: DNNConfig, bc: "BC | None", world: World, seeds: list[int], seed: int):
-        self.cfg, self.dnn, self.bc, self.world = cfg, dnn, bc, world
-        self.seeds = seeds
-        self.dev = world.device
-        n = len(seeds)
-        self.live = list(range(n))  # run indices still in the batch
-        self.rand = RunRandom([run_seed(seed, s) for s in seeds], self.dev)
-        self.evals = [0] * n
-        self.best = [-float("inf")] * n
-        self.first: list[Behaviour | None] = [None] * n
-        self.success: list[Behaviour | None] = [None] * n
-        self.done = [False] * n
-        self.topology: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
+    def __post_init__(self) -> None:
+        self.scorer = get_scorer(self.scorer)
+        if self.scorer.needs_bc and self.distance is None:
+            raise UsageError(f"the {self.scorer.name!r} search needs a BC's distance")
+        keys = list(self.task_seeds) if self.keys is None else list(self.keys)
+        if not (len(self.streams) == len(self.task_seeds) == len(keys)):
+            raise UsageError("streams, task_seeds and keys need one entry per run")
+        if len(set(keys)) != len(keys):
+            raise UsageError("every run needs its own key")
+        self.device = torch.device(self.device)
+        self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
+        self._rand = RunRandom(list(self.streams), self.device)
+        self._u_scalar: "torch.Tensor | None" = None
+        self._ended: list[int] = []
         self.genomes = self._fresh()
-        self.ctx = None
-        self.archive: Archive | None = None
+
+    @property
+    def n_runs(self) -> int:
+        return len(self._runs)
+
+    @property
+    def keys_now(self) -> list[Hashable]:
+        """The keys of the runs in the state, in batch order."""
+        return [r.key for r in self._runs]
 
     def _fresh(self) -> Genomes:
-        p, d = self.cfg.pop_size, self.dnn
-        u = self.rand.rand(p, d.n_targets * d.n_sources)
-        return init_genomes(d, u.reshape(len(self.live) * p, -1))
+        p, d = self.config.pop_size, self.dnn
+        u = self._rand.rand(p, d.n_targets * d.n_sources)
+        return init_genomes(d, u.reshape(self.n_runs * p, -1))
 
-    def _tasks(self) -> torch.Tensor:
-        return torch.tensor(self.live, dtype=torch.int64, device=self.dev)
+    def ask(self) -> Genomes:
+        """The genomes to evaluate next, [R·P] (run r's are rows r·P .. r·P + P − 1)."""
+        if self._ended:
+            raise UsageError(f"runs at {self._ended} have ended; select() the runs that go on before ask()")
+        if self._u_scalar is None:  # not told since the last ask: the same population
+            return self.genomes
+        cfg, d, r, p = self.config, self.dnn, self.n_runs, self.config.pop_size
+        if self.scorer.fresh_population:
+            self.genomes = self._fresh()
+        else:
+            child_of = self.parents.repeat_interleave(cfg.children_per_parent, dim=1)  # [R, P]
+            flat = (child_of + torch.arange(r, device=self.device)[:, None] * p).reshape(-1)
+            c = d.n_targets * d.n_sources  # fixed per run: streams stay batch-independent
+            u_w = self._rand.rand(p, 2, c)
+            self.genomes = mutate(d, self.genomes[flat], self._u_scalar.reshape(r * p, -1), u_w.reshape(r * p, 2, c))
+        self._u_scalar = None
+        return self.genomes
 
-    def run(self) -> list[RunResult]:
-        cfg, p = self.cfg, self.cfg.pop_size
-        while self.live:
-            r = len(self.live)
-            tasks = self._tasks()
-            agent_task = tasks.repeat_interleave(p)
-            ep = rollout(self.world, agent_task, DNNPolicy(self.dnn, self.genomes, self.world, agent_task), cfg.max_steps)
-            fit = ep.fitness(self.world).view(r, p)
-            succ = ep.success.view(r, p)
-            budget = torch.tensor([cfg.max_evals - self.evals[i] for i in self.live], device=self.dev)
-            counted = torch.arange(p, device=self.dev)[None, :] < budget[:, None]  # evaluations within budget
-            succ = succ & counted
-            best_gen = torch.where(counted, fit, -float("inf")).max(1).values.tolist()
-            any_succ = succ.any(1).tolist()
-            first_succ = succ.to(torch.int8).argmax(1).tolist()
-            ended = []
-            for j, run in enumerate(self.live):
-                if self.evals[run] == 0:
-                    self.first[run] = _behaviour(ep, j * p)
-                self.best[run] = max(self.best[run], best_gen[j])
-                if any_succ[j]:
-                    self.evals[run] += first_succ[j] + 1
-                    self.success[run] = _behaviour(ep, j * p + first_succ[j])
-                    self.done[run] = True
-                else:
-                    self.evals[run] += min(p, cfg.max_evals - self.evals[run])
-                if self.done[run] or self.evals[run] >= cfg.max_evals:
-                    self.topology[run] = (
-                        self.genomes.n_connections()[j * p : (j + 1) * p].cpu().numpy(),
-                        self.genomes.n_hidden()[j * p : (j + 1) * p].cpu().numpy(),
-                    )
-                    ended.append(j)
-            scores = self._scores(ep, fit, tasks)
-            # Every live run draws its generation's random numbers, ended or not,
-            # so the streams never depend on the batch.
-            parents = _select(scores, cfg.n_parents)  # [R, n_parents]
-            u_scalar = self.rand.rand(p, N_SCALAR_DRAWS)
-            keep = [j for j in range(r) if j not in set(ended)]
-            if not keep:
-                break
-            if ended:
-                self._drop(keep)
-                parents = parents[keep]
-                u_scalar = u_scalar[keep]
-                r = len(keep)
-            if cfg.method == "random":
-                self.genomes = self._fresh()
-                continue
-            child_of = parents.repeat_interleave(cfg.children_per_parent, dim=1)  # [R, P]
-            flat = (child_of + torch.arange(r, device=self.dev)[:, None] * p).reshape(-1)
-            old = self.genomes_kept if ended else self.genomes
-            par = old[flat]
-            c = self.dnn.n_targets * self.dnn.n_sources  # fixed per run: streams stay batch-independent
-            u_w = self.rand.rand(p, 2, c)
-            self.genomes = mutate(self.dnn, par, u_scalar.reshape(r * p, -1), u_w.reshape(r * p, 2, c))
-        return [
-            RunResult(
-                task_seed=self.seeds[i],
-                solved=self.done[i],
-                evaluations=self.evals[i],
-                best_fitness=0.0 if self.done[i] else float(self.best[i]),
-                first=self.first[i],
-                success=self.success[i],
-                n_connections=self.topology[i][0],
-                n_hidden=self.topology[i][1],
-            )
-            for i in range(len(self.seeds))
-        ]
+    def tell(self, episodes: Episodes, fitness: torch.Tensor, features: "torch.Tensor | None" = None) -> list[int]:
+        """Report the evaluation of the last `ask`; returns the batch positions of the runs that ended.
 
-    def _scores(self, ep: Episodes, fit: torch.Tensor, tasks: torch.Tensor) -> torch.Tensor:
-        cfg, r, p = self.cfg, fit.shape[0], fit.shape[1]
-        u_add = self.rand.rand(p)
-        u_slot = self.rand.rand(p)
-        if cfg.method == "fitness":
-            return fit
-        if cfg.method == "random":
-            return torch.zeros_like(fit)
-        if self.ctx is None:
-            self.ctx = self.bc.context(self.world, tasks)
-        feats = self.bc.features(ep, self.ctx, r)
-        if self.archive is None:
-            self.archive = Archive(r, feats.shape[2], max_size=cfg.archive_max, device=self.dev)
-        nov = self.archive.novelty(feats, cfg.k, self.bc.distance)
-        self.archive.add(feats, u_add, u_slot, p_add=cfg.archive_p)
-        return nov
+        episodes: the genomes' behaviours, [R·P] in `ask` order; fitness: float32
+        [R, P]; features: float32 [R, P, D] from the BC (needed by novelty).
+        Evaluations past a run's budget are not counted (nor can they succeed).
+        """
+        cfg, r, p = self.config, self.n_runs, self.config.pop_size
+        if self._u_scalar is not None:
+            raise UsageError("tell() twice without ask() in between")
+        if fitness.shape != (r, p):
+            raise UsageError(f"fitness must be [R, P] = [{r}, {p}], got shape {tuple(fitness.shape)}")
+        if self.scorer.needs_bc and features is None:
+            raise UsageError(f"the {self.scorer.name!r} search needs the BC features of the population")
+        budget = torch.tensor([cfg.max_evals - run.evals for run in self._runs], device=fitness.device)
+        counted = torch.arange(p, device=fitness.device)[None, :] < budget[:, None]
+        succ = episodes.success.view(r, p) & counted
+        best_gen = torch.where(counted, fitness, -float("inf")).max(1).values.tolist()
+        any_succ = succ.any(1).tolist()
+        first_succ = succ.to(torch.int8).argmax(1).tolist()
+        ended = []
+        for j, run in enumerate(self._runs):
+            if run.evals == 0:
+                run.first = behaviour_of(episodes, j * p)
+            run.best = max(run.best, best_gen[j])
+            if any_succ[j]:
+                run.evals += first_succ[j] + 1
+                run.success = behaviour_of(episodes, j * p + first_succ[j])
+                run.done = True
+            else:
+                run.evals += min(p, cfg.max_evals - run.evals)
+            if run.done or run.evals >= cfg.max_evals:
+                ended.append(j)
+                self.results[run.key] = self._result(run, j)
+        u_add, u_slot = self._rand.rand(p), self._rand.rand(p)
+        if self.scorer.needs_bc and self.archive is None:
+            self.archive = Archive(r, features.shape[2], max_size=cfg.archive_max, device=self.device)
+        scores = self.scorer.score(fitness, features, self.archive, self.distance, cfg.k)
+        if self.scorer.needs_bc:
+            self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
+        self.parents = select_parents(scores, cfg.n_parents)
+        self._u_scalar = self._rand.rand(p, N_SCALAR_DRAWS)
+        self._ended = ended
+        return ended
 
-    def _drop(self, keep: list[int]) -> None:
-        """Remove ended runs from the batch state (they never cost compute again)."""
-        p = self.cfg.pop_size
-        idx = torch.tensor(keep, dtype=torch.int64, device=self.dev)
-        agent_idx = (idx[:, None] * p + torch.arange(p, device=self.dev)[None, :]).reshape(-1)
-        self.genomes_kept = self.genomes[agent_idx]
-        self.live = [self.live[j] for j in keep]
-        self.rand = self.rand.subset(keep)
+    def _result(self, run: _Run, j: int) -> RunResult:
+        p = self.config.pop_size
+        return RunResult(
+            task_seed=run.task_seed,
+            solved=run.done,
+            evaluations=run.evals,
+            best_fitness=0.0 if run.done else float(run.best),
+            first=run.first,
+            success=run.success,
+            n_connections=self.genomes.n_connections()[j * p : (j + 1) * p].cpu().numpy(),
+            n_hidden=self.genomes.n_hidden()[j * p : (j + 1) * p].cpu().numpy(),
+        )
+
+    def select(self, keep: Sequence[int]) -> None:
+        """Keep only the runs at batch positions `keep` (in that order); the others leave the state."""
+        keep = [int(j) for j in keep]
+        if any(not 0 <= j < self.n_runs for j in keep) or len(set(keep)) != len(keep):
+            raise UsageError(f"select() needs distinct batch positions in 0 to {self.n_runs - 1}, got {keep}")
+        p = self.config.pop_size
+        idx = torch.tensor(keep, dtype=torch.int64, device=self.device)
+        agents = (idx[:, None] * p + torch.arange(p, device=self.device)[None, :]).reshape(-1)
+        self.genomes = self.genomes[agents]
+        self._runs = [self._runs[j] for j in keep]
+        self._rand = self._rand.subset(keep)
         if self.archive is not None:
-            self.archive.features = self.archive.features[idx]
-            self.archive.size = self.archive.size[idx]
-        if self.ctx is not None:
-            self.ctx = _subset_context(self.ctx, idx)
-
-
-def _subset_context(ctx: object, idx: torch.Tensor) -> object:
-    """A BC context restricted to runs `idx`: every per-run tensor field (first dim R) is indexed.
-
-    Feature layouts (e.g. SPIRIT's padded local width) stay the same, so the
-    archive's rows remain comparable.
-    """
-    import dataclasses
-
-    if not dataclasses.is_dataclass(ctx):
-        return ctx
-    n = None
-    for f in dataclasses.fields(ctx):
-        v = getattr(ctx, f.name)
-        if isinstance(v, torch.Tensor) and v.ndim >= 1:
-            n = v.shape[0] if n is None else n
-    changes = {}
-    for f in dataclasses.fields(ctx):
-        v = getattr(ctx, f.name)
-        if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[0] == n:
-            changes[f.name] = v[idx]
-        elif dataclasses.is_dataclass(v):
-            changes[f.name] = _subset_context(v, idx)
-    return dataclasses.replace(ctx, **changes)
+            self.archive = self.archive.select(idx)
+        if self.parents is not None:
+            self.parents = self.parents[idx]
+        if self._u_scalar is not None:
+            self._u_scalar = self._u_scalar[idx]
+        self._ended = [keep.index(j) for j in self._ended if j in keep]

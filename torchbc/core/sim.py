@@ -6,8 +6,7 @@ the policy's action, and integer arithmetic on pose indices, for the whole
 batch at once. Poses are `cell * 4 + heading` with `cell = row * W + col` over
 the maze's extent, headings N=0, E=1, S=2, W=3.
 
-Sensor state bits (bit 0 first): walls left, front-left, front, front-right,
-right, back (0-5); goal front, right, back, left (6-9); trees as walls (10-15).
+The sensor bits, actions and headings are those of `torchbc.sensors`.
 """
 
 from __future__ import annotations
@@ -19,11 +18,19 @@ import numpy as np
 import torch
 
 from torchbc.errors import UsageError
-from torchbc.maze.domains import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, HEADING_VECTORS
-from torchbc.maze.generate import TREE, WALL, Maze
-
-PAD_ACTION = 3  # recorded after an episode ends
-PAD_STATE = -1
+from torchbc.sensors import (
+    ACTION_FORWARD,
+    ACTION_LEFT,
+    ACTION_RIGHT,
+    GOAL_BIT0,
+    HEADING_VECTORS,
+    N_ACTIONS,
+    PAD_ACTION,
+    PAD_STATE,
+    TREE_BIT0,
+    WALL_BIT0,
+)
+from torchbc.maze.generate import FREE, TREE, WALL, Maze
 
 
 def goal_slice(f: np.ndarray, l: np.ndarray) -> np.ndarray:
@@ -55,13 +62,13 @@ def sense_table(maze: Maze) -> np.ndarray:
         state = np.zeros((h, w), dtype=np.int32)
         for i, (ox, oy) in enumerate(offsets):
             nb = pad[1 + oy : 1 + oy + h, 1 + ox : 1 + ox + w]
-            state |= (nb == WALL).astype(np.int32) << i
-            state |= (nb == TREE).astype(np.int32) << (10 + i)
+            state |= (nb == WALL).astype(np.int32) << (WALL_BIT0 + i)
+            state |= (nb == TREE).astype(np.int32) << (TREE_BIT0 + i)
         vx, vy = gx - xs, gy - ys
         f = vx * dx + vy * dy
         l = vx * lx + vy * ly
         sl = goal_slice(f, l)
-        state |= np.where(sl >= 0, 1 << (6 + np.maximum(sl, 0)), 0).astype(np.int32)
+        state |= np.where(sl >= 0, 1 << (GOAL_BIT0 + np.maximum(sl, 0)), 0).astype(np.int32)
         out[:, :, hd] = state
     return out
 
@@ -76,7 +83,7 @@ def transition_table(maze: Maze) -> np.ndarray:
     g = maze.grid
     h, w = g.shape
     cell = np.arange(h * w, dtype=np.int64).reshape(h, w)
-    out = np.empty((h, w, 4, 3), dtype=np.int64)
+    out = np.empty((h, w, 4, N_ACTIONS), dtype=np.int64)
     for hd, (dx, dy) in enumerate(HEADING_VECTORS):
         out[:, :, hd, ACTION_LEFT] = cell * 4 + (hd - 1) % 4
         out[:, :, hd, ACTION_RIGHT] = cell * 4 + (hd + 1) % 4
@@ -105,7 +112,8 @@ class World:
         origin: (xmin, ymin) of the shared extent; height, width: its shape.
         n_sensors: 10, or 16 with tree sensors.
         mazes: the tasks, in order.
-        state_sets: per task, the sorted sensor states that occur at free cells.
+        state_sets: per task, the sorted sensor states an episode can sense: those
+            at the free cells, the goal cell excluded (an agent there senses -1).
     """
 
     sense: torch.Tensor
@@ -118,7 +126,7 @@ class World:
     n_sensors: int
     mazes: tuple[Maze, ...]
     state_sets: tuple[np.ndarray, ...]
-    _state_cache: dict = field(default_factory=dict, repr=False)
+    _state_cache: dict = field(default_factory=dict, repr=False)  # the last task_states answer only
 
     @property
     def n_tasks(self) -> int:
@@ -155,10 +163,10 @@ class World:
         state_sets = []
         step = np.empty((len(mazes), ppt * 3), dtype=np.int32)
         for i, m in enumerate(mazes):
-            table = sense_table(m)
-            state_sets.append(np.unique(table[m.grid == 0]).astype(np.int32))
-            sense[i] = table.reshape(-1)
+            sense[i] = sense_table(m).reshape(-1)
             sense[i, goal[i] * 4 : goal[i] * 4 + 4] = PAD_STATE
+            free = np.repeat(m.grid.reshape(-1) == FREE, 4)  # poses are cell * 4 + heading
+            state_sets.append(np.unique(sense[i][free & (sense[i] >= 0)]).astype(np.int32))
             step[i] = transition_table(m).reshape(-1) + i * ppt
         sense, step = sense.reshape(-1), step.reshape(-1)
         start = [((m.start[1] - ymin) * w + (m.start[0] - xmin)) * 4 + m.heading for m in mazes]
@@ -195,6 +203,7 @@ class World:
             states[i, : len(s)] = st
             lut[i, st.to(torch.int64)] = torch.arange(len(s))
         out = (states.to(self.device), lut.to(self.device))
+        self._state_cache.clear()  # one entry: a search asks for the same live runs generation after generation
         self._state_cache[key] = out
         return out
 

@@ -25,7 +25,8 @@ import torch
 from torchbc.cli.common import parse_device, pick_device
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
-from torchbc.core.search import RunResult, SearchConfig, run_search
+from torchbc.core.run import run_search
+from torchbc.core.search import RunResult, SearchConfig
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0

@@ -38,6 +38,7 @@ from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_st
 from torchbc.experiment.distributed import log, make_executor
 from torchbc.experiment.resources import estimate
 from torchbc.errors import UsageError
+from torchbc.sensors import n_spirit_features
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
 from torchbc.maze import DOMAINS, get_domain
 from torchbc.cli.maze import parse_seed_range
@@ -97,8 +98,8 @@ def load_bc_folder(path: str) -> BCFolder:
             raise UsageError(f"--bcs {path!r}: {f!r} is listed in summary.json but missing")
         if os.path.isfile(f):
             est = load_learner(f, what="--bcs file")
-            if est.n_features_in_ != n_states * 3:
-                raise UsageError(f"--bcs file {f!r} has {est.n_features_in_} features; source {source!r} has {n_states * 3}")
+            if est.n_features_in_ != n_spirit_features(n_states):
+                raise UsageError(f"--bcs file {f!r} has {est.n_features_in_} features; source {source!r} has {n_spirit_features(n_states)}")
             learners[name] = est
     if not learners:
         raise UsageError(f"--bcs {path!r} holds no learned BC (bcs/*.safetensors)")
@@ -138,9 +139,9 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
         if not have and cfg.methods:
             if not folders:
                 raise UsageError(f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py)")
-            why = ", ".join(f"{f.path!r} (source {f.source}, {f.n_states * 3} features)" for f in folders)
+            why = ", ".join(f"{f.path!r} (source {f.source}, {n_spirit_features(f.n_states)} features)" for f in folders)
             raise UsageError(
-                f"method {m!r} on target {target!r} ({n_states * 3} SPIRIT features) has no usable learned BC among {why}"
+                f"method {m!r} on target {target!r} ({n_spirit_features(n_states)} SPIRIT features) has no usable learned BC among {why}"
             )
         sources = [f.source for f in have]
         for f in have:

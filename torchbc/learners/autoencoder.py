@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from torchbc.core.bcs import BC, SpiritBC, SpiritContext, pairwise_euclidean
 from torchbc.core.sim import Episodes, World
+from torchbc.sensors import N_ACTIONS, n_spirit_features
 
 
 def build_network(n_inputs: int, hidden: tuple[int, ...], code_size: int) -> tuple[nn.Sequential, nn.Sequential]:
@@ -223,10 +224,10 @@ class EncoderBC(BC):
             self._device = device
 
     def context(self, world: World, tasks: torch.Tensor) -> SpiritContext:
-        if world.n_states * 3 != self.n_global:
+        if n_spirit_features(world.n_states) != self.n_global:
             raise ValueError(
                 f"this autoencoder BC was trained on {self.n_global} SPIRIT features; the target domain has "
-                f"{world.n_states * 3} (a forest and a non-forest domain cannot share a learned BC)"
+                f"{n_spirit_features(world.n_states)} (a forest and a non-forest domain cannot share a learned BC)"
             )
         self._to(world.device)
         return self.spirit.context(world, tasks)
@@ -235,8 +236,8 @@ class EncoderBC(BC):
         dev = self.spirit.features(episodes, ctx, n_runs)  # [R, P, L]
         r, p, _ = dev.shape
         rr, pp, ll = dev.nonzero(as_tuple=True)
-        state = ctx.states[rr, ll // 3]
-        pos = self.lut[(state.clamp_max(ctx.n_states - 1) * 3 + ll % 3)]
+        state = ctx.states[rr, ll // N_ACTIONS]
+        pos = self.lut[(state.clamp_max(ctx.n_states - 1) * N_ACTIONS + ll % N_ACTIONS)]
         keep = (pos >= 0) & (state < ctx.n_states)
         first = self.encoder[0]
         x = torch.sparse_coo_tensor(

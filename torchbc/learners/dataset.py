@@ -19,6 +19,7 @@ import torch
 
 from torchbc.core.bcs import spirit_sparse
 from torchbc.errors import UsageError
+from torchbc.sensors import PAD_ACTION, PAD_STATE, n_spirit_features
 from torchbc.fileio import load_npz, meta_string, save_npz
 from torchbc.maze import get_domain
 from torchbc.core.search import RunResult
@@ -54,8 +55,8 @@ class BehaviourSet:
         bad = (self.states < -1) | (self.states >= self.n_states)
         if bool(bad.any()):
             raise UsageError(f"sensor states must lie in -1 to {self.n_states - 1} for domain {self.domain!r}")
-        if bool(((self.actions < 0) | (self.actions > 3)).any()):
-            raise UsageError("actions must lie in 0 to 3 (3 = after the end)")
+        if bool(((self.actions < 0) | (self.actions > PAD_ACTION)).any()):
+            raise UsageError(f"actions must lie in 0 to {PAD_ACTION} ({PAD_ACTION} = after the end)")
 
     @property
     def n_states(self) -> int:
@@ -64,7 +65,7 @@ class BehaviourSet:
     @property
     def n_features(self) -> int:
         """Length of a SPIRIT vector in this domain: n_states · 3."""
-        return self.n_states * 3
+        return n_spirit_features(self.n_states)
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -90,8 +91,8 @@ class BehaviourSet:
     @classmethod
     def _of(cls, domain: str, rows: list) -> "BehaviourSet":
         steps = max([len(b.states) for b, _, _ in rows], default=0)
-        states = np.full((len(rows), steps), -1, dtype=np.int32)
-        actions = np.full((len(rows), steps), 3, dtype=np.int8)
+        states = np.full((len(rows), steps), PAD_STATE, dtype=np.int32)
+        actions = np.full((len(rows), steps), PAD_ACTION, dtype=np.int8)
         for i, (b, _, _) in enumerate(rows):
             states[i, : len(b.states)] = b.states
             actions[i, : len(b.actions)] = b.actions
@@ -116,8 +117,8 @@ class BehaviourSet:
 
         return cls(
             domain=get_domain(domain).name,
-            states=np.concatenate([pad(p.states, -1) for p in parts]) if parts else np.zeros((0, 0), np.int32),
-            actions=np.concatenate([pad(p.actions, 3) for p in parts]) if parts else np.zeros((0, 0), np.int8),
+            states=np.concatenate([pad(p.states, PAD_STATE) for p in parts]) if parts else np.zeros((0, 0), np.int32),
+            actions=np.concatenate([pad(p.actions, PAD_ACTION) for p in parts]) if parts else np.zeros((0, 0), np.int8),
             success=np.concatenate([p.success for p in parts]) if parts else np.zeros(0, bool),
             task_seed=np.concatenate([p.task_seed for p in parts]) if parts else np.zeros(0, np.int64),
         )

@@ -10,15 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from torchbc.errors import UsageError, check_int_range
+from torchbc.sensors import n_sensors
 
-N_WALL_SENSORS = 6
-N_GOAL_SENSORS = 4
-N_TREE_SENSORS = 6
-N_ACTIONS = 3
-ACTION_LEFT, ACTION_RIGHT, ACTION_FORWARD = 0, 1, 2
-ACTION_NAMES = ("left", "right", "forward")
-HEADINGS = ("N", "E", "S", "W")
-HEADING_VECTORS = ((0, 1), (1, 0), (0, -1), (-1, 0))
 
 
 @dataclass(frozen=True)
@@ -58,7 +51,7 @@ class Domain:
     @property
     def n_sensors(self) -> int:
         """Number of binary sensors: 10, or 16 with tree sensors."""
-        return N_WALL_SENSORS + N_GOAL_SENSORS + (N_TREE_SENSORS if self.forest else 0)
+        return n_sensors(self.forest)
 
     @property
     def n_states(self) -> int:

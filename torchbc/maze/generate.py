@@ -17,6 +17,7 @@ import numpy as np
 
 from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
 from torchbc.errors import UsageError, check_int_range
+from torchbc.sensors import n_sensors
 
 if TYPE_CHECKING:
     from torchbc.maze.domains import Domain
@@ -64,7 +65,7 @@ class Maze:
 
     @property
     def n_sensors(self) -> int:
-        return 16 if self.forest else 10
+        return n_sensors(self.forest)
 
     @cached_property
     def grid(self) -> np.ndarray:

@@ -1,0 +1,72 @@
+"""Pairwise distances between behaviour features, batched over independent runs.
+
+Every function takes features `[R, n, D]` and `[R, m, D]` (R runs, compared only
+within a run) and returns float32 `[R, n, m]`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchbc.errors import UsageError, check_choice
+from torchbc.sensors import PAD_ACTION
+
+# Up to this many features, Euclidean distances are taken from explicit
+# differences; above it, from one float64 matrix product (see pairwise_euclidean).
+_DIRECT_MAX_DIM = 16
+
+
+def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
+    if a.ndim != 3 or b.ndim != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[2]:
+        raise UsageError(
+            f"distance needs features [R, n, D] and [R, m, D] with the same R and D, "
+            f"got {tuple(a.shape)} and {tuple(b.shape)}"
+        )
+
+
+PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
+
+
+def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float64") -> torch.Tensor:
+    """Euclidean distances between the rows of `a` and `b` within each run.
+
+    a: [R, n, D], b: [R, m, D] -> float32 [R, n, m].
+
+    For a few features (D ≤ 16) the differences are formed explicitly, one
+    [R, n, m] slice per feature. Otherwise the distance is
+    `sqrt(max(|a|² + |b|² − 2 a·b, 0))` from one batched matrix product, done in
+    `precision`. In float64 (the default) it matches brute force to ~1e-6. In
+    float32 the cancellation leaves identical behaviours, which are common (a
+    random population of 100 SPIRIT behaviours has hundreds of duplicate pairs:
+    agents that spin in place or push into a wall), about 1e-3 apart instead of
+    0. float32 was about 4× faster on a 2-core CPU; on a GPU the gap depends on
+    the card's float64 rate (full on H100-class cards, low on consumer cards).
+    """
+    _check_pair(a, b)
+    dtype = PRECISIONS[check_choice("precision", precision, tuple(PRECISIONS))]
+    if a.shape[2] <= _DIRECT_MAX_DIM:
+        a32, b32 = a.to(torch.float32), b.to(torch.float32)
+        d2 = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
+        for j in range(a.shape[2]):  # one [R, n, m] difference per feature
+            d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
+        return d2.sqrt_()
+    ah, bh = a.to(dtype), b.to(dtype)
+    aa = ah.square().sum(-1)
+    bb = bh.square().sum(-1)
+    d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
+    return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
+
+
+def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = PAD_ACTION + 1) -> torch.Tensor:
+    """Number of positions at which two symbol sequences differ, within each run.
+
+    a: [R, n, S], b: [R, m, S], integer-valued symbols in [0, n_symbols) -> float32 [R, n, m].
+
+    Computed as `S − Σ_k onehot_k(a) · onehot_k(b)ᵀ`: one matrix product per symbol,
+    never an [R, n, m, S] intermediate. Exact (integer counts in float32).
+    """
+    _check_pair(a, b)
+    agree = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
+    for k in range(n_symbols):
+        agree.baddbmm_((a == k).to(torch.float32), (b == k).to(torch.float32).transpose(1, 2))
+    return a.shape[2] - agree
