@@ -2,7 +2,7 @@
 
 import sys
 
-from torchbc.experiment.evaluate import main
+from torchbc.cli.evaluate import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -2,7 +2,7 @@
 
 import sys
 
-from torchbc.experiment.train import main
+from torchbc.cli.train import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -29,7 +29,7 @@ def test_paper_config_pairs_targets_with_the_papers_sources() -> None:
 
 
 def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> None:
-    from torchbc.experiment.paper import main
+    from torchbc.cli.paper import main
 
     argv = ["run", "--tasks", "2", "--train-runs", "3", "--max-evals", "300", "--targets", "simple,simple_open_forest",
             "--out", str(tmp_path / "p"), "--quiet"]
@@ -40,7 +40,7 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     forest = s["targets"][1]["methods"]
     assert {"ns_spirit_i2s@simple_forest", "ns_spirit_i2s@simple_open_forest"} <= set(forest)
     assert (out / "figure6.png").is_file() and (out / "table.md").is_file()
-    from torchbc.analysis.claims import main as claims_main
+    from torchbc.cli.claims import main as claims_main
 
     assert claims_main(["--eval", str(out), "--train", str(out / "train_complex"), "--out", str(out / "claims.md")]) == 0
     text = (out / "claims.md").read_text()

@@ -151,7 +151,7 @@ def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, finish
     out = tmp_path / "out"
     shutil.copytree(finished, out)
     (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
-    good = {"format": "torchbc.experiment.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
+    good = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
     (out / "checkpoint.json").write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
                                           "other-settings": json.dumps(good)}[damage])
     before = _digest(out)

@@ -115,3 +115,14 @@ def meta_string(arrays: Mapping[str, np.ndarray], key: str, path: str, what: str
     if a is None or a.ndim != 0 or a.dtype.kind != "U":
         raise UsageError(f"{what} {path!r} lacks its {key!r} entry; is it a torchbc file?")
     return str(a)
+
+
+def check_format(header: Any, fmt: str, version: int, path: str, what: str, kind: str) -> None:
+    """A file's header names format `fmt` at `version`, or a UsageError says what is wrong with `path`.
+
+    kind: what such a file is, for the message ("a torchbc learned BC").
+    """
+    if not isinstance(header, Mapping) or header.get("format") != fmt:
+        raise UsageError(f"{what} {path!r} is not {kind}")
+    if header.get("version") != version:
+        raise UsageError(f"{what} {path!r} has format version {header.get('version')!r}; this torchbc reads {version}")

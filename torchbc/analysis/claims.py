@@ -1,8 +1,8 @@
 """Each claim of the paper (SPEC §8) set beside what torchbc measured.
 
-    python -m torchbc.analysis.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
+    python -m torchbc.cli.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
 
-reads a combined evaluation (`python -m torchbc.experiment.paper run` or `evaluate.py` over
+reads a combined evaluation (`python -m torchbc.cli.paper run` or `evaluate.py` over
 several targets) and the `train.py` summary of the Complex source, and writes a
 Markdown table: for every claim, the measured numbers with standard errors, the
 paired test behind the verdict (McNemar's exact test on the same test tasks), and
@@ -12,21 +12,19 @@ the claim is "not shown at this task count", which is not the same as refuted.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import sys
 
 import numpy as np
 
 from torchbc.analysis.curves import mcnemar
 from torchbc.errors import UsageError
-from torchbc.experiment.evaluate import SUMMARY, read_csv
-from torchbc.fileio import write_atomic
-from torchbc.experiment.settings import PAPER_SOURCES
+from torchbc.experiment.report import SUMMARY
+from torchbc.fileio import read_csv
+from torchbc.experiment.methods import PAPER_SOURCES
 
 ALPHA = 0.05
-BASELINES = ("fitness", "ns_xy", "ns_action_history")
+NON_SPIRIT_BASELINES = ("fitness", "ns_xy", "ns_action_history")  # what SPIRIT is compared with
 
 
 def _load(path: str) -> dict:
@@ -78,7 +76,7 @@ def _cmp(solved: dict, a: str, b: str) -> tuple[dict, str]:
 def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, str]]:
     """(claim, measured, verdict) rows."""
     combined = _load(os.path.join(eval_dir, SUMMARY))
-    if combined.get("format") != "torchbc.experiment.evaluate-combined":
+    if combined.get("format") != "torchbc.evaluate-combined":
         raise UsageError(f"{eval_dir!r} does not hold a combined evaluation (summary.json of several targets)")
     folders = {s["target"]: os.path.join(eval_dir, f) for s, f in zip(combined["targets"], combined["folders"])}
     stats = {s["target"]: s["methods"] for s in combined["targets"]}
@@ -140,7 +138,7 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         ts = [t for t in stats if ("forest" in t) == forest and "ns_spirit" in stats[t]]
         parts, wins, sig = [], 0, 0
         for t in ts:
-            for b in BASELINES:
+            for b in NON_SPIRIT_BASELINES:
                 if b in stats[t]:
                     r, d = _cmp(solved[t], "ns_spirit", b)
                     parts.append(f"{t} vs {b}: {d}")
@@ -159,7 +157,7 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
     gains = {}
     for t, m in stats.items():
         a = _i2s(t, m)
-        base = [b for b in (*BASELINES, "ns_spirit") if b in m]
+        base = [b for b in (*NON_SPIRIT_BASELINES, "ns_spirit") if b in m]
         if a is None or not base:
             continue
         b = max(base, key=lambda k: m[k]["solved_fraction"])
@@ -208,26 +206,3 @@ def markdown(rows: list[tuple[str, str, str]]) -> str:
     lines = ["| claim (SPEC §8) | measured (solved %, ± standard error; paired differences) | verdict |", "|---|---|---|"]
     lines += [f"| {c} | {m} | {v} |" for c, m, v in rows]
     return "\n".join(lines) + "\n"
-
-
-def main(argv: "list[str] | None" = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m torchbc.analysis.claims", description=__doc__.split("\n\n")[0])
-    p.add_argument("--eval", required=True, help="a combined evaluation folder")
-    p.add_argument("--train", help="the train.py folder of the Complex source (for Figures 4 and 5)")
-    p.add_argument("--out", help="write the table here (default: print it)")
-    args = p.parse_args(argv)
-    try:
-        train = _load(os.path.join(args.train, SUMMARY)) if args.train else None
-        text = markdown(claims(args.eval, train))
-        if args.out:
-            write_atomic(args.out, lambda f: f.write(text))
-        else:
-            print(text, end="")
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,11 +1,10 @@
-"""What `train.py` and `evaluate.py` share: argument parsing that reports one-line
-errors, output-folder checks, device selection, and version facts for summaries."""
+"""What every command line shares: one-line errors (`run_main`), flags declared from the
+settings dataclasses, output-folder checks and locks, device selection, and the
+version facts summaries record."""
 
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import os
 import platform
 import sys
@@ -24,16 +23,64 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(f"{message} (see '{self.prog} --help')")
 
 
-def run_main(body: Callable[[], int]) -> int:
-    """Run a CLI body: a UsageError (or Ctrl-C) becomes one line on stderr and exit status 2 / 130."""
+def run_main(body: Callable[[], int], interrupted: str = "interrupted; run again with --resume to continue") -> int:
+    """Run a CLI body: a UsageError (or Ctrl-C) becomes one line on stderr and exit status 2 / 130.
+
+    The one error wrapper of every torchbc command line.
+    """
     try:
         return body()
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # exactly one line
         return 2
     except KeyboardInterrupt:
-        print("interrupted; run again with --resume to continue", file=sys.stderr)
+        print(interrupted, file=sys.stderr)
         return 130
+
+
+def _setting_type(cls: type, key: str) -> Any:
+    """The annotation of dotted settings key `key` of dataclass `cls` (KeyError if there is none)."""
+    import dataclasses
+    from typing import get_type_hints
+
+    tp: Any = cls
+    for part in key.split("."):
+        if not (isinstance(tp, type) and dataclasses.is_dataclass(tp)):
+            raise KeyError(key)
+        hints = get_type_hints(tp)
+        if part not in hints:
+            raise KeyError(key)
+        tp = hints[part]
+    return tp
+
+
+def add_setting(p: argparse.ArgumentParser, flag: str, cls: type, key: str, help: str, **kw: Any) -> None:
+    """A flag that overrides settings key `key` of `cls` (checked to exist; its type comes from the field).
+
+    List settings take several values (`--learners i2s xs`) or one comma-separated value.
+    """
+    from typing import get_origin
+
+    tp = _setting_type(cls, key)
+    if get_origin(tp) in (tuple, list):
+        kw.setdefault("nargs", "+")
+    elif tp in (int, float):
+        kw.setdefault("type", tp)
+    p.add_argument(flag, dest=key, default=None, help=help, **kw)
+    p.set_defaults(_settings=(*(p.get_default("_settings") or ()), key))
+
+
+def setting_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """{dotted key: value} of every `add_setting` flag given (list values split at commas too)."""
+    out = {}
+    for key in getattr(args, "_settings", ()):
+        v = getattr(args, key)
+        if isinstance(v, list):
+            v = [x.strip() for item in v for x in item.split(",") if x.strip()]
+            if not v:
+                raise UsageError(f"--{key.split('.')[-1].replace('_', '-')} is empty; give at least one value")
+        out[key] = v
+    return out
 
 
 def parse_device(name: str) -> torch.device:
@@ -128,30 +175,10 @@ def versions() -> dict:
     }
 
 
-def flatten(d: dict, prefix: str = "") -> dict:
-    """Nested settings as {dotted.key: value}."""
-    out = {}
-    for k, v in d.items():
-        out.update(flatten(v, prefix + k + ".") if isinstance(v, dict) else {prefix + k: v})
-    return out
-
-
-def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
-    """The settings that determine a run's results: all but `not_results` (scheduling only), flattened."""
-    from torchbc.experiment.config import to_dict
-
-    return {k: v for k, v in flatten(to_dict(cfg)).items()
-            if k not in not_results and not any(k.startswith(n + ".") for n in not_results)}
-
-
-def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
-    """What a checkpoint must match to be resumed."""
-    return hashlib.sha256(json.dumps(result_settings(cfg, not_results), sort_keys=True).encode()).hexdigest()
-
-
 def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
     """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
     and only the `not_results` keys may change."""
+    from torchbc.experiment.checkpoint import result_settings
     from torchbc.experiment.config import from_dict, load_config, load_toml
 
     saved = os.path.join(args.out, saved_name)
@@ -171,8 +198,8 @@ def add_threads_flag(p: argparse.ArgumentParser) -> None:
                    "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here")
 
 
-def add_ray_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the batches as shards on Ray: auto (the "
+def add_ray_flag(p: argparse.ArgumentParser, cls: type) -> None:
+    add_setting(p, "--ray", cls, "ray.address", metavar="auto|local|ADDRESS|none", help="run the batches as shards on Ray: auto (the "
                    "cluster started on this machine with 'ray start --head'), local (a private Ray instance), a head "
                    "node's HOST:PORT or ray://HOST:PORT, or none (in this process; the default). Needs pip install "
                    "'torchbc[ray]'. Results equal a run without Ray; a --resume keeps the saved choice unless given")

@@ -21,10 +21,9 @@ import argparse
 import json
 import os
 import re
-import sys
 from typing import IO, Callable, Iterable, Iterator
 
-from torchbc.cli.common import Parser
+from torchbc.cli.common import Parser, run_main
 from torchbc.errors import UsageError, check_choice, check_int_range
 from torchbc.fileio import write_atomic
 from torchbc.maze.domains import DOMAINS, get_domain
@@ -392,17 +391,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: "list[str] | None" = None) -> int:
     """Run the command line; returns the exit status (0 ok, 2 bad input)."""
-    try:
+
+    def body() -> int:
         args = build_parser().parse_args(argv)
         args.func(args)
-    except UsageError as e:
-        msg = " ".join(str(e).split())  # exactly one line
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    return 0
+        return 0
+
+    return run_main(body, interrupted="error: interrupted")
 
 
 if __name__ == "__main__":

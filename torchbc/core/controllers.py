@@ -22,11 +22,12 @@ add-node mutation does nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from torchbc.errors import check_float_range, check_int_range
+from torchbc.sensors import N_ACTIONS
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,9 @@ class DNNConfig:
     """Parameters of the DNN encoding and its mutations (SPEC §3 defaults).
 
     Attributes:
-        n_sensors: binary sensor inputs (10, or 16 with tree sensors).
-        n_actions: outputs; the action is the argmax.
+        n_sensors: binary sensor inputs (10, or 16 with tree sensors); set from the
+            domain by the search, so not a config key.
+        n_actions: outputs; the action is the argmax (not a config key).
         max_hidden: cap on hidden neurons (padded slots per genome).
         p_add_conn: probability per child of adding a connection.
         p_del_conn: probability per child of removing a connection.
@@ -47,8 +49,8 @@ class DNNConfig:
         init_weight: initial and new-connection weights are uniform in [-init_weight, init_weight].
     """
 
-    n_sensors: int = 10
-    n_actions: int = 3
+    n_sensors: int = field(default=10, metadata={"config": False})
+    n_actions: int = field(default=N_ACTIONS, metadata={"config": False})
     max_hidden: int = 16
     p_add_conn: float = 0.15
     p_del_conn: float = 0.05

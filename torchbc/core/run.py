@@ -12,6 +12,7 @@ costing compute.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Sequence
 
 import torch
@@ -50,9 +51,7 @@ def run_search(
     cfg = config or SearchConfig()
     scorer = get_scorer(method)
     dom = get_domain(domain)
-    dnn = dnn or DNNConfig(n_sensors=dom.n_sensors)
-    if dnn.n_sensors != dom.n_sensors:
-        raise UsageError(f"dnn.n_sensors={dnn.n_sensors} but domain {dom.name!r} has {dom.n_sensors} sensors")
+    dnn = replace(dnn or DNNConfig(), n_sensors=dom.n_sensors)  # the domain sets the inputs
     task_seeds = [int(s) for s in task_seeds]
     if not task_seeds:
         raise UsageError("task_seeds is empty; give at least one task seed")

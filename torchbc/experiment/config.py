@@ -8,7 +8,6 @@ command-line overrides.
 
     cfg = load_config(TrainConfig, "configs/paper.toml", {"search.max_evals": 500, "runs": None})
     print(dump_toml(cfg))   # the settings actually used, as TOML
-    config_hash(cfg)        # detects --resume with changed settings
 
 Field types understood: int, float, str, bool, X | None, tuple[X, ...],
 tuple[X, Y], list[X], Literal[...] and nested dataclasses (TOML tables).
@@ -17,7 +16,6 @@ tuple[X, Y], list[X], Literal[...] and nested dataclasses (TOML tables).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import re
@@ -50,7 +48,13 @@ def _wrong(key: str, what: str, value: Any) -> UsageError:
 
 
 def _init_fields(cls: type) -> dict[str, dataclasses.Field]:
-    return {f.name: f for f in dataclasses.fields(cls) if f.init}
+    """The fields a config sets: init fields not marked `metadata={"config": False}` (e.g. set by the domain)."""
+    return {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("config", True)}
+
+
+def _custom_table(tp: Any) -> bool:
+    """A class that reads its own table (`from_config(data, where)` / `to_config()`), e.g. registry-keyed settings."""
+    return isinstance(tp, type) and hasattr(tp, "from_config") and hasattr(tp, "to_config")
 
 
 def _dataclass_in(tp: Any) -> type | None:
@@ -64,10 +68,16 @@ def _dataclass_in(tp: Any) -> type | None:
     return None
 
 
-def _convert(tp: Any, value: Any, key: str) -> Any:
-    """Check `value` against annotation `tp` and return it in the annotated form."""
+def convert(tp: Any, value: Any, key: str) -> Any:
+    """Check `value` against annotation `tp` and return it in the annotated form (`key` names it in errors)."""
     if tp is Any:
         return value
+    if _custom_table(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise _wrong(key, "a table", value)
+        return tp.from_config(value, key)
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
@@ -85,10 +95,10 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
             return None
         arms = [a for a in args if a is not type(None)]
         if len(arms) == 1:
-            return _convert(arms[0], value, key)
+            return convert(arms[0], value, key)
         for arm in arms:
             try:
-                return _convert(arm, value, key)
+                return convert(arm, value, key)
             except UsageError:
                 pass
         raise _wrong(key, " or ".join(_WHAT.get(a, str(a)) for a in arms), value)
@@ -99,10 +109,10 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
         if container is tuple and args and args[-1] is not Ellipsis:  # fixed length
             if len(value) != len(args):
                 raise _wrong(key, f"a list of {len(args)} items", value)
-            items = [_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value))]
+            items = [convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value))]
         else:
             item = args[0] if args else Any
-            items = [_convert(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
+            items = [convert(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
         return container(items)
     if tp not in _WHAT:
         raise TypeError(f"config key {key!r}: unsupported field type {tp!r}")
@@ -139,13 +149,15 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
     kwargs = {}
     for name, f in fields.items():
         if name in data:
-            kwargs[name] = _convert(hints[name], data[name], _join(where, name))
+            kwargs[name] = convert(hints[name], data[name], _join(where, name))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise UsageError(f"missing config key {_join(where, name)!r}; it has no default")
     return cls(**kwargs)
 
 
 def _plain(value: Any) -> Any:
+    if _custom_table(type(value)):
+        return _plain(value.to_config())
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {name: _plain(getattr(value, name)) for name in _init_fields(type(value))}
     if isinstance(value, (list, tuple)):
@@ -157,7 +169,7 @@ def _plain(value: Any) -> Any:
 
 def to_dict(obj: Any) -> dict[str, Any]:
     """The inverse of `from_dict`: nested dicts of plain values, tuples as lists (JSON-friendly)."""
-    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
+    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)) and not _custom_table(type(obj)):
         raise TypeError(f"to_dict needs a dataclass instance, got {type(obj).__name__}")
     return _plain(obj)
 
@@ -204,7 +216,17 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: 
                 raise UsageError(f"unknown key {dotted!r} in overrides; allowed: {allowed}")
             if i == len(parts) - 1:
                 break
-            sub = _dataclass_in(get_type_hints(section)[part])
+            hint = get_type_hints(section)[part]
+            sub = _dataclass_in(hint)
+            if sub is None and _custom_table(hint):  # its own from_config checks the keys below it
+                inner = table.get(part)
+                if inner is not None and not isinstance(inner, Mapping):
+                    raise _wrong(part, "a table", inner)
+                table[part] = dict(inner or {})
+                table = table[part]
+                for deeper in parts[i + 1 : -1]:
+                    table = table.setdefault(deeper, {})
+                break
             if sub is None:
                 raise UsageError(f"unknown key {dotted!r} in overrides; {'.'.join(parts[: i + 1])!r} is not a table")
             inner = table.get(part)
@@ -256,9 +278,3 @@ def dump_toml(obj: Any) -> str:
     lines: list[str] = []
     _toml_table(to_dict(obj), [], lines)
     return "\n".join(lines) + "\n" if lines else ""
-
-
-def config_hash(obj: Any) -> str:
-    """A stable sha256 hex digest of `obj`'s settings (canonical JSON of `to_dict`)."""
-    text = json.dumps(to_dict(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-    return hashlib.sha256(text.encode()).hexdigest()

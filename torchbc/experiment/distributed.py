@@ -26,6 +26,7 @@ from torchbc.cli.common import parse_device, pick_device
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
 from torchbc.core.run import run_search
+from torchbc.core.controllers import DNNConfig
 from torchbc.core.search import RunResult, SearchConfig
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
@@ -44,6 +45,7 @@ class Shard:
     bc: Any
     config: SearchConfig
     seed: int
+    dnn: DNNConfig = DNNConfig()
     tag: Any = None
 
 
@@ -60,7 +62,7 @@ def run_shard(shard: Shard, device: "str | torch.device") -> list[RunResult]:
         _mazes["mazes"] = get_domain(shard.domain).tasks(list(shard.seeds), max_steps=shard.config.max_steps)
         _mazes["key"] = key
     return run_search(shard.domain, list(shard.seeds), method=shard.method, bc=shard.bc, config=shard.config,
-                      seed=shard.seed, device=device, mazes=_mazes["mazes"])
+                      dnn=shard.dnn, seed=shard.seed, device=device, mazes=_mazes["mazes"])
 
 
 def _ray_shard(shard: Shard, bc: Any, device: str) -> list[RunResult]:

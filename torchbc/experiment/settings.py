@@ -1,6 +1,9 @@
 """Typed experiment settings, read from `configs/*.toml` by `train.py` and `evaluate.py`.
 
-Every field has the paper's value as its default (SPEC §3-7), so an empty
+Each setting is declared once: the search's in `torchbc.core.search.SearchConfig`
+(`[search]`), the DNN's in `torchbc.core.controllers.DNNConfig` (`[dnn]`), each
+learner's by the learner (`[learners.<name>]`), Ray's and the experiments' here.
+Every field has the paper's value as its default (design §4-8), so an empty
 config is the paper's setting. Unknown keys and wrong types are errors that
 name the key (see `torchbc.experiment.config`).
 """
@@ -8,91 +11,61 @@ name the key (see `torchbc.experiment.config`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, Mapping
 
-from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
-from torchbc.maze import DOMAINS
+from torchbc.core.controllers import DNNConfig
 from torchbc.core.search import SearchConfig
+from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
+from torchbc.experiment.methods import method_names
 from torchbc.experiment.tasks import TEST, TRAIN
-
-LEARNER_NAMES = ("i2s", "xs", "autoencoder")
-
-
-@dataclass(frozen=True)
-class SearchSettings:
-    """Novelty/objective search settings (SPEC §3-4); see `torchbc.core.search.SearchConfig`."""
-
-    pop_size: int = 100
-    n_parents: int = 25
-    children_per_parent: int = 4
-    max_evals: int = 10_000
-    k: int = 15
-    archive_p: float = 0.01
-    archive_max: int = 1000
-    max_steps: int = 200
-
-    def __post_init__(self) -> None:
-        self.config("novelty")  # validates every field
-
-    def config(self, method: str) -> SearchConfig:
-        return SearchConfig(method=method, **{k: getattr(self, k) for k in self.__dataclass_fields__})
-
-
-@dataclass(frozen=True)
-class WeightSettings:
-    """I2S / XS: the exponent λ (SPEC §6: 8 for the headline comparison, [1, 10] accepted)."""
-
-    lam: float = 8.0
-
-    def __post_init__(self) -> None:
-        check_float_range("lam", self.lam, 1e-9, 32.0)
-
-
-@dataclass(frozen=True)
-class AutoencoderSettings:
-    """The SPIRIT autoencoder (torchbc.learners.SpiritAutoencoder)."""
-
-    code_size: int = 8
-    hidden: tuple[int, ...] = (128,)
-    epochs: int = 60
-    batch_size: int = 128
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        check_int_range("autoencoder.code_size", self.code_size, 1, 4096)
-        for i, h in enumerate(self.hidden):
-            check_int_range(f"autoencoder.hidden[{i}]", h, 1, 65536)
-        check_int_range("autoencoder.epochs", self.epochs, 1, 100_000)
-        check_int_range("autoencoder.batch_size", self.batch_size, 1, 1_000_000)
-        check_float_range("autoencoder.lr", self.lr, 1e-12, 10.0)
-        check_float_range("autoencoder.weight_decay", self.weight_decay, 0.0, 1e6)
-        check_int_range("autoencoder.seed", self.seed, 0, 2**63 - 1)
-
+from torchbc.learners import LEARNERS
+from torchbc.learners.registry import default_learners
+from torchbc.maze import DOMAINS
 
 @dataclass(frozen=True)
 class LearnerSettings:
-    """Which learners `train.py` fits, and their settings."""
+    """Which learners `train.py` fits (`names`), and each registered learner's settings.
 
-    names: tuple[str, ...] = LEARNER_NAMES
-    i2s: WeightSettings = field(default_factory=WeightSettings)
-    xs: WeightSettings = field(default_factory=WeightSettings)
-    autoencoder: AutoencoderSettings = field(default_factory=AutoencoderSettings)
+    In a config: `[learners]` with `names = [...]`, and one `[learners.<name>]`
+    table per learner whose keys are that learner's settings (declared by the
+    learner itself: see `torchbc.learners.registry`).
+    """
+
+    names: tuple[str, ...] = field(default_factory=default_learners)
+    params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.names:
-            raise UsageError(f"learners.names is empty; allowed: a list from {', '.join(LEARNER_NAMES)}")
+            raise UsageError(f"learners.names is empty; allowed: a list from {', '.join(LEARNERS)}")
         for n in self.names:
-            check_choice("learner", n, LEARNER_NAMES)
+            check_choice("learner", n, tuple(LEARNERS))
         if len(set(self.names)) != len(self.names):
             raise UsageError(f"learners.names {list(self.names)} repeats a learner")
+        full = {n: e.settings_class() for n, e in LEARNERS.items()}
+        full.update(self.params)
+        object.__setattr__(self, "params", full)
 
-    def params(self, name: str) -> dict:
-        if name == "autoencoder":
-            a = self.autoencoder
-            return {k: getattr(a, k) for k in a.__dataclass_fields__}
-        return {"lam": getattr(self, name).lam}
+    @classmethod
+    def from_config(cls, data: Mapping[str, Any], where: str = "learners") -> "LearnerSettings":
+        from torchbc.experiment.config import convert, from_dict
+
+        unknown = [k for k in data if k != "names" and k not in LEARNERS]
+        if unknown:
+            raise UsageError(f"unknown key {where + '.' + unknown[0]!r} in config; allowed: names, {', '.join(LEARNERS)}")
+        params = {n: from_dict(LEARNERS[n].settings_class, data[n], f"{where}.{n}") for n in LEARNERS if n in data}
+        if "names" in data:
+            return cls(names=convert(tuple[str, ...], data["names"], f"{where}.names"), params=params)
+        return cls(params=params)
+
+    def to_config(self) -> dict[str, Any]:
+        from torchbc.experiment.config import to_dict
+
+        return {"names": list(self.names), **{n: to_dict(p) for n, p in self.params.items()}}
+
+    def params_of(self, name: str) -> dict[str, Any]:
+        """The constructor arguments of learner `name`."""
+        p = self.params[name]
+        return {f: getattr(p, f) for f in p.__dataclass_fields__}
 
 
 RAY_ADDRESS_FORMS = "none or '' (no Ray), auto, local, HOST:PORT or ray://HOST:PORT"
@@ -153,7 +126,8 @@ class TrainConfig:
     first_task: int = 0
     seed: int = 0
     batch_runs: int = 64
-    search: SearchSettings = field(default_factory=SearchSettings)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    dnn: DNNConfig = field(default_factory=DNNConfig)
     learners: LearnerSettings = field(default_factory=LearnerSettings)
     ray: RaySettings = field(default_factory=RaySettings)
 
@@ -168,19 +142,6 @@ class TrainConfig:
 
 # ----------------------------------------------------------------------------- evaluate.py
 
-METHODS = ("fitness", "ns_xy", "ns_action_history", "ns_spirit", "ns_spirit_i2s", "ns_spirit_xs", "ns_autoencoder")
-BASELINES = METHODS[:4]
-LEARNED = {"ns_spirit_i2s": "i2s", "ns_spirit_xs": "xs", "ns_autoencoder": "autoencoder"}
-# SPEC §7: which source domain's learned BCs the paper used on each target.
-PAPER_SOURCES = {
-    "simple": ("complex",),
-    "complex": ("complex",),
-    "simple_open": ("complex",),
-    "complex_open": ("complex",),
-    "simple_open_forest": ("simple_forest", "simple_open_forest"),
-    "complex_open_forest": ("simple_forest", "simple_open_forest"),
-}
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -189,7 +150,7 @@ class EvalConfig:
     targets: target domains. methods: which to run (empty: every method the
     given BCs allow). bcs: `train.py` output folders with learned BCs.
     pairing: "compatible" uses every BC folder whose sensors fit a target;
-    "paper" only those from the target's sources in SPEC §7.
+    "paper" only those from the target's sources in design §8.
     tasks / first_test: test tasks `first_test` .. `first_test + tasks − 1` of
     the test seed range (disjoint from training). curve_points: evaluation
     counts at which curves are reported, 0 to the budget.
@@ -204,7 +165,8 @@ class EvalConfig:
     seed: int = 0
     batch_runs: int = 64
     curve_points: int = 101
-    search: SearchSettings = field(default_factory=SearchSettings)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    dnn: DNNConfig = field(default_factory=DNNConfig)
     ray: RaySettings = field(default_factory=RaySettings)
 
     def __post_init__(self) -> None:
@@ -215,7 +177,7 @@ class EvalConfig:
         if len(set(self.targets)) != len(self.targets):
             raise UsageError(f"targets {list(self.targets)} repeats a domain")
         for m in self.methods:
-            check_choice("method", m, METHODS)
+            check_choice("method", m, method_names())
         if len(set(self.methods)) != len(self.methods):
             raise UsageError(f"methods {list(self.methods)} repeats a method")
         check_int_range("tasks", self.tasks, 1, len(TEST))

@@ -20,73 +20,22 @@ from typing import Any
 
 import numpy as np
 
-from torchbc.cli.common import (
-    Parser,
-    add_ray_flag,
-    add_threads_flag,
-    apply_threads,
-    peak_rss_mb,
-    prepare_out,
-    resolve_settings,
-    run_main,
-    versions,
-)
-from torchbc.cli.common import result_hash as _result_hash
+from torchbc.cli.common import peak_rss_mb, prepare_out, versions
+from torchbc.experiment.checkpoint import Checkpoint
+from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
 from torchbc.learners.dataset import BehaviourSet
-from torchbc.experiment.distributed import log, make_executor
-from torchbc.experiment.resources import estimate
+from torchbc.experiment.distributed import log
 from torchbc.errors import UsageError
-from torchbc.fileio import load_npz, meta_string, read_csv, save_npz, write_atomic, write_csv, write_json
-from torchbc.maze import DOMAINS, get_domain
-from torchbc.experiment.settings import LEARNER_NAMES, TrainConfig
+from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
+from torchbc.maze import get_domain
+from torchbc.experiment.settings import TrainConfig
 from torchbc.experiment.tasks import TRAIN
 
 CONFIG = "config.toml"
-CHECKPOINT = "checkpoint.npz"
 SUMMARY = "summary.json"
 RUNS_HEADER = ("task_seed", "solved", "evaluations", "best_fitness")
-CHECKPOINT_FORMAT = "torchbc.experiment.train-checkpoint"
-SUMMARY_FORMAT = "torchbc.experiment.train"
-
-
-def build_parser() -> Parser:
-    p = Parser(
-        prog="train.py",
-        description=__doc__.split("\n\n")[0],
-        epilog="Outputs in --out: dataset.npz (I and S), bcs/<learner>.safetensors, runs.csv, summary.json, "
-        "figure4.png, figure5.png, tb/ (TensorBoard), config.toml (the settings used). "
-        "Domains: " + ", ".join(DOMAINS) + ".",
-    )
-    p.add_argument("--source", help="source domain (default: the config's, else complex)")
-    p.add_argument("--runs", type=int, help="number of source runs (default 200; the paper used about 10,400 on complex)")
-    p.add_argument("--out", default="runs/train", help="output folder; must be new or empty unless --resume (default runs/train)")
-    p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
-    p.add_argument("--device", default="cpu", help="torch device for search and autoencoder training: cpu, cuda, cuda:N")
-    p.add_argument("--seed", type=int, help="experiment seed: each run's random stream comes from (seed, task seed); default 0")
-    p.add_argument("--first-task", type=int, help="offset of the first source task in the training seed range (default 0)")
-    p.add_argument("--learners", help=f"comma-separated learners to fit (default all: {','.join(LEARNER_NAMES)})")
-    p.add_argument("--batch-runs", type=int, help="source runs searched together; a checkpoint follows each batch (default 64)")
-    p.add_argument("--resume", action="store_true", help="continue the interrupted training in --out with its saved settings")
-    add_ray_flag(p)
-    add_threads_flag(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    return p
-
-
-def _overrides(args: Any) -> dict:
-    names = None
-    if args.learners is not None:
-        names = [n.strip() for n in args.learners.split(",") if n.strip()]
-    return {
-        "source": args.source,
-        "runs": args.runs,
-        "seed": args.seed,
-        "first_task": args.first_task,
-        "batch_runs": args.batch_runs,
-        "learners.names": names,
-        "ray.address": args.ray,
-    }
+SUMMARY_FORMAT = "torchbc.train"
 
 
 # Settings a resume may change. batch_runs only schedules the work (runs are
@@ -101,8 +50,8 @@ def result_hash(cfg: TrainConfig) -> str:
     return _result_hash(cfg, NOT_RESULTS)
 
 
-def resolve_config(args: Any) -> TrainConfig:
-    return resolve_settings(TrainConfig, args, _overrides(args), NOT_RESULTS, CONFIG)
+def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
+    return Checkpoint(out, "train", result_hash(cfg))
 
 
 # ----------------------------------------------------------------------------- checkpoint
@@ -128,13 +77,12 @@ class Progress:
     def behaviours(self) -> BehaviourSet:
         return BehaviourSet.concat(self.cfg.source, self.parts)
 
-    def save(self, path: str) -> None:
+    def save(self, ckpt: Checkpoint) -> None:
         data = self.behaviours()
-        header = {"format": CHECKPOINT_FORMAT, "version": 1, "config_hash": result_hash(self.cfg),
-                  "runs_done": self.done, "elapsed_s": self.elapsed}
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 4)
-        save_npz(path, {"header": np.array(json.dumps(header)), "runs": rows, "states": data.states,
-                        "actions": data.actions, "success": data.success, "task_seed": data.task_seed})
+        ckpt.save({"runs_done": self.done, "elapsed_s": self.elapsed},
+                  {"runs": rows, "states": data.states, "actions": data.actions, "success": data.success,
+                   "task_seed": data.task_seed})
 
     @classmethod
     def from_outputs(cls, cfg: TrainConfig, out: str) -> "Progress":
@@ -164,26 +112,18 @@ class Progress:
         return self
 
     @classmethod
-    def load(cls, path: str, cfg: TrainConfig) -> "Progress":
-        z = load_npz(path, "checkpoint")
+    def load(cls, ckpt: Checkpoint, cfg: TrainConfig) -> "Progress":
+        header, z = ckpt.load({"runs": "f", "states": "i", "actions": "i", "success": "b", "task_seed": "i"})
+        prog = cls(cfg)
         try:
-            header = json.loads(meta_string(z, "header", path, "checkpoint"))
-            if header.get("format") == CHECKPOINT_FORMAT and header.get("version") != 1:
-                raise UsageError(f"checkpoint {path!r} has format version {header.get('version')!r}; this torchbc reads 1")
-            if header.get("format") != CHECKPOINT_FORMAT or header.get("config_hash") != result_hash(cfg):
-                raise UsageError(f"checkpoint {path!r} belongs to other settings; start again in another --out")
-            prog = cls(cfg)
-            rows = z["runs"]
-            prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in rows]
+            prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"]]
             prog.elapsed = float(header.get("elapsed_s", 0.0))
             prog.parts = [BehaviourSet(cfg.source, z["states"].astype(np.int32), z["actions"].astype(np.int8),
                                        z["success"].astype(bool), z["task_seed"].astype(np.int64))]
-        except UsageError:
-            raise
-        except (KeyError, ValueError, TypeError) as e:
-            raise UsageError(f"checkpoint {path!r} is damaged ({type(e).__name__}); start again in another --out") from None
+        except (UsageError, ValueError, TypeError, IndexError) as e:
+            raise ckpt.damaged(type(e).__name__) from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
-            raise UsageError(f"checkpoint {path!r} is inconsistent; start again in another --out")
+            raise UsageError(f"checkpoint {ckpt.path!r} is inconsistent; start again in another --out")
         return prog.truncated(cfg.runs)
 
 
@@ -202,8 +142,8 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     from torchbc.experiment.distributed import Shard
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
-    search = cfg.search.config("novelty")
-    shards = [Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", search, cfg.seed)
+    shards = [Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", cfg.search, cfg.seed,
+                    cfg.dnn)
               for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
@@ -235,7 +175,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
                     writer.add_scalar("collect/behaviours", 2 * succ, step)
                     writer.add_scalar("collect/success_rate", succ / step, step)
                 writer.flush()
-                prog.save(os.path.join(out, CHECKPOINT))
+                prog.save(checkpoint(cfg, out))
                 bar.set_postfix(successes=prog.successes)
     finally:
         bar.close()
@@ -245,28 +185,28 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
 
 def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool) -> dict:
     """Fit every configured learner on (I, S) (SPIRIT rows `x`, `y == 1` for S) and save it under bcs/."""
-    from torchbc.learners import make_learner, save_learner
+    from torchbc.learners import get_learner, save_learner
 
     os.makedirs(os.path.join(out, "bcs"), exist_ok=True)
     facts = {}
     extra = {"source": cfg.source, "n_states": data.n_states, "n_initial": data.n_initial, "n_success": data.n_success}
     for name in cfg.learners.names:
-        params = cfg.learners.params(name)
+        entry = get_learner(name)
+        params = cfg.learners.params_of(name)
         t0 = time.perf_counter()
-        if name == "autoencoder":
-            tb = os.path.join(out, "tb", "autoencoder")
+        tb = os.path.join(out, "tb", name)
+        # where and how it runs, for the learners that take it (never what it learns)
+        runtime = {"device": str(device), "log_dir": tb, "progress": not quiet}
+        accepted = entry.cls().get_params()
+        runtime = {k: v for k, v in runtime.items() if k in accepted}
+        if "log_dir" in runtime:
             shutil.rmtree(tb, ignore_errors=True)  # a refit after an interruption logs its loss afresh
-            est = make_learner(name, **params, device=str(device), log_dir=tb,
-                               progress=not quiet)
-        else:
-            est = make_learner(name, **params)
+        est = entry.make(**params, **runtime)
         est.fit(x, y)
         save_learner(est, os.path.join(out, "bcs", f"{name}.safetensors"), extra=extra)
         f: dict = {"settings": params, "file": f"bcs/{name}.safetensors", "fit_s": round(time.perf_counter() - t0, 3)}
-        if name == "autoencoder":
-            f.update(vocabulary=int(est.vocab_.size), final_loss=est.loss_curve_[-1], first_loss=est.loss_curve_[0])
-        else:
-            f.update(nonzero_weights=int((est.weights_ > 0).sum()))
+        if hasattr(est, "fit_summary"):
+            f.update(est.fit_summary())
         facts[name] = f
     return facts
 
@@ -360,61 +300,39 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
                   "tb/", CONFIG, SUMMARY],
     }
     write_json(os.path.join(out, SUMMARY), summary)  # last: its presence marks a finished training
-    try:
-        os.unlink(os.path.join(out, CHECKPOINT))
-    except OSError:
-        pass
+    checkpoint(cfg, out).remove()
     return summary
 
 
-def _main(argv: "list[str] | None") -> int:
-    args = build_parser().parse_args(argv)
-    cfg = resolve_config(args)
-    apply_threads(args.threads)
-    need = estimate([cfg.source], cfg.search, cfg.batch_runs, cfg.runs)
-    executor = make_executor(cfg.ray, args.device, need)  # before any output: bad device, cluster or memory fail here
-    try:
-        return _train(args, cfg, executor)
-    finally:
-        executor.close()
-
-
-def _train(args: Any, cfg: TrainConfig, executor: Any) -> int:
+def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False, quiet: bool = False) -> int:
+    """The whole of train.py once its settings are resolved: search, learn, write (or continue with `resume`)."""
     device = executor.local_device
-    prepare_out(args.out, args.resume, CONFIG)
-    ckpt = os.path.join(args.out, CHECKPOINT)
-    if args.resume and os.path.isfile(ckpt):
+    prepare_out(out, resume, CONFIG)
+    ckpt = checkpoint(cfg, out)
+    if resume and ckpt.exists():
         prog = Progress.load(ckpt, cfg)
-        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # runs may have changed
-    elif args.resume and os.path.isfile(os.path.join(args.out, SUMMARY)):
+        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # runs may have changed
+    elif resume and os.path.isfile(os.path.join(out, SUMMARY)):
         try:
-            with open(os.path.join(args.out, SUMMARY), encoding="utf-8") as f:
+            with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
                 finished = json.load(f).get("runs")
         except (OSError, UnicodeDecodeError, ValueError, AttributeError):
-            raise UsageError(f"--resume: {args.out!r} has an unreadable summary.json; start again in another --out") from None
+            raise UsageError(f"--resume: {out!r} has an unreadable summary.json; start again in another --out") from None
         if finished == cfg.runs:
-            print(f"{args.out}: training already finished (summary.json exists); nothing to do")
+            print(f"{out}: training already finished (summary.json exists); nothing to do")
             return 0
-        prog = Progress.from_outputs(cfg, args.out)
-        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        prog = Progress.from_outputs(cfg, out)
+        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
     else:
-        write_atomic(os.path.join(args.out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
         prog = Progress(cfg)
-    if not args.quiet:
+    if not quiet:
         print(f"train: {cfg.runs} source runs on {cfg.source!r} (tasks {TRAIN.name}[{cfg.first_task}:"
               f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
               file=sys.stderr)
-    log(executor, args.quiet)
-    prog = collect(cfg, args.out, executor, args.quiet, prog)
-    s = write_results(cfg, prog, args.out, device, args.quiet, executor.description)
+    log(executor, quiet)
+    prog = collect(cfg, out, executor, quiet, prog)
+    s = write_results(cfg, prog, out, device, quiet, executor.description)
     print(f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
-          f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {args.out}")
+          f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}")
     return 0
-
-
-def main(argv: "list[str] | None" = None) -> int:
-    return run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

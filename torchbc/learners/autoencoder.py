@@ -111,6 +111,33 @@ class SpiritAutoencoder(TransformerMixin, BaseEstimator):
         tags.non_deterministic = False
         return tags
 
+    def check_settings(self) -> None:
+        self._hidden()
+
+    def state_tensors(self) -> tuple[dict, dict]:
+        """The fitted state: the vocabulary and the encoder's and decoder's weights; the loss curve."""
+        check_is_fitted(self)
+        tensors = {"vocab": torch.from_numpy(self.vocab_)}
+        for part, net in (("encoder.", self.encoder_), ("decoder.", self.decoder_)):
+            for k, v in net.state_dict().items():
+                tensors[part + k] = v.detach().cpu().contiguous()
+        return tensors, {"loss_curve": list(self.loss_curve_)}
+
+    def load_state(self, tensors: dict, fitted: dict) -> None:
+        """The inverse of `state_tensors`; ValueError / RuntimeError if anything does not fit."""
+        vocab = tensors["vocab"].numpy().astype(np.int64)
+        if vocab.ndim != 1 or vocab.size == 0 or vocab.min() < 0 or vocab.max() >= self.n_features_in_:
+            raise ValueError("vocabulary out of range")
+        enc, dec = build_network(vocab.size, self._hidden(), int(self.code_size))
+        enc.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("encoder.")}, strict=True)
+        dec.load_state_dict({k[8:]: v for k, v in tensors.items() if k.startswith("decoder.")}, strict=True)
+        self.vocab_, self.encoder_, self.decoder_ = vocab, enc.eval(), dec.eval()
+        self.loss_curve_ = [float(v) for v in fitted.get("loss_curve", [])]
+
+    def fit_summary(self) -> dict:
+        return {"vocabulary": int(self.vocab_.size), "final_loss": self.loss_curve_[-1],
+                "first_loss": self.loss_curve_[0]}
+
     def _hidden(self) -> tuple[int, ...]:
         h = tuple(self.hidden)
         if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= 65536 for v in h):

@@ -20,7 +20,7 @@ import torch
 from torchbc.core.bcs import spirit_sparse
 from torchbc.errors import UsageError
 from torchbc.sensors import PAD_ACTION, PAD_STATE, n_spirit_features
-from torchbc.fileio import load_npz, meta_string, save_npz
+from torchbc.fileio import check_format, load_npz, meta_string, save_npz
 from torchbc.maze import get_domain
 from torchbc.core.search import RunResult
 
@@ -164,12 +164,7 @@ class BehaviourSet:
             header = json.loads(meta_string(z, "header", path, what))
         except json.JSONDecodeError:
             raise UsageError(f"{what} {path!r} has a broken header") from None
-        if not isinstance(header, dict) or header.get("format") != FORMAT:
-            raise UsageError(f"{what} {path!r} is not a torchbc behaviour set")
-        if header.get("version") != FORMAT_VERSION:
-            raise UsageError(
-                f"{what} {path!r} has format version {header.get('version')!r}; this torchbc reads {FORMAT_VERSION}"
-            )
+        check_format(header, FORMAT, FORMAT_VERSION, path, what, "a torchbc behaviour set")
         want = {"states": "i", "actions": "i", "success": "b", "task_seed": "i"}
         for k, kind in want.items():
             if k not in z or z[k].dtype.kind != kind:

@@ -12,13 +12,13 @@ import json
 import os
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import save as st_save
 
 from torchbc.errors import UsageError
-from torchbc.fileio import write_atomic
+from torchbc.fileio import check_format, write_atomic
+from torchbc.learners.registry import RUNTIME_PARAMS, get_learner, learner_name
 
 FORMAT = "torchbc.learner"
 FORMAT_VERSION = 1
@@ -26,32 +26,13 @@ FORMAT_VERSION = 1
 
 def save_learner(est: Any, path: "str | os.PathLike", extra: "dict[str, Any] | None" = None) -> None:
     """Write a fitted learner (and `extra` JSON-able facts, e.g. the source domain) atomically."""
-    from torchbc.learners import SpiritAutoencoder, learner_name
-
     name = learner_name(est)
-    params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items()}
-    params.pop("log_dir", None)  # where a loss was logged is not part of the learned BC
-    tensors: dict[str, torch.Tensor] = {}
-    fitted: dict[str, Any] = {"n_features_in": int(est.n_features_in_)}
-    if isinstance(est, SpiritAutoencoder):
-        tensors["vocab"] = torch.from_numpy(est.vocab_)
-        for k, v in est.encoder_.state_dict().items():
-            tensors["encoder." + k] = v.detach().cpu().contiguous()
-        for k, v in est.decoder_.state_dict().items():
-            tensors["decoder." + k] = v.detach().cpu().contiguous()
-        fitted["loss_curve"] = list(est.loss_curve_)
-    else:
-        tensors["weights"] = torch.from_numpy(np.ascontiguousarray(est.weights_))
-        fitted["n_success"], fitted["n_initial"] = int(est.n_success_), int(est.n_initial_)
-    header = {"format": FORMAT, "version": FORMAT_VERSION, "learner": name, "params": params, "fitted": fitted,
-              "extra": extra or {}}
-    blob = st_save(tensors, metadata={"torchbc": json.dumps(header)})
+    params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items() if k not in RUNTIME_PARAMS}
+    tensors, fitted = est.state_tensors()
+    header = {"format": FORMAT, "version": FORMAT_VERSION, "learner": name, "params": params,
+              "fitted": {"n_features_in": int(est.n_features_in_), **fitted}, "extra": extra or {}}
+    blob = st_save({k: v.contiguous() for k, v in tensors.items()}, metadata={"torchbc": json.dumps(header)})
     write_atomic(path, lambda f: f.write(blob), binary=True)
-
-
-def read_header(path: "str | os.PathLike", what: str = "learned BC") -> dict:
-    """The JSON header of a learner file (what `load_learner` checks first)."""
-    return _open(os.fspath(path), what)[0]
 
 
 def _open(path: str, what: str) -> tuple[dict, dict[str, torch.Tensor]]:
@@ -68,43 +49,22 @@ def _open(path: str, what: str) -> tuple[dict, dict[str, torch.Tensor]]:
         header = json.loads(meta.get("torchbc", ""))
     except json.JSONDecodeError:
         header = None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise UsageError(f"{what} {path!r} is not a torchbc learned BC")
-    if header.get("version") != FORMAT_VERSION:
-        raise UsageError(f"{what} {path!r} has format version {header.get('version')!r}; this torchbc reads {FORMAT_VERSION}")
+    check_format(header, FORMAT, FORMAT_VERSION, path, what, "a torchbc learned BC")
     return header, tensors
 
 
 def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
     """The fitted learner stored at `path`; `.extra_` holds the facts saved with it."""
-    from torchbc.learners import SpiritAutoencoder, make_learner
-    from torchbc.learners.autoencoder import build_network
-
     path = os.fspath(path)
     header, t = _open(path, what)
     try:
-        params = dict(header["params"])
-        if "hidden" in params:
-            params["hidden"] = tuple(params["hidden"])
-        est = make_learner(str(header["learner"]), **params)
-        n_in = int(header["fitted"]["n_features_in"])
-        est.n_features_in_ = n_in
-        if isinstance(est, SpiritAutoencoder):
-            vocab = t["vocab"].numpy().astype(np.int64)
-            if vocab.ndim != 1 or vocab.size == 0 or vocab.min() < 0 or vocab.max() >= n_in:
-                raise ValueError("vocabulary out of range")
-            enc, dec = build_network(vocab.size, est._hidden(), int(est.code_size))
-            enc.load_state_dict({k[8:]: v for k, v in t.items() if k.startswith("encoder.")}, strict=True)
-            dec.load_state_dict({k[8:]: v for k, v in t.items() if k.startswith("decoder.")}, strict=True)
-            est.vocab_, est.encoder_, est.decoder_ = vocab, enc.eval(), dec.eval()
-            est.loss_curve_ = [float(v) for v in header["fitted"].get("loss_curve", [])]
-        else:
-            w = t["weights"].numpy()
-            if w.shape != (n_in,) or w.dtype != np.float64 or not np.isfinite(w).all() or (w < 0).any():
-                raise ValueError(f"weights of shape {w.shape} / dtype {w.dtype} do not fit {n_in} features")
-            est.weights_ = w
-            est.n_success_ = int(header["fitted"]["n_success"])
-            est.n_initial_ = int(header["fitted"]["n_initial"])
+        entry = get_learner(str(header["learner"]))
+        defaults = entry.cls().get_params()
+        params = {k: (tuple(v) if isinstance(v, list) and isinstance(defaults.get(k), tuple) else v)
+                  for k, v in dict(header["params"]).items()}
+        est = entry.make(**params)
+        est.n_features_in_ = int(header["fitted"]["n_features_in"])
+        est.load_state(t, header["fitted"])
     except UsageError as e:
         raise UsageError(f"{what} {path!r}: {e}") from None
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError) as e:

@@ -111,6 +111,25 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
             return sp.csr_matrix(X.multiply(self.weights_[None, :]))
         return X * self.weights_[None, :]
 
+    def state_tensors(self) -> tuple[dict, dict]:
+        """The fitted state: the weight vector, and the sizes of S and I."""
+        check_is_fitted(self)
+        tensors = {"weights": torch.from_numpy(np.ascontiguousarray(self.weights_))}
+        return tensors, {"n_success": int(self.n_success_), "n_initial": int(self.n_initial_)}
+
+    def load_state(self, tensors: dict, fitted: dict) -> None:
+        """The inverse of `state_tensors`, for `n_features_in_` features; ValueError if anything does not fit."""
+        w = tensors["weights"].numpy()
+        n_in = self.n_features_in_
+        if w.shape != (n_in,) or w.dtype != np.float64 or not np.isfinite(w).all() or (w < 0).any():
+            raise ValueError(f"weights of shape {w.shape} / dtype {w.dtype} do not fit {n_in} features")
+        self.weights_ = w
+        self.n_success_ = int(fitted["n_success"])
+        self.n_initial_ = int(fitted["n_initial"])
+
+    def fit_summary(self) -> dict:
+        return {"nonzero_weights": int((self.weights_ > 0).sum())}
+
     def to_bc(self) -> WeightedBC:
         """The weighted SPIRIT BC `w ⊙ f(x)`; w is scaled to max 1, which leaves every novelty ranking unchanged."""
         check_is_fitted(self)

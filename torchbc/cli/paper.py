@@ -1,6 +1,6 @@
 """The paper's whole experiment in one command (SPEC §7, Figure 6):
 
-    python -m torchbc.experiment.paper run --tasks 200 --out runs/paper
+    python -m torchbc.cli.paper run --tasks 200 --out runs/paper
 
 trains BCs on the three sources (Complex; Simple Forest and Simple Open Forest),
 evaluates every method on the six targets with the right sources for each, and
@@ -8,7 +8,7 @@ writes one combined figure (a panel per target) and one table. Every step is a
 `train.py` / `evaluate.py` run in its own folder under --out, so an interrupted
 experiment continues where it stopped when the same command is run again.
 
-    python -m torchbc.experiment.paper combine --out DIR EVAL_DIR [EVAL_DIR ...]
+    python -m torchbc.cli.paper combine --out DIR EVAL_DIR [EVAL_DIR ...]
 
 makes the combined figure, table and summary from finished single-target
 evaluations (e.g. targets run on different machines).
@@ -21,7 +21,7 @@ import sys
 
 from torchbc.cli.common import Parser, run_main
 from torchbc.errors import UsageError, check_int_range
-from torchbc.experiment.settings import PAPER_SOURCES
+from torchbc.experiment.methods import PAPER_SOURCES
 
 # The paper's source-run counts: ~10,300 successes on Complex (20,649 behaviours);
 # for the forest sources the paper gives only the behaviours gathered (see configs/).
@@ -44,9 +44,9 @@ def _step(main, folder: str, fresh: list[str], args) -> None:
 
 
 def run(args) -> int:
-    from torchbc.experiment.evaluate import combine
-    from torchbc.experiment.evaluate import main as evaluate_main
-    from torchbc.experiment.train import main as train_main
+    from torchbc.experiment.report import combine
+    from torchbc.cli.evaluate import main as evaluate_main
+    from torchbc.cli.train import main as train_main
 
     os.makedirs(args.out, exist_ok=True)
     targets = args.targets.split(",") if args.targets else list(TARGETS)
@@ -75,7 +75,7 @@ def run(args) -> int:
 
 
 def build_parser() -> Parser:
-    p = Parser(prog="python -m torchbc.experiment.paper", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m torchbc.cli.paper", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train on the sources and evaluate the six targets")
     r.add_argument("--tasks", type=int, default=200, help="test tasks per target (the paper used 5,000; default 200)")
@@ -98,7 +98,7 @@ def _main(argv: "list[str] | None") -> int:
     if args.command == "run":
         check_int_range("--tasks", args.tasks, 1, None)
         return run(args)
-    from torchbc.experiment.evaluate import combine
+    from torchbc.experiment.report import combine
 
     os.makedirs(args.out, exist_ok=True)
     combine(args.folders, args.out)

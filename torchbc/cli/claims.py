@@ -1,0 +1,43 @@
+"""Each claim of the paper (SPEC §8) set beside what torchbc measured.
+
+    python -m torchbc.cli.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
+
+reads a combined evaluation (`python -m torchbc.cli.paper run` or `evaluate.py` over
+several targets) and the `train.py` summary of the Complex source, and writes a
+Markdown table: for every claim, the measured numbers with standard errors, the
+paired test behind the verdict (McNemar's exact test on the same test tasks), and
+the verdict. A difference counts as shown when its two-sided p < 0.05; otherwise
+the claim is "not shown at this task count", which is not the same as refuted.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from torchbc.analysis.claims import SUMMARY, _load, claims, markdown
+from torchbc.cli.common import Parser, run_main
+from torchbc.fileio import write_atomic
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    p = Parser(prog="python -m torchbc.cli.claims", description=__doc__.split("\n\n")[0])
+    p.add_argument("--eval", required=True, help="a combined evaluation folder")
+    p.add_argument("--train", help="the train.py folder of the Complex source (for Figures 4 and 5)")
+    p.add_argument("--out", help="write the table here (default: print it)")
+
+    def body() -> int:
+        args = p.parse_args(argv)
+        train = _load(os.path.join(args.train, SUMMARY)) if args.train else None
+        text = markdown(claims(args.eval, train))
+        if args.out:
+            write_atomic(args.out, lambda f: f.write(text))
+        else:
+            print(text, end="")
+        return 0
+
+    return run_main(body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
