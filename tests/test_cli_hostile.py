@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 
 from cli_helpers import one_line_error, run_here
 from torchbc.maze import DOMAINS
-from torchbc.experiment.settings import METHODS
+from torchbc.experiment.methods import method_names
+
+METHODS = method_names()
 
 text = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), min_size=0, max_size=12)
 bad_int = st.one_of(st.integers(max_value=0).map(str), text.filter(lambda t: not t.strip().lstrip("-").isdigit()))
@@ -34,7 +36,7 @@ def hostile(script: str, table, tmp: Path, capsys, data) -> None:
     value = data.draw(strategy)
     from importlib import import_module
 
-    main = import_module(f"torchbc.{script}").main
+    main = import_module(f"torchbc.cli.{script}").main
     out = tmp / f"out{abs(hash((flag, value))) % 10**9}"
     r = run_here(main, flag, value, "--out", str(out), "--quiet", cwd=tmp, capsys=capsys)
     one_line_error(r)
@@ -63,7 +65,7 @@ toml_value = st.one_of(st.integers(-5, 5), st.text(max_size=5), st.booleans(), s
        value=toml_value)
 def test_train_configs_with_wrong_values_are_refused_by_key(tmp_path: Path, capsys, key: str, value) -> None:
     from torchbc.experiment.config import _toml_value
-    from torchbc.experiment.train import main
+    from torchbc.cli.train import main
 
     section, _, name = key.rpartition(".")
     body = (f"[{section}]\n" if section else "") + f"{name} = {_toml_value(value)}\n"

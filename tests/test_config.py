@@ -15,7 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from torchbc.experiment.config import config_hash, dump_toml, from_dict, load_config, load_toml, to_dict
+from torchbc.experiment.checkpoint import result_hash
+from torchbc.experiment.config import dump_toml, from_dict, load_config, load_toml, to_dict
 from torchbc.errors import UsageError
 
 
@@ -310,12 +311,12 @@ def test_dump_toml_floats_are_exact():
         assert repr(back.search.mutation_rate) == repr(x)
 
 
-def test_config_hash():
-    h = config_hash(Train())
+def test_result_hash():
+    h = result_hash(Train(), ())
     assert len(h) == 64 and int(h, 16) >= 0
-    assert config_hash(Train()) == h
-    assert config_hash(Train(search=Search(k=16))) != h
-    assert config_hash(Train(scale=1.0)) != config_hash(Train(scale=None))
+    assert result_hash(Train(), ()) == h
+    assert result_hash(Train(search=Search(k=16)), ()) != h
+    assert result_hash(Train(scale=1.0), ()) != result_hash(Train(scale=None), ())
 
 
 ints = st.integers(-(2**63), 2**63 - 1)
@@ -359,4 +360,4 @@ def test_round_trip_dict(cfg):
 def test_round_trip_toml(cfg):
     back = from_dict(Train, tomllib.loads(dump_toml(cfg)))
     assert back == cfg
-    assert config_hash(back) == config_hash(cfg)
+    assert result_hash(back, ()) == result_hash(cfg, ())

@@ -22,6 +22,7 @@ from torchbc.experiment.config import load_config
 from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
+from torchbc.experiment.checkpoint import Checkpoint
 from torchbc.experiment.settings import EvalConfig, TrainConfig
 
 from cli_helpers import ROOT, one_line_error, run_here
@@ -40,8 +41,18 @@ def _dataset() -> BehaviourSet:
 
 def _loaders(folder: Path) -> dict:
     """name -> (a valid file's bytes, a function loading a file of that kind)."""
+    from torchbc.experiment import evaluate, train
+    from torchbc.experiment.checkpoint import Checkpoint
     from torchbc.experiment.evaluate import Results
     from torchbc.experiment.train import Progress
+
+    train_cfg = TrainConfig(source="simple", runs=3)
+
+    def train_ckpt(p):
+        return Checkpoint(str(p), "train", train.result_hash(train_cfg))
+
+    def eval_ckpt(p):
+        return Checkpoint(str(p), "evaluate", evaluate.result_hash(EVAL_CFG))
 
     d = _dataset()
     d.save(folder / "dataset.npz")
@@ -51,18 +62,18 @@ def _loaders(folder: Path) -> dict:
     prog = Progress(TRAIN_CFG)
     prog.parts = [d]
     prog.rows = [(1, True, 10, 0.0), (2, True, 20, 0.0), (3, True, 30, 0.0)]
-    prog.cfg = TrainConfig(source="simple", runs=3)
-    prog.save(str(folder / "checkpoint.npz"))
+    prog.cfg = train_cfg
+    prog.save(train_ckpt(folder / "train_checkpoint.npz"))
     res = Results(EVAL_CFG)
     res.rows = {("simple", "fitness", 1_000_000): (True, 12), ("simple", "fitness", 1_000_001): (False, 10_000)}
-    res.save(str(folder / "checkpoint.json"))
+    res.save(eval_ckpt(folder / "eval_checkpoint.npz"))
     (folder / "config.toml").write_text('source = "simple"\nruns = 3\n[search]\nmax_evals = 500\n')
     return {
         "dataset.npz": lambda p: BehaviourSet.load(p),
         "i2s.safetensors": lambda p: load_learner(p),
         "ae.safetensors": lambda p: load_learner(p).to_bc(),
-        "checkpoint.npz": lambda p: Progress.load(str(p), TrainConfig(source="simple", runs=3)),
-        "checkpoint.json": lambda p: Results.load(str(p), EVAL_CFG),
+        "train_checkpoint.npz": lambda p: Progress.load(train_ckpt(p), train_cfg),
+        "eval_checkpoint.npz": lambda p: Results.load(eval_ckpt(p), EVAL_CFG),
         "config.toml": lambda p: load_config(TrainConfig, str(p)),
     }
 
@@ -103,8 +114,8 @@ def mutate(blob: bytes, m) -> bytes:
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(name=st.sampled_from(["dataset.npz", "i2s.safetensors", "ae.safetensors", "checkpoint.npz",
-                             "checkpoint.json", "config.toml"]), m=mutation)
+@given(name=st.sampled_from(["dataset.npz", "i2s.safetensors", "ae.safetensors", "train_checkpoint.npz",
+                             "eval_checkpoint.npz", "config.toml"]), m=mutation)
 def test_damaged_files_load_or_are_refused_by_name(tmp_path_factory, name, m) -> None:
     blob, load = originals(tmp_path_factory)[name]
     p = tmp_path_factory.mktemp("bad") / name
@@ -134,7 +145,7 @@ def finished(tmp_path_factory) -> Path:
 def _resume(out: Path, *flags: str, capsys) -> subprocess.CompletedProcess:
     """`evaluate.py --out OUT --resume FLAGS` in this process; the folder lock it may take is let go."""
     from torchbc.cli.common import _held
-    from torchbc.experiment.evaluate import main
+    from torchbc.cli.evaluate import main
 
     n = len(_held)
     try:
@@ -151,9 +162,10 @@ def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, finish
     out = tmp_path / "out"
     shutil.copytree(finished, out)
     (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
-    good = {"format": "torchbc.evaluate-checkpoint", "version": 1, "hash": "x", "elapsed_s": 1.0, "rows": []}
-    (out / "checkpoint.json").write_text({"truncate": json.dumps(good)[:40], "garbage": "\x00\xff" * 10,
-                                          "other-settings": json.dumps(good)}[damage])
+    other = tmp_path / "other.npz"
+    Checkpoint(str(other), "evaluate", "another hash").save({"elapsed_s": 1.0}, {})
+    (out / "checkpoint.npz").write_bytes({"truncate": other.read_bytes()[:40], "garbage": b"\x00\xff" * 10,
+                                          "other-settings": other.read_bytes()}[damage])
     before = _digest(out)
     one_line_error(_resume(out, "--quiet", capsys=capsys), "checkpoint", "another --out")
     assert _digest(out) == before

@@ -161,7 +161,7 @@ max_evals = 500
 KILL_METHODS = ("fitness", "ns_spirit", "ns_autoencoder")  # a baseline, a hand-made and a learned BC
 KILL_POINTS = {  # see test_train_cli.KILL_POINTS
     "early": lambda out: (out / "config.toml").exists(),
-    "mid-run": lambda out: (out / "checkpoint.json").exists(),
+    "mid-run": lambda out: (out / "checkpoint.npz").exists(),
     "near-the-end": lambda out: (out / "per_task.csv").exists(),
 }
 
@@ -175,7 +175,8 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
     assert KILL_POINTS[point](out), "finished before the kill point; cannot test resume"
     assert not (out / "summary.json").exists()
     if point == "mid-run":
-        assert 0 < len(json.loads((out / "checkpoint.json").read_text())["rows"]) < 5 * len(KILL_METHODS)
+        with np.load(out / "checkpoint.npz", allow_pickle=False) as z:
+            assert 0 < len(z["task_seed"]) < 5 * len(KILL_METHODS)
         r = script("evaluate.py", "--out", "out", "--resume", "--seed", "3", cwd=tmp_path)
         assert r.returncode == 2 and "seed (was 0, now 3)" in r.stderr
     # the fixture ran with torch's default threads (a thread per core), the resume with one
@@ -191,7 +192,7 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
 def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Path, single: Path, bcs) -> None:
     args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
             "--quiet", "--batch-runs", "2", "--methods", ",".join(KILL_METHODS)]
-    ckpt = tmp_path / "out" / "checkpoint.json"
+    ckpt = tmp_path / "out" / "checkpoint.npz"
     proc = signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     if proc.returncode == 0:
@@ -296,7 +297,7 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
 
 
 def _evaluate_here(*args: str, cwd: Path, capsys):
-    from torchbc.experiment.evaluate import main
+    from torchbc.cli.evaluate import main
 
     return run_here(main, *args, cwd=cwd, capsys=capsys)
 

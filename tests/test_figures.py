@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from torchbc import figures as F  # noqa: E402
+from torchbc.analysis import figures as F  # noqa: E402
 from torchbc.errors import UsageError  # noqa: E402
 from torchbc.maze.render import save_figure  # noqa: E402
 

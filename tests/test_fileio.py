@@ -64,7 +64,7 @@ def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
 
 def test_memory_estimate_names_the_batch_size_that_would_fit() -> None:
     from torchbc.experiment.resources import check_fits, estimate
-    from torchbc.experiment.settings import SearchSettings
+    from torchbc.core.search import SearchConfig as SearchSettings
 
     est = estimate(["complex_open_forest"], SearchSettings(), batch_runs=1000, total_runs=5000)
     assert est.runs == 1000 and est.total_mb > 20_000

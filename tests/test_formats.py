@@ -50,24 +50,24 @@ def test_learned_bc_of_another_version_is_refused(tmp_path) -> None:
 
 
 def test_checkpoints_of_another_version_are_refused(tmp_path) -> None:
+    from torchbc.experiment import evaluate, train
     from torchbc.experiment.evaluate import Results
     from torchbc.experiment.train import Progress
 
     cfg = TrainConfig(source="simple", runs=2)
-    prog = Progress(cfg)
-    prog.save(str(tmp_path / "c.npz"))
-    z = load_npz(tmp_path / "c.npz", "x")
-    head = json.loads(str(z["header"]))
-    save_npz(tmp_path / "c.npz", {**z, "header": np.array(json.dumps({**head, "version": 3}))})
-    with pytest.raises(UsageError, match="format version 3"):
-        Progress.load(str(tmp_path / "c.npz"), cfg)
     ecfg = EvalConfig(targets=("simple",), tasks=2)
-    res = Results(ecfg)
-    res.save(str(tmp_path / "c.json"))
-    obj = json.loads((tmp_path / "c.json").read_text())
-    (tmp_path / "c.json").write_text(json.dumps({**obj, "version": 9}))
-    with pytest.raises(UsageError, match="format version 9"):
-        Results.load(str(tmp_path / "c.json"), ecfg)
+    for version, ckpt, state, load in [
+        (3, train.checkpoint(cfg, str(tmp_path / "t")), Progress(cfg), lambda c: Progress.load(c, cfg)),
+        (9, evaluate.checkpoint(ecfg, str(tmp_path / "e")), Results(ecfg), lambda c: Results.load(c, ecfg)),
+    ]:
+        os.makedirs(os.path.dirname(ckpt.path), exist_ok=True)
+        state.save(ckpt)
+        assert load(ckpt) is not None
+        z = load_npz(ckpt.path, "x")
+        head = json.loads(str(z["header"]))
+        save_npz(ckpt.path, {**z, "header": np.array(json.dumps({**head, "version": version}))})
+        with pytest.raises(UsageError, match=f"format version {version}"):
+            load(ckpt)
 
 
 class Boom:
@@ -79,6 +79,7 @@ class Boom:
 
 
 def test_no_loader_runs_a_pickle_payload(tmp_path) -> None:
+    from torchbc.experiment.checkpoint import Checkpoint
     from torchbc.experiment.evaluate import Results
     from torchbc.experiment.train import Progress
 
@@ -87,8 +88,8 @@ def test_no_loader_runs_a_pickle_payload(tmp_path) -> None:
     loaders = [
         lambda p: BehaviourSet.load(p),
         lambda p: load_learner(p),
-        lambda p: Progress.load(str(p), TrainConfig(source="simple", runs=2)),
-        lambda p: Results.load(str(p), EvalConfig(targets=("simple",), tasks=2)),
+        lambda p: Progress.load(Checkpoint(str(p), "train", "x"), TrainConfig(source="simple", runs=2)),
+        lambda p: Results.load(Checkpoint(str(p), "evaluate", "x"), EvalConfig(targets=("simple",), tasks=2)),
         lambda p: load_npz(p, "file"),
     ]
     for i, load in enumerate(loaders):

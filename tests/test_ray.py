@@ -124,11 +124,11 @@ def test_driver_killed_resumes_without_ray_to_the_same_files(cluster, work):
     a, b = work / "resume_local", work / "resume_mixed"
     local = subprocess.Popen([sys.executable, *args, "--out", str(a)], cwd=work, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
-    proc = signal_at_checkpoint([*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.json",
+    proc = signal_at_checkpoint([*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.npz",
                                 signal.SIGKILL, env=cluster.env)
     proc.wait(timeout=300)
     assert local.wait(timeout=600) == 0, local.stderr.read()
-    assert (b / "checkpoint.json").exists() and not (b / "summary.json").exists()
+    assert (b / "checkpoint.npz").exists() and not (b / "summary.json").exists()
     r = subprocess.run([sys.executable, *args, "--out", str(b), "--resume", "--ray", "none"], cwd=work,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

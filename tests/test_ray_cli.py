@@ -21,7 +21,7 @@ def test_ray_flag_without_ray_installed_says_how_to_install(tmp_path):
 
 @pytest.mark.parametrize("address", ["nonsense", "host:port", "127.0.0.1:0", "127.0.0.1:99999", "ray://", "a b:1"])
 def test_malformed_ray_address(tmp_path, address, capsys):
-    from torchbc.experiment.evaluate import main
+    from torchbc.cli.evaluate import main
 
     r = run_here(main, "--target", "simple", "--tasks", "2", "--ray", address, "--out", str(tmp_path / "o"),
                  cwd=tmp_path, capsys=capsys)

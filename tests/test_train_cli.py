@@ -212,7 +212,7 @@ def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, ar
         ("runz = 3\n", ["unknown key 'runz'", "allowed:"]),
         ("[search]\npopsize = 3\n", ["unknown key 'search.popsize'", "pop_size"]),
         ("runs = 'ten'\n", ["config key 'runs' must be an integer"]),
-        ("[learners.i2s]\nlam = 0.0\n", ["lam=0.0 is out of range"]),
+        ("[learners.i2s]\nlam = 0.0\n", ["learner 'i2s'", "'lam' parameter", "range (0.0, 32.0]", "Got 0.0"]),
         ("[learners]\nnames = ['i2s', 'lda']\n", ["unknown learner 'lda'"]),
         ("runs = [\n", ["is not valid TOML"]),
     ],
@@ -253,7 +253,7 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
 
 
 def _train_here(*args: str, cwd: Path, capsys):
-    from torchbc.experiment.train import main
+    from torchbc.cli.train import main
 
     return run_here(main, *args, cwd=cwd, capsys=capsys)
 

@@ -47,10 +47,10 @@ def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
 
 
 class Checkpoint:
-    """The checkpoint of one run folder, written by `command` for settings hashed to `hash`."""
+    """The checkpoint file at `path` (a run folder's CHECKPOINT), written by `command` for settings hashed to `hash`."""
 
-    def __init__(self, folder: str, command: str, hash: str) -> None:
-        self.path = os.path.join(folder, CHECKPOINT)
+    def __init__(self, path: str, command: str, hash: str) -> None:
+        self.path = os.fspath(path)
         self.command = command
         self.hash = hash
 
@@ -64,7 +64,10 @@ class Checkpoint:
 
     def load(self, arrays: Mapping[str, str]) -> tuple[dict, dict[str, np.ndarray]]:
         """(header, arrays) of the checkpoint, checked; `arrays` maps each array it must hold to its dtype kind ("i", "b", "U", ...)."""
-        z = load_npz(self.path, "checkpoint")
+        try:
+            z = load_npz(self.path, "checkpoint")
+        except UsageError as e:
+            raise UsageError(f"{e}; start again in another --out") from None
         try:
             header = json.loads(meta_string(z, "header", self.path, "checkpoint"))
         except json.JSONDecodeError:

@@ -21,7 +21,7 @@ import numpy as np
 
 from torchbc.cli.common import prepare_out
 from torchbc.errors import UsageError
-from torchbc.experiment.checkpoint import Checkpoint
+from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, from_dict, load_toml
 from torchbc.experiment.distributed import log
@@ -139,7 +139,7 @@ def result_hash(cfg: EvalConfig) -> str:
 
 
 def checkpoint(cfg: EvalConfig, out: str) -> Checkpoint:
-    return Checkpoint(out, "evaluate", result_hash(cfg))
+    return Checkpoint(os.path.join(out, CHECKPOINT), "evaluate", result_hash(cfg))
 
 
 # ----------------------------------------------------------------------------- running

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from torchbc.cli.common import peak_rss_mb, prepare_out, versions
-from torchbc.experiment.checkpoint import Checkpoint
+from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
 from torchbc.learners.dataset import BehaviourSet
@@ -51,7 +51,7 @@ def result_hash(cfg: TrainConfig) -> str:
 
 
 def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
-    return Checkpoint(out, "train", result_hash(cfg))
+    return Checkpoint(os.path.join(out, CHECKPOINT), "train", result_hash(cfg))
 
 
 # ----------------------------------------------------------------------------- checkpoint
