@@ -19,8 +19,8 @@ import time
 
 import torch
 
-from torchbc.experiment.distributed import LocalExecutor, RayExecutor, Shard
 from torchbc.core.search import SearchConfig
+from torchbc.experiment.distributed import LocalExecutor, RayExecutor, Shard
 from torchbc.experiment.settings import RaySettings
 from torchbc.experiment.tasks import TEST
 
@@ -66,8 +66,10 @@ def main() -> None:
     assert sharded == local, "Ray and single-process results differ"
     speedup = ray_rate / local_rate
     print(f"Ray, {a.workers} workers: {ray_rate:,.0f} evals/s (results identical run for run)")
-    print(f"ray_scaling workers={a.workers} local_evals_per_s={local_rate:.4g} threads_evals_per_s={threads_rate:.4g} "
-          f"ray_evals_per_s={ray_rate:.4g} speedup={speedup:.2f} efficiency={speedup / a.workers:.2f}")
+    print(
+        f"ray_scaling workers={a.workers} local_evals_per_s={local_rate:.4g} threads_evals_per_s={threads_rate:.4g} "
+        f"ray_evals_per_s={ray_rate:.4g} speedup={speedup:.2f} efficiency={speedup / a.workers:.2f}"
+    )
 
 
 if __name__ == "__main__":

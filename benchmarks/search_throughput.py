@@ -20,9 +20,9 @@ import time
 
 import torch
 
-from torchbc.maze import get_domain
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
+from torchbc.maze import get_domain
 
 
 def measure(domain: str, runs: int, max_evals: int, bc: str, device: str) -> tuple[float, float]:

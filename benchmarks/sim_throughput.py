@@ -22,8 +22,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from reference_sim import run_episode  # noqa: E402  (the tests' oracle)
 
-from torchbc.maze import get_domain  # noqa: E402
 from torchbc.core.sim import TablePolicy, World, rollout  # noqa: E402
+from torchbc.maze import get_domain  # noqa: E402
 
 
 def batched(world: World, batch: int, repeats: int, device: str) -> float:

@@ -6,16 +6,17 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_script(name: str, *args: str, cwd: Path, env: "dict | None" = None) -> subprocess.CompletedProcess:
     """`python <repo>/<name> args...` in a fresh interpreter, as a user runs it."""
-    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600, env=env)
+    return subprocess.run(
+        [sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600, env=env
+    )
 
 
 def run_here(main: Callable[[list[str]], int], *args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
@@ -62,13 +63,15 @@ def run_with_kills(fresh: list[str], resume: list[str], delays, cwd: Path, start
     return kills
 
 
-def signal_when(args: list[str], cwd: Path, ready: Callable[[], bool], sig: int,
-                env: "dict | None" = None) -> subprocess.Popen:
+def signal_when(
+    args: list[str], cwd: Path, ready: Callable[[], bool], sig: int, env: "dict | None" = None
+) -> subprocess.Popen:
     """Start `python args...` and send `sig` as soon as `ready()` holds (or the run ends); the caller waits."""
     import time
 
-    proc = subprocess.Popen([sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)
+    proc = subprocess.Popen(
+        [sys.executable, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
     deadline = time.time() + 300
     while not ready() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.005)
@@ -76,8 +79,8 @@ def signal_when(args: list[str], cwd: Path, ready: Callable[[], bool], sig: int,
     return proc
 
 
-def signal_at_checkpoint(args: list[str], cwd: Path, checkpoint: Path, sig: int,
-                         env: "dict | None" = None) -> subprocess.Popen:
+def signal_at_checkpoint(
+    args: list[str], cwd: Path, checkpoint: Path, sig: int, env: "dict | None" = None
+) -> subprocess.Popen:
     """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
     return signal_when(args, cwd, checkpoint.exists, sig, env)
-

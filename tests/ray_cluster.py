@@ -58,16 +58,35 @@ class LoopbackCluster:
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
         # what a driver needs to talk to this cluster
-        self.env = {**os.environ, "RAY_AUTH_TOKEN_PATH": str(token), "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
-                    "RAY_USAGE_STATS_ENABLED": "0", "PYTHONUNBUFFERED": "1"}
+        self.env = {
+            **os.environ,
+            "RAY_AUTH_TOKEN_PATH": str(token),
+            "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+            "RAY_USAGE_STATS_ENABLED": "0",
+            "PYTHONUNBUFFERED": "1",
+        }
         start_env = {**self.env, "TORCHBC_TEST_CLUSTER": self.root.name}
         if hide:
             start_env["PYTHONPATH"] = str(without_modules(self.root / "hide", *hide))
         ray = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
-        r = subprocess.run([ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={self.port}",
-                            f"--num-cpus={cpus}", "--num-gpus=0", "--include-dashboard=false",
-                            "--disable-usage-stats", f"--temp-dir={self.root / 'ray'}"],
-                           env=start_env, capture_output=True, text=True, timeout=180)
+        r = subprocess.run(
+            [
+                ray,
+                "start",
+                "--head",
+                "--node-ip-address=127.0.0.1",
+                f"--port={self.port}",
+                f"--num-cpus={cpus}",
+                "--num-gpus=0",
+                "--include-dashboard=false",
+                "--disable-usage-stats",
+                f"--temp-dir={self.root / 'ray'}",
+            ],
+            env=start_env,
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         if r.returncode != 0:
             self.stop()
             raise RuntimeError(f"ray start failed:\n{r.stdout}\n{r.stderr}")

@@ -1,11 +1,11 @@
 """A plain, one-agent-at-a-time reference simulator: the oracle for tests/test_sim.py.
 
-Written straight from SPEC §2, independently of torchbc/sim.py. It knows the maze
+Written straight from design §2, independently of torchbc/sim.py. It knows the maze
 only through `Maze.cell(x, y)` (FREE / WALL / TREE on the unbounded plane),
 `Maze.goal`, `Maze.start`, `Maze.heading` and `Maze.forest`, keeps the pose as
 Python ints, and steps with ordinary Python control flow.
 
-SPEC §2 in short:
+design §2 in short:
 - headings N=(0,1), E=(1,0), S=(0,-1), W=(-1,0), indices 0..3; left of N is W;
 - wall sensors (bits 0-5): left, front-left, front, front-right, right, back;
 - goal sensors (bits 6-9): front, right, back, left pie slices of the angle θ of
@@ -20,8 +20,8 @@ SPEC §2 in short:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 # Cell kinds, as documented by Maze.cell (kept literal here on purpose).
 FREE, WALL, TREE = 0, 1, 2
@@ -86,7 +86,7 @@ def goal_angle(x: int, y: int, h: int, goal: tuple[int, int]) -> float:
 
 
 def goal_slice(x: int, y: int, h: int, goal: tuple[int, int]) -> int | None:
-    """0 front, 1 right, 2 back, 3 left (bit order of SPEC §2), None on the goal."""
+    """0 front, 1 right, 2 back, 3 left (bit order of design §2), None on the goal."""
     if (x, y) == tuple(goal):
         return None
     t = goal_angle(x, y, h, goal)
@@ -160,7 +160,7 @@ def run_episode(
     h = int(maze.heading)
     steps: list[tuple[int, int, int, int, int]] = []
     success_step = -1
-    if (x, y) == goal:  # cannot happen in SPEC mazes; handled for completeness
+    if (x, y) == goal:  # cannot happen in design §1 mazes; handled for completeness
         return RefEpisode(steps, (x, y), h, True, 0)
     for t in range(max_steps):
         s = state_of(sensor_bits(cells, bool(maze.forest), goal, x, y, h))
@@ -183,7 +183,7 @@ def run_episode(
 
 
 def fitness(maze, ep: RefEpisode) -> float:
-    """SPEC §2: minus the Euclidean distance from the final cell to the goal, 0 on success."""
+    """design §2: minus the Euclidean distance from the final cell to the goal, 0 on success."""
     if ep.success:
         return 0.0
     return -math.hypot(ep.final[0] - maze.goal[0], ep.final[1] - maze.goal[1])

@@ -8,7 +8,7 @@ also goes through one generic contract test.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -27,9 +27,9 @@ from torchbc.core.bcs import (
     spirit_sparse,
     spirit_vectors,
 )
+from torchbc.core.sim import Episodes, TablePolicy, World, rollout
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.core.sim import Episodes, TablePolicy, World, rollout
 
 DOMAINS = ["complex", "simple_open_forest"]
 N_TASKS = 3
@@ -40,7 +40,7 @@ P = 6  # episodes per run
 # --------------------------------------------------------------------------- fixtures
 
 
-@lru_cache(maxsize=None)
+@cache
 def world_of(domain: str) -> World:
     return World.from_mazes(get_domain(domain).tasks(range(N_TASKS)))
 
@@ -54,7 +54,7 @@ def producible_states(world: World, task: int) -> np.ndarray:
     return np.unique(vals[vals >= 0])
 
 
-@lru_cache(maxsize=None)
+@cache
 def real_episodes(domain: str, seed: int = 0) -> Episodes:
     world = world_of(domain)
     g = torch.Generator().manual_seed(seed)
@@ -63,7 +63,7 @@ def real_episodes(domain: str, seed: int = 0) -> Episodes:
     return rollout(world, task, TablePolicy(table), max_steps=200)
 
 
-@lru_cache(maxsize=None)
+@cache
 def synthetic_episodes(domain: str, seed: int = 0, max_steps: int = 40) -> Episodes:
     """Traces of random lengths (0 to max_steps) over each task's states, padded like rollout's."""
     world = world_of(domain)
@@ -105,7 +105,7 @@ def run_tasks() -> torch.Tensor:
 
 
 def ref_spirit(states: np.ndarray, actions: np.ndarray, n_states: int) -> np.ndarray:
-    """Reference SPIRIT_o vectors, float64 [B, n_states * 3], with plain loops (SPEC §5)."""
+    """Reference SPIRIT_o vectors, float64 [B, n_states * 3], with plain loops (design §6)."""
     out = np.empty((states.shape[0], n_states * 3))
     for i in range(states.shape[0]):
         counts = np.zeros((n_states, 3))

@@ -6,12 +6,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from cli_helpers import one_line_error, run_here
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cli_helpers import one_line_error, run_here
-from torchbc.maze import DOMAINS
 from torchbc.experiment.methods import method_names
+from torchbc.maze import DOMAINS
 
 METHODS = method_names()
 
@@ -21,14 +21,30 @@ bad_name = text.filter(lambda t: t not in DOMAINS)
 bad_ray = text.filter(lambda t: t not in ("", "none", "auto", "local") and ":" not in t)
 
 # (flag, strategy of bad values) for each script; one bad flag per example, plus good ones around it
-TRAIN_BAD = [("--source", bad_name), ("--runs", bad_int), ("--batch-runs", bad_int), ("--threads", bad_int),
-             ("--learners", text.filter(lambda t: t.strip(", ") and not set(t.split(",")) <= {"i2s", "xs", "autoencoder"})),
-             ("--seed", st.integers(max_value=-1).map(str)), ("--config", text.map(lambda t: t + "-missing.toml")),
-             ("--ray", bad_ray)]
-EVAL_BAD = [("--target", bad_name), ("--tasks", bad_int), ("--max-evals", bad_int), ("--batch-runs", bad_int),
-            ("--methods", text.filter(lambda t: t.strip(", ") and not set(x.strip() for x in t.split(",") if x.strip()) <= set(METHODS))),
-            ("--test-seeds", text.filter(lambda t: ":" not in t or t.count(":") > 1)), ("--bcs", text.map(lambda t: "no-" + t)),
-            ("--device", text.filter(lambda t: t not in ("cpu", "", "cpu:0"))), ("--ray", bad_ray)]
+TRAIN_BAD = [
+    ("--source", bad_name),
+    ("--runs", bad_int),
+    ("--batch-runs", bad_int),
+    ("--threads", bad_int),
+    ("--learners", text.filter(lambda t: t.strip(", ") and not set(t.split(",")) <= {"i2s", "xs", "autoencoder"})),
+    ("--seed", st.integers(max_value=-1).map(str)),
+    ("--config", text.map(lambda t: t + "-missing.toml")),
+    ("--ray", bad_ray),
+]
+EVAL_BAD = [
+    ("--target", bad_name),
+    ("--tasks", bad_int),
+    ("--max-evals", bad_int),
+    ("--batch-runs", bad_int),
+    (
+        "--methods",
+        text.filter(lambda t: t.strip(", ") and not set(x.strip() for x in t.split(",") if x.strip()) <= set(METHODS)),
+    ),
+    ("--test-seeds", text.filter(lambda t: ":" not in t or t.count(":") > 1)),
+    ("--bcs", text.map(lambda t: "no-" + t)),
+    ("--device", text.filter(lambda t: t not in ("cpu", "", "cpu:0"))),
+    ("--ray", bad_ray),
+]
 
 
 def hostile(script: str, table, tmp: Path, capsys, data) -> None:
@@ -55,17 +71,37 @@ def test_evaluate_rejects_hostile_arguments(tmp_path: Path, capsys, data) -> Non
     hostile("evaluate", EVAL_BAD, tmp_path, capsys, data)
 
 
-toml_value = st.one_of(st.integers(-5, 5), st.text(max_size=5), st.booleans(), st.floats(allow_nan=False),
-                       st.lists(st.integers(-2, 2), max_size=3))
+toml_value = st.one_of(
+    st.integers(-5, 5),
+    st.text(max_size=5),
+    st.booleans(),
+    st.floats(allow_nan=False),
+    st.lists(st.integers(-2, 2), max_size=3),
+)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(key=st.sampled_from(["runs", "runz", "search.k", "search.pop_size", "search.popsize", "learners.names",
-                            "learners.i2s.lam", "learners.autoencoder.hidden", "source", "batch_runs", "seed"]),
-       value=toml_value)
+@given(
+    key=st.sampled_from(
+        [
+            "runs",
+            "runz",
+            "search.k",
+            "search.pop_size",
+            "search.popsize",
+            "learners.names",
+            "learners.i2s.lam",
+            "learners.autoencoder.hidden",
+            "source",
+            "batch_runs",
+            "seed",
+        ]
+    ),
+    value=toml_value,
+)
 def test_train_configs_with_wrong_values_are_refused_by_key(tmp_path: Path, capsys, key: str, value) -> None:
-    from torchbc.experiment.config import _toml_value
     from torchbc.cli.train import main
+    from torchbc.experiment.config import _toml_value
 
     section, _, name = key.rpartition(".")
     body = (f"[{section}]\n" if section else "") + f"{name} = {_toml_value(value)}\n"
@@ -73,10 +109,14 @@ def test_train_configs_with_wrong_values_are_refused_by_key(tmp_path: Path, caps
     cfg.write_text(body, encoding="utf-8")
     out = tmp_path / "out"
     good = {  # values that are valid for the key: those runs would start, so skip them
-        "runs": lambda v: type(v) is int and v >= 1, "search.k": lambda v: type(v) is int and v >= 1,
-        "search.pop_size": lambda v: False, "learners.i2s.lam": lambda v: type(v) in (int, float) and 0 < v <= 32,
-        "seed": lambda v: type(v) is int and v >= 0, "batch_runs": lambda v: type(v) is int and v >= 1,
-        "source": lambda v: isinstance(v, str) and v in DOMAINS, "learners.names": lambda v: False,
+        "runs": lambda v: type(v) is int and v >= 1,
+        "search.k": lambda v: type(v) is int and v >= 1,
+        "search.pop_size": lambda v: False,
+        "learners.i2s.lam": lambda v: type(v) in (int, float) and 0 < v <= 32,
+        "seed": lambda v: type(v) is int and v >= 0,
+        "batch_runs": lambda v: type(v) is int and v >= 1,
+        "source": lambda v: isinstance(v, str) and v in DOMAINS,
+        "learners.names": lambda v: False,
         "learners.autoencoder.hidden": lambda v: isinstance(v, list) and all(type(x) is int and x >= 1 for x in v),
     }
     if good.get(key, lambda v: False)(value):

@@ -9,15 +9,15 @@ import json
 import os
 import tomllib
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Literal
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import result_hash
 from torchbc.experiment.config import dump_toml, from_dict, load_config, load_toml, to_dict
-from torchbc.errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class Positive:
 class Train:
     runs: int = 1
     seed: int | None = None
-    scale: Optional[float] = None
+    scale: float | None = None
     search: Search = field(default_factory=Search)
     log: Log = field(default_factory=Log)
     opt: Positive = field(default_factory=Positive)
@@ -144,7 +144,8 @@ def test_nested_dataclass_instance_is_accepted():
         ({"log": {"inner": {"depth": "deep"}}}, "config key 'log.inner.depth' must be an integer"),
         (
             {"search": {"popsize": 3}},
-            "unknown key 'search.popsize' in config; allowed: k, max_evals, method, mutation_rate, pair, pop_size, sizes",
+            "unknown key 'search.popsize' in config; allowed: k, max_evals, method, mutation_rate, pair, pop_size, "
+            "sizes",
         ),
         ({"sed": 1}, "unknown key 'sed' in config; allowed: log, opt, runs, scale, search, seed"),
         ({"log": {"inner": {"x\ny": 1}}}, "unknown key 'log.inner.x\\ny' in config; allowed: depth"),

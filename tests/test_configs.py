@@ -31,8 +31,20 @@ def test_paper_config_pairs_targets_with_the_papers_sources() -> None:
 def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> None:
     from torchbc.cli.paper import main
 
-    argv = ["run", "--tasks", "2", "--train-runs", "3", "--max-evals", "300", "--targets", "simple,simple_open_forest",
-            "--out", str(tmp_path / "p"), "--quiet"]
+    argv = [
+        "run",
+        "--tasks",
+        "2",
+        "--train-runs",
+        "3",
+        "--max-evals",
+        "300",
+        "--targets",
+        "simple,simple_open_forest",
+        "--out",
+        str(tmp_path / "p"),
+        "--quiet",
+    ]
     assert main(argv) == 0
     out = tmp_path / "p"
     s = json.loads((out / "summary.json").read_text())
@@ -42,9 +54,16 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     assert (out / "figure6.png").is_file() and (out / "table.md").is_file()
     from torchbc.cli.claims import main as claims_main
 
-    assert claims_main(["--eval", str(out), "--train", str(out / "train_complex"), "--out", str(out / "claims.md")]) == 0
+    assert (
+        claims_main(["--eval", str(out), "--train", str(out / "train_complex"), "--out", str(out / "claims.md")]) == 0
+    )
     text = (out / "claims.md").read_text()
-    for claim in ("ns_spirit_i2s is best", "simple_forest beat those trained on simple_open_forest", "Figure 4", "Figure 5"):
+    for claim in (
+        "ns_spirit_i2s is best",
+        "simple_forest beat those trained on simple_open_forest",
+        "Figure 4",
+        "Figure 5",
+    ):
         assert claim in text
     assert claims_main(["--eval", str(out / "simple")]) == 2  # a single-target folder is not a combined evaluation
     # a second run finds every step finished and only recombines

@@ -1,25 +1,24 @@
-"""DNN controllers (torchbc.core.controllers, SPEC §3): the batched policy against the
+"""DNN controllers (torchbc.core.controllers, design §4): the batched policy against the
 plain-Python oracle `reference_action`, and the properties of the mutation operator.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from reference_controllers import reference_action
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.policy import DNNPolicy
+from torchbc.core.sim import World, rollout
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.core.sim import World, rollout
 
-# Mutation rates well above SPEC's so that a few rounds give rich topologies.
+# Mutation rates well above design §4.5's so that a few rounds give rich topologies.
 WILD = dict(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1, p_weight=0.5, weight_step=2.0)
 
 PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -82,7 +81,7 @@ def same(a: Genomes, b: Genomes) -> bool:
     return torch.equal(a.weight, b.weight) and torch.equal(a.mask, b.mask) and torch.equal(a.hidden, b.hidden)
 
 
-@lru_cache(maxsize=None)
+@cache
 def world_for(domain: str, n: int) -> World:
     return World.from_mazes(get_domain(domain).tasks(range(n)))
 

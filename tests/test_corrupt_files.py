@@ -7,7 +7,6 @@ one line without touching what the folder holds."""
 from __future__ import annotations
 
 import hashlib
-import json
 import shutil
 import subprocess
 import sys
@@ -15,17 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import ROOT, one_line_error, run_here
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.experiment.config import load_config
-from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
-from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
 from torchbc.experiment.checkpoint import Checkpoint
+from torchbc.experiment.config import load_config
 from torchbc.experiment.settings import EvalConfig, TrainConfig
-
-from cli_helpers import ROOT, one_line_error, run_here
+from torchbc.learners import I2S, SpiritAutoencoder, load_learner, save_learner
+from torchbc.learners.dataset import BehaviourSet
 
 TRAIN_CFG = TrainConfig(source="simple", runs=2)
 EVAL_CFG = EvalConfig(targets=("simple",), tasks=2)
@@ -57,8 +55,9 @@ def _loaders(folder: Path) -> dict:
     d = _dataset()
     d.save(folder / "dataset.npz")
     save_learner(I2S().fit(d.spirit(), d.success), folder / "i2s.safetensors")
-    save_learner(SpiritAutoencoder(code_size=2, hidden=(4,), epochs=2).fit(d.spirit(), d.success),
-                 folder / "ae.safetensors")
+    save_learner(
+        SpiritAutoencoder(code_size=2, hidden=(4,), epochs=2).fit(d.spirit(), d.success), folder / "ae.safetensors"
+    )
     prog = Progress(TRAIN_CFG)
     prog.parts = [d]
     prog.rows = [(1, True, 10, 0.0), (2, True, 20, 0.0), (3, True, 30, 0.0)]
@@ -92,8 +91,10 @@ def originals(tmp_path_factory) -> dict:
 
 mutation = st.one_of(
     st.tuples(st.just("truncate"), st.floats(0, 1, exclude_max=True)),
-    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)),
-                                        min_size=1, max_size=8)),
+    st.tuples(
+        st.just("flip"),
+        st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(1, 255)), min_size=1, max_size=8),
+    ),
     st.tuples(st.just("replace"), st.binary(max_size=300)),
     st.tuples(st.just("append"), st.binary(min_size=1, max_size=64)),
 )
@@ -114,8 +115,19 @@ def mutate(blob: bytes, m) -> bytes:
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(name=st.sampled_from(["dataset.npz", "i2s.safetensors", "ae.safetensors", "train_checkpoint.npz",
-                             "eval_checkpoint.npz", "config.toml"]), m=mutation)
+@given(
+    name=st.sampled_from(
+        [
+            "dataset.npz",
+            "i2s.safetensors",
+            "ae.safetensors",
+            "train_checkpoint.npz",
+            "eval_checkpoint.npz",
+            "config.toml",
+        ]
+    ),
+    m=mutation,
+)
 def test_damaged_files_load_or_are_refused_by_name(tmp_path_factory, name, m) -> None:
     blob, load = originals(tmp_path_factory)[name]
     p = tmp_path_factory.mktemp("bad") / name
@@ -127,16 +139,34 @@ def test_damaged_files_load_or_are_refused_by_name(tmp_path_factory, name, m) ->
 
 
 def _digest(folder: Path) -> dict:
-    return {str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
-            for f in sorted(folder.rglob("*")) if f.is_file() and f.name != ".lock"}
+    return {
+        str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(folder.rglob("*"))
+        if f.is_file() and f.name != ".lock"
+    }
 
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory) -> Path:
     """A small finished evaluation (made once; each test works on a copy)."""
     out = tmp_path_factory.mktemp("finished") / "out"
-    args = [sys.executable, str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness", "--tasks", "2",
-            "--batch-runs", "1", "--max-evals", "200", "--out", str(out), "--quiet"]
+    args = [
+        sys.executable,
+        str(ROOT / "evaluate.py"),
+        "--target",
+        "simple",
+        "--methods",
+        "fitness",
+        "--tasks",
+        "2",
+        "--batch-runs",
+        "1",
+        "--max-evals",
+        "200",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     r = subprocess.run(args, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     return out
@@ -164,8 +194,9 @@ def test_resume_from_a_damaged_checkpoint_touches_nothing(tmp_path: Path, finish
     (out / "summary.json").unlink()  # as if it had been killed before the end, with a checkpoint left
     other = tmp_path / "other.npz"
     Checkpoint(str(other), "evaluate", "another hash").save({"elapsed_s": 1.0}, {})
-    (out / "checkpoint.npz").write_bytes({"truncate": other.read_bytes()[:40], "garbage": b"\x00\xff" * 10,
-                                          "other-settings": other.read_bytes()}[damage])
+    (out / "checkpoint.npz").write_bytes(
+        {"truncate": other.read_bytes()[:40], "garbage": b"\x00\xff" * 10, "other-settings": other.read_bytes()}[damage]
+    )
     before = _digest(out)
     one_line_error(_resume(out, "--quiet", capsys=capsys), "checkpoint", "another --out")
     assert _digest(out) == before
@@ -175,7 +206,11 @@ def test_bad_input_on_a_finished_folder_leaves_it_untouched(tmp_path: Path, fini
     out = tmp_path / "out"
     shutil.copytree(finished, out)
     before = _digest(out)
-    for flags, needle in ((["--seed", "5"], "seed (was 0, now 5)"), (["--target", "mars"], "mars"),
-                          (["--ray", "nowhere"], "'nowhere' is not valid"), (["--config", "missing.toml"], "not found")):
+    for flags, needle in (
+        (["--seed", "5"], "seed (was 0, now 5)"),
+        (["--target", "mars"], "mars"),
+        (["--ray", "nowhere"], "'nowhere' is not valid"),
+        (["--config", "missing.toml"], "not found"),
+    ):
         one_line_error(_resume(out, *flags, capsys=capsys), needle)
         assert _digest(out) == before, flags

@@ -33,10 +33,10 @@ def test_random_draws_are_the_cpus() -> None:
 
 @pytest.mark.parametrize("bc", ["xy", "action_history", "spirit", "i2s", "autoencoder"])
 def test_every_bc_searches_on_cuda(bc: str) -> None:
-    from torchbc.learners.dataset import BehaviourSet
-    from torchbc.learners import I2S, SpiritAutoencoder
     from torchbc.core.run import run_search
     from torchbc.core.search import SearchConfig
+    from torchbc.learners import I2S, SpiritAutoencoder
+    from torchbc.learners.dataset import BehaviourSet
 
     cfg = SearchConfig(max_evals=600)
     learner = None
@@ -44,7 +44,9 @@ def test_every_bc_searches_on_cuda(bc: str) -> None:
         runs = run_search("simple", [11, 12, 13, 14], bc="spirit", config=SearchConfig(max_evals=3000), device="cuda")
         data = BehaviourSet.from_runs("simple", runs)
         assert data.n_success > 0
-        learner = (I2S() if bc == "i2s" else SpiritAutoencoder(epochs=3, device="cuda")).fit(data.spirit(), data.success)
+        learner = (I2S() if bc == "i2s" else SpiritAutoencoder(epochs=3, device="cuda")).fit(
+            data.spirit(), data.success
+        )
         bc_obj = learner.to_bc()
     else:
         bc_obj = bc
@@ -74,7 +76,21 @@ def test_train_and_evaluate_run_on_cuda(tmp_path: Path) -> None:
         assert r.returncode == 0, r.stderr
 
     run(str(ROOT / "train.py"), "--source", "simple", "--runs", "8", "--device", "cuda", "--out", "train", "--quiet")
-    run(str(ROOT / "evaluate.py"), "--target", "simple", "--bcs", "train", "--tasks", "4", "--max-evals", "1000",
-        "--device", "cuda", "--out", "eval", "--quiet")
+    run(
+        str(ROOT / "evaluate.py"),
+        "--target",
+        "simple",
+        "--bcs",
+        "train",
+        "--tasks",
+        "4",
+        "--max-evals",
+        "1000",
+        "--device",
+        "cuda",
+        "--out",
+        "eval",
+        "--quiet",
+    )
     s = json.loads((tmp_path / "eval" / "summary.json").read_text())
     assert s["device"].startswith("cuda") and len(s["methods"]) == 7

@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint, signal_when
 
 from torchbc.experiment.tasks import TEST, TRAIN
-
-from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint, signal_when
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -36,7 +35,9 @@ code_size = 2
 
 
 def script(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(ROOT / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
 
 
 @pytest.fixture(scope="module")
@@ -68,16 +69,41 @@ def tb_scalars(folder: Path) -> dict[str, list[tuple[int, float]]]:
 @pytest.fixture(scope="module")
 def single(tmp_path_factory, bcs) -> Path:
     tmp = tmp_path_factory.mktemp("eval")
-    r = script("evaluate.py", "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800",
-               "--out", "out", "--quiet", cwd=tmp)
+    r = script(
+        "evaluate.py",
+        "--target",
+        "simple",
+        "--bcs",
+        str(bcs["simple"]),
+        "--tasks",
+        "5",
+        "--max-evals",
+        "800",
+        "--out",
+        "out",
+        "--quiet",
+        cwd=tmp,
+    )
     assert r.returncode == 0, r.stderr
     assert "| ns_spirit_i2s |" in r.stdout
     return tmp / "out"
 
 
 def test_a_run_that_cannot_fit_in_memory_is_refused_up_front(tmp_path: Path, capsys) -> None:
-    r = _evaluate_here("--target", "complex_open_forest", "--methods", "fitness", "--tasks", "200000",
-                       "--batch-runs", "100000", "--out", "out", cwd=tmp_path, capsys=capsys)
+    r = _evaluate_here(
+        "--target",
+        "complex_open_forest",
+        "--methods",
+        "fitness",
+        "--tasks",
+        "200000",
+        "--batch-runs",
+        "100000",
+        "--out",
+        "out",
+        cwd=tmp_path,
+        capsys=capsys,
+    )
     one_line_error(r, "--batch-runs 100000 on 'complex_open_forest' needs about", "GB available", "would fit")
     assert not (tmp_path / "out").exists()
 
@@ -98,7 +124,10 @@ def test_every_method_runs_on_the_same_held_out_tasks(single: Path) -> None:
     assert list(dict.fromkeys(r["method"] for r in per)) == methods
     tasks = {m: [int(r["task_seed"]) for r in per if r["method"] == m] for m in methods}
     assert all(t == list(TEST.seeds(0, 5)) for t in tasks.values())
-    trained = {int(r["task_seed"]) for r in rows(Path(json.loads((single / "summary.json").read_text())["settings"]["bcs"][0]) / "runs.csv")}
+    trained = {
+        int(r["task_seed"])
+        for r in rows(Path(json.loads((single / "summary.json").read_text())["settings"]["bcs"][0]) / "runs.csv")
+    }
     assert not trained & set(tasks["fitness"]) and all(TRAIN.start <= t < TRAIN.stop for t in trained)
     assert all(int(r["evaluations"]) <= 800 for r in per)
 
@@ -122,7 +151,9 @@ def test_curves_summary_and_tensorboard_agree_with_per_task_results(single: Path
             assert float(r["stderr"]) == pytest.approx(np.sqrt(p * (1 - p) / len(mine)))
         assert stats["solved_fraction"] == pytest.approx(solved.mean()) and stats["tasks"] == 5
         assert [st for st, _ in tb[f"simple/{m}"]] == grid
-        assert [v for _, v in tb[f"simple/{m}"]] == pytest.approx([100 * float(r["solved_fraction"]) for r in c], rel=1e-6)
+        assert [v for _, v in tb[f"simple/{m}"]] == pytest.approx(
+            [100 * float(r["solved_fraction"]) for r in c], rel=1e-6
+        )
     assert len(s["paired_tests"]) == 21 and all(0 <= t["p_value"] <= 1 for t in s["paired_tests"])
     assert (single / "figure6_simple.png").read_bytes()[:8] == PNG_MAGIC
     assert {"torch", "numpy"} <= set(s["versions"]) and s["test_seeds"]["first"] == TEST.start
@@ -133,7 +164,7 @@ def test_several_targets_with_the_paper_pairing(tmp_path: Path, bcs) -> None:
     cfg.write_text(f"""
 targets = ["simple_open", "simple_open_forest"]
 methods = ["ns_spirit", "ns_spirit_i2s"]
-bcs = ["{bcs['simple']}", "{bcs['simple_forest']}"]
+bcs = ["{bcs["simple"]}", "{bcs["simple_forest"]}"]
 pairing = "compatible"
 tasks = 3
 [search]
@@ -152,7 +183,7 @@ max_evals = 500
     assert by["simple_open_forest"]["methods"]["ns_spirit_i2s"]["source"] == "simple_forest"
     assert {r["target"] for r in rows(out / "curves.csv")} == {"simple_open", "simple_open_forest"}
     assert "simple_open_forest (n=3)" in (out / "table.md").read_text()
-    # with pairing = "paper" (SPEC §7) a simple-source BC is not used on simple_open: it needs a complex source
+    # with pairing = "paper" (design §8) a simple-source BC is not used on simple_open: it needs a complex source
     cfg.write_text(cfg.read_text().replace('"compatible"', '"paper"'))
     r = script("evaluate.py", "--config", str(cfg), "--out", "out2", "--quiet", cwd=tmp_path)
     assert r.returncode == 2 and "'ns_spirit_i2s' on target 'simple_open'" in r.stderr
@@ -168,8 +199,23 @@ KILL_POINTS = {  # see test_train_cli.KILL_POINTS
 
 @pytest.mark.parametrize("point", list(KILL_POINTS))
 def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path, bcs, point: str) -> None:
-    args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
-            "--quiet", "--batch-runs", "2", "--methods", ",".join(KILL_METHODS)]
+    args = [
+        "--target",
+        "simple",
+        "--bcs",
+        str(bcs["simple"]),
+        "--tasks",
+        "5",
+        "--max-evals",
+        "800",
+        "--out",
+        "out",
+        "--quiet",
+        "--batch-runs",
+        "2",
+        "--methods",
+        ",".join(KILL_METHODS),
+    ]
     out = tmp_path / "out"
     signal_when([str(ROOT / "evaluate.py"), *args], tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
     assert KILL_POINTS[point](out), "finished before the kill point; cannot test resume"
@@ -190,8 +236,23 @@ def test_resume_after_a_kill_gives_the_same_results(tmp_path: Path, single: Path
 
 
 def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Path, single: Path, bcs) -> None:
-    args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800", "--out", "out",
-            "--quiet", "--batch-runs", "2", "--methods", ",".join(KILL_METHODS)]
+    args = [
+        "--target",
+        "simple",
+        "--bcs",
+        str(bcs["simple"]),
+        "--tasks",
+        "5",
+        "--max-evals",
+        "800",
+        "--out",
+        "out",
+        "--quiet",
+        "--batch-runs",
+        "2",
+        "--methods",
+        ",".join(KILL_METHODS),
+    ]
     ckpt = tmp_path / "out" / "checkpoint.npz"
     proc = signal_at_checkpoint([str(ROOT / "evaluate.py"), *args], tmp_path, ckpt, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -200,14 +261,30 @@ def test_ctrl_c_stops_an_evaluation_cleanly_and_says_how_to_resume(tmp_path: Pat
     assert proc.returncode == 130 and "Traceback" not in err and "--resume" in err.strip().splitlines()[-1]
     r = script("evaluate.py", "--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert rows(tmp_path / "out" / "per_task.csv") == [r for r in rows(single / "per_task.csv")
-                                                     if r["method"] in KILL_METHODS]
+    assert rows(tmp_path / "out" / "per_task.csv") == [
+        r for r in rows(single / "per_task.csv") if r["method"] in KILL_METHODS
+    ]
 
 
 def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_path: Path, single: Path, bcs) -> None:
     """Test task i is always first_test + i: `--resume --tasks M` adds tasks and keeps the finished ones."""
-    r = script("evaluate.py", "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "3", "--max-evals", "800",
-               "--methods", "fitness,ns_spirit_i2s", "--out", "out", "--quiet", cwd=tmp_path)
+    r = script(
+        "evaluate.py",
+        "--target",
+        "simple",
+        "--bcs",
+        str(bcs["simple"]),
+        "--tasks",
+        "3",
+        "--max-evals",
+        "800",
+        "--methods",
+        "fitness,ns_spirit_i2s",
+        "--out",
+        "out",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     out = tmp_path / "out"
     # mark one finished row, so that a recomputation would show
@@ -241,8 +318,11 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
         (["--test-seeds", "5:2"], ["--test-seeds '5:2' is empty"]),
         (["--test-seeds", "0:2000000"], ["goes past the test range"]),
         (["--bcs", "nowhere"], ["--bcs 'nowhere' is not a folder"]),
-        pytest.param(["--device", "cuda", "--methods", "fitness"], ["--device 'cuda': CUDA is not available"],
-                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
+        pytest.param(
+            ["--device", "cuda", "--methods", "fitness"],
+            ["--device 'cuda': CUDA is not available"],
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA"),
+        ),
     ],
 )
 def test_bad_arguments(tmp_path: Path, capsys, args, needles) -> None:
@@ -283,16 +363,37 @@ def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Pat
 
 
 def test_forest_bcs_cannot_serve_a_closed_maze_target(tmp_path: Path, capsys, bcs) -> None:
-    r = _evaluate_here("--target", "complex", "--bcs", str(bcs["simple_forest"]), "--methods", "ns_spirit_xs",
-                      "--out", "out", cwd=tmp_path, capsys=capsys)
+    r = _evaluate_here(
+        "--target",
+        "complex",
+        "--bcs",
+        str(bcs["simple_forest"]),
+        "--methods",
+        "ns_spirit_xs",
+        "--out",
+        "out",
+        cwd=tmp_path,
+        capsys=capsys,
+    )
     one_line_error(r, "'ns_spirit_xs' on target 'complex' (3072 SPIRIT features)", "196608 features")
 
 
 def test_help_explains_every_flag(tmp_path: Path) -> None:
     r = script("evaluate.py", "--help", cwd=tmp_path)
     assert r.returncode == 0
-    for flag in ("--target", "--bcs", "--methods", "--tasks", "--test-seeds", "--max-evals", "--out", "--config",
-                 "--device", "--seed", "--resume"):
+    for flag in (
+        "--target",
+        "--bcs",
+        "--methods",
+        "--tasks",
+        "--test-seeds",
+        "--max-evals",
+        "--out",
+        "--config",
+        "--device",
+        "--seed",
+        "--resume",
+    ):
         assert flag in r.stdout
 
 
@@ -304,9 +405,24 @@ def _evaluate_here(*args: str, cwd: Path, capsys):
 
 @pytest.mark.slow  # CI runs the three fixed kill points above; this adds kills at random moments
 def test_repeated_kills_during_an_evaluation_lose_and_repeat_nothing(tmp_path: Path, single: Path, bcs) -> None:
-    fresh = [str(ROOT / "evaluate.py"), "--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5",
-             "--max-evals", "800", "--methods", "fitness,ns_spirit,ns_autoencoder", "--batch-runs", "2", "--out", "out",
-             "--quiet"]
+    fresh = [
+        str(ROOT / "evaluate.py"),
+        "--target",
+        "simple",
+        "--bcs",
+        str(bcs["simple"]),
+        "--tasks",
+        "5",
+        "--max-evals",
+        "800",
+        "--methods",
+        "fitness,ns_spirit,ns_autoencoder",
+        "--batch-runs",
+        "2",
+        "--out",
+        "out",
+        "--quiet",
+    ]
     resume = [str(ROOT / "evaluate.py"), "--out", "out", "--resume", "--quiet"]
     out = tmp_path / "out"
     kills = run_with_kills(fresh, resume, [0.5, 2.0, 3.5, 5.0, 6.5, 8.0, 10.0, 12.0], tmp_path, out / "config.toml")

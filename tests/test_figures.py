@@ -1,4 +1,4 @@
-"""Tests of torchbc.analysis.figures: feature decoding (SPEC §2, §5), greedy reading, Figures 4 and 5."""
+"""Tests of torchbc.analysis.figures: feature decoding (design §2, §6), greedy reading, Figures 4 and 5."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from torchbc.analysis import figures as F  # noqa: E402
+from torchbc.analysis import features as F  # noqa: E402
+from torchbc.analysis import figures as FIG  # noqa: E402
 from torchbc.errors import UsageError  # noqa: E402
 from torchbc.maze.render import save_figure  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
-# Bit numbers of SPEC §2.
+# Bit numbers of design §2.
 W_LEFT, W_FL, W_FRONT, W_FR, W_RIGHT, W_BACK = range(6)
 G_FRONT, G_RIGHT, G_BACK, G_LEFT = range(6, 10)
 T_LEFT, T_FL, T_FRONT, T_FR, T_RIGHT, T_BACK = range(10, 16)
@@ -148,8 +149,10 @@ def test_cumulative_weight():
     assert np.allclose(F.cumulative_weight(np.array([0.0, 3.0, 1.0]), 2), [0.75, 1.0])
 
 
-@pytest.mark.parametrize("bad", [np.zeros(5), np.array([1.0, -0.1]), np.array([1.0, np.nan]), np.array([np.inf]),
-                                 np.zeros((2, 2)), np.array([])])
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros(5), np.array([1.0, -0.1]), np.array([1.0, np.nan]), np.array([np.inf]), np.zeros((2, 2)), np.array([])],
+)
 def test_cumulative_weight_errors(bad):
     with pytest.raises(UsageError):
         F.cumulative_weight(bad)
@@ -217,7 +220,7 @@ def test_figure4_png(tmp_path, n_sensors):
     d = 3 * 2**n_sensors
     base = rng.random(d)
     curves = {"i2s λ=1": base, "i2s λ=8": base**8, "xs λ=1": rng.random(d), "xs λ=8": rng.random(d) ** 8}
-    fig = F.figure4(curves)
+    fig = FIG.figure4(curves)
     ax = fig.axes[0]
     labels = [ln.get_label() for ln in ax.get_lines()]
     assert labels == list(curves) + ["spirit_o (uniform)"]
@@ -225,7 +228,7 @@ def test_figure4_png(tmp_path, n_sensors):
     assert uniform[-1] == pytest.approx(500 / d)
     saved_png(fig, tmp_path / "fig4.png")
     with pytest.raises(UsageError):
-        F.figure4({})
+        FIG.figure4({})
 
 
 @pytest.mark.parametrize("n_sensors", [10, 16])
@@ -235,7 +238,7 @@ def test_figure5_png(tmp_path, n_sensors):
     w = rng.random(d) ** 8
     w[rng.random(d) < 0.7] = 0.0
     w[feat([W_FRONT, G_LEFT], FORWARD)] = 10.0  # an against-greedy feature at rank 1
-    fig = F.figure5(w, n_sensors, n=10, title=f"n_sensors={n_sensors}")
+    fig = FIG.figure5(w, n_sensors, n=10, title=f"n_sensors={n_sensors}")
     assert len(fig.axes) == 20
     assert "against greedy" in fig.axes[0].get_xlabel()
     for ax in fig.axes:
@@ -246,12 +249,12 @@ def test_figure5_png(tmp_path, n_sensors):
 def test_figure5_few_positive_and_errors(tmp_path):
     w = np.zeros(3 * 1024)
     w[[feat([G_FRONT], FORWARD), feat([G_BACK], LEFT), feat([W_LEFT, G_RIGHT], RIGHT)]] = [3e-4, 2e-5, 1e-6]
-    fig = F.figure5(w, 10, n=5)
+    fig = FIG.figure5(w, 10, n=5)
     assert fig.axes[0].get_xlabel().startswith("3.00e-04")
     assert not fig.axes[3].axison  # zero weights are not drawn among the strongest
     assert fig.axes[5].get_xlabel().startswith("1.00e-06")  # weakest first in the bottom row
     saved_png(fig, tmp_path / "few.png")
     with pytest.raises(UsageError, match="needs"):
-        F.figure5(w, 16)
+        FIG.figure5(w, 16)
     with pytest.raises(UsageError, match="n_sensors"):
-        F.figure5(w, 11)
+        FIG.figure5(w, 11)

@@ -63,13 +63,16 @@ def test_an_unwritable_folder_is_a_one_line_error(tmp_path: Path) -> None:
 
 
 def test_memory_estimate_names_the_batch_size_that_would_fit() -> None:
-    from torchbc.experiment.resources import check_fits, estimate
     from torchbc.core.search import SearchConfig as SearchSettings
+    from torchbc.experiment.resources import check_fits, estimate
 
     est = estimate(["complex_open_forest"], SearchSettings(), batch_runs=1000, total_runs=5000)
     assert est.runs == 1000 and est.total_mb > 20_000
-    with pytest.raises(UsageError, match=r"--batch-runs 1000 on 'complex_open_forest' needs about .* GB .* 8.0 GB "
-                                         r"available; --batch-runs \d+ or less would fit"):
+    with pytest.raises(
+        UsageError,
+        match=r"--batch-runs 1000 on 'complex_open_forest' needs about .* GB .* 8.0 GB "
+        r"available; --batch-runs \d+ or less would fit",
+    ):
         check_fits(est, 8 * 1024)
     check_fits(est, est.total_mb + 1)  # fits: no error
     check_fits(est, None)  # unknown: no check

@@ -10,11 +10,11 @@ import pickle
 import numpy as np
 import pytest
 
-from torchbc.learners.dataset import BehaviourSet
 from torchbc.errors import UsageError
+from torchbc.experiment.settings import EvalConfig, TrainConfig
 from torchbc.fileio import load_npz, save_npz
 from torchbc.learners import I2S, load_learner, save_learner
-from torchbc.experiment.settings import EvalConfig, TrainConfig
+from torchbc.learners.dataset import BehaviourSet
 
 
 def dataset() -> BehaviourSet:
@@ -35,8 +35,8 @@ def test_dataset_of_another_version_is_refused(tmp_path) -> None:
 
 
 def test_learned_bc_of_another_version_is_refused(tmp_path) -> None:
-    from safetensors.torch import load_file, save_file
     from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
 
     p = tmp_path / "w.safetensors"
     d = dataset()

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 import pickle
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -17,13 +17,13 @@ from hypothesis import strategies as st
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from torchbc.core.bcs import spirit_vectors
-from torchbc.learners.dataset import BehaviourSet
-from torchbc.errors import UsageError
-from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner
-from torchbc.maze import get_domain
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
 from torchbc.core.sim import TablePolicy, World, rollout
+from torchbc.errors import UsageError
+from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner
+from torchbc.learners.dataset import BehaviourSet
+from torchbc.maze import get_domain
 
 # --------------------------------------------------------------------------- scikit-learn checks
 
@@ -116,7 +116,7 @@ def test_make_learner_names_unknown_learners_and_settings() -> None:
 # --------------------------------------------------------------------------- data from the real simulator
 
 
-@lru_cache(maxsize=None)
+@cache
 def episodes(domain: str, n_tasks: int = 3, per_task: int = 8, seed: int = 0):
     world = World.from_mazes(get_domain(domain).tasks(range(n_tasks)))
     g = torch.Generator().manual_seed(seed)
@@ -245,10 +245,15 @@ def test_learners_round_trip_through_safetensors(tmp_path, name: str) -> None:
     path = tmp_path / f"{name}.safetensors"
     save_learner(est, path, extra={"source": "complex"})
     back = load_learner(path)
-    assert type(back) is type(est) and back.get_params() == {**est.get_params(), **({"log_dir": None} if name == "autoencoder" else {})}
+    assert type(back) is type(est) and back.get_params() == {
+        **est.get_params(),
+        **({"log_dir": None} if name == "autoencoder" else {}),
+    }
     assert back.extra_ == {"source": "complex"}
-    np.testing.assert_array_equal(back.transform(x[:5]).toarray() if sp.issparse(back.transform(x[:5])) else back.transform(x[:5]),
-                                  est.transform(x[:5]).toarray() if sp.issparse(est.transform(x[:5])) else est.transform(x[:5]))
+    np.testing.assert_array_equal(
+        back.transform(x[:5]).toarray() if sp.issparse(back.transform(x[:5])) else back.transform(x[:5]),
+        est.transform(x[:5]).toarray() if sp.issparse(est.transform(x[:5])) else est.transform(x[:5]),
+    )
 
 
 def test_loading_rejects_missing_truncated_foreign_and_pickled_files(tmp_path) -> None:

@@ -1,10 +1,10 @@
-"""Property tests of maze generation (SPEC §1), for every registered domain."""
+"""Property tests of maze generation (design §1), for every registered domain."""
 
 from __future__ import annotations
 
 import random
 from collections import deque
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -20,7 +20,7 @@ OPEN_FOREST_DOMAINS = [d for d in FOREST_DOMAINS if DOMAINS[d].open]
 SIZE = 20
 
 
-@lru_cache(maxsize=None)
+@cache
 def task(domain: str, seed: int, max_steps: int = 200):
     return get_domain(domain).task(seed, max_steps=max_steps)
 
@@ -437,8 +437,13 @@ def test_extent_contains_bfs_reachable_cells(domain):
 
 def test_registry():
     assert set(ALL_DOMAINS) >= {
-        "simple", "complex", "simple_open", "complex_open",
-        "simple_forest", "simple_open_forest", "complex_open_forest",
+        "simple",
+        "complex",
+        "simple_open",
+        "complex_open",
+        "simple_forest",
+        "simple_open_forest",
+        "complex_open_forest",
     }
     table = {
         "simple": (0, False, False),

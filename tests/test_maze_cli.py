@@ -64,7 +64,7 @@ def test_export_is_deterministic(tmp_path):
 
 
 def replay_check(trace: dict, max_steps: int) -> None:
-    """Check a trace against the maze alone: poses follow the movement rules of SPEC §2."""
+    """Check a trace against the maze alone: poses follow the movement rules of design §2."""
     maze = trace["maze"]
     blocked = {tuple(c) for c in maze["walls"]} | {tuple(c) for c in maze["trees"]}
     goal = tuple(maze["goal"])
@@ -166,13 +166,22 @@ BAD = {
     "render negative seed": (["render", "--domain", "simple", "--seed", "-1"], "-1"),
     "render missing trace": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/nope.json"], "nope.json"),
     "render invalid json": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/bad.json"], "bad.json"),
-    "render not a trace": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/notrace.json"], "notrace.json"),
-    "render binary trace": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/binary.json"], "binary.json"),
+    "render not a trace": (
+        ["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/notrace.json"],
+        "notrace.json",
+    ),
+    "render binary trace": (
+        ["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/binary.json"],
+        "binary.json",
+    ),
     "render trace is a folder": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}"], "cannot be read"),
     "render wrong seed": (["render", "--domain", "simple", "--seed", "5", "--trace", "{d}/t.json"], "seed 4"),
     "render wrong domain": (["render", "--domain", "complex", "--seed", "4", "--trace", "{d}/t.json"], "complex"),
     "render unknown format": (["render", "--domain", "simple", "--seed", "4", "--out", "m.gif"], ".gif"),
-    "missing folder": (["export", "--domain", "simple", "--seeds", "0:2", "--out", "no/such/dir/x.jsonl"], "no/such/dir"),
+    "missing folder": (
+        ["export", "--domain", "simple", "--seeds", "0:2", "--out", "no/such/dir/x.jsonl"],
+        "no/such/dir",
+    ),
     "out is a folder": (["export", "--domain", "simple", "--seeds", "0:2", "--out", "."], "folder"),
     "missing subcommand": ([], "COMMAND"),
     "unknown subcommand": (["explode"], "explode"),

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from sklearn.neighbors import NearestNeighbors
 
 from torchbc.core.bcs import pairwise_euclidean, pairwise_hamming
-from torchbc.errors import UsageError
 from torchbc.core.novelty import Archive, knn_novelty
+from torchbc.errors import UsageError
 
 # --------------------------------------------------------------------------- knn novelty
 
@@ -96,7 +96,7 @@ def test_knn_novelty_rejects_bad_arguments() -> None:
 
 
 class RefArchive:
-    """One run's archive, one candidate at a time, as SPEC §4 reads."""
+    """One run's archive, one candidate at a time, as design §5 reads."""
 
     def __init__(self, max_size: int) -> None:
         self.max_size = max_size

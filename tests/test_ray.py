@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cli_helpers import ROOT, one_line_error, run_script, signal_at_checkpoint
 from ray_cluster import LoopbackCluster, free_port
 
@@ -30,10 +29,17 @@ QUIET = ["--quiet", "--threads", "1"]
 def both(script: str, args: list[str], local: Path, sharded: Path, ray: list[str], env: dict) -> None:
     """The same run in this process and through Ray, side by side (two cores)."""
     cmd = [sys.executable, str(ROOT / script), *args]
-    a = subprocess.Popen([*cmd, "--out", str(local)], cwd=local.parent, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    b = subprocess.run([*cmd, "--out", str(sharded), "--ray", *ray], cwd=local.parent, env=env, capture_output=True,
-                       text=True, timeout=600)
+    a = subprocess.Popen(
+        [*cmd, "--out", str(local)], cwd=local.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    b = subprocess.run(
+        [*cmd, "--out", str(sharded), "--ray", *ray],
+        cwd=local.parent,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     _, err = a.communicate(timeout=600)
     assert a.returncode == 0, err
     assert b.returncode == 0, b.stderr
@@ -83,8 +89,21 @@ def test_train_through_ray_equals_single_process(trained):
 
 
 def test_evaluate_through_ray_equals_single_process(cluster, work, trained):
-    args = ["--target", "simple", "--bcs", str(trained[0]), "--methods", "fitness,ns_xy,ns_spirit_i2s,ns_autoencoder",
-            "--tasks", "4", "--batch-runs", "2", "--max-evals", "400", *QUIET]
+    args = [
+        "--target",
+        "simple",
+        "--bcs",
+        str(trained[0]),
+        "--methods",
+        "fitness,ns_xy,ns_spirit_i2s,ns_autoencoder",
+        "--tasks",
+        "4",
+        "--batch-runs",
+        "2",
+        "--max-evals",
+        "400",
+        *QUIET,
+    ]
     a, b = work / "eval_local", work / "eval_ray"
     # 'auto' finds the cluster that `ray start` registered on this machine
     both("evaluate.py", args, a, b, ["auto"], cluster.env)
@@ -93,14 +112,35 @@ def test_evaluate_through_ray_equals_single_process(cluster, work, trained):
 
 
 def test_worker_killed_mid_shard_is_rerun(cluster, work):
-    args = ["--target", "complex", "--methods", "fitness,ns_xy", "--tasks", "8", "--batch-runs", "4",
-            "--max-evals", "1500", *QUIET]
+    args = [
+        "--target",
+        "complex",
+        "--methods",
+        "fitness,ns_xy",
+        "--tasks",
+        "8",
+        "--batch-runs",
+        "4",
+        "--max-evals",
+        "1500",
+        *QUIET,
+    ]
     a, b = work / "kill_local", work / "kill_ray"
-    local = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(a)], cwd=work,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sharded = subprocess.Popen([sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(b), "--ray",
-                                cluster.address], cwd=work, env=cluster.env, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+    local = subprocess.Popen(
+        [sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(a)],
+        cwd=work,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    sharded = subprocess.Popen(
+        [sys.executable, str(ROOT / "evaluate.py"), *args, "--out", str(b), "--ray", cluster.address],
+        cwd=work,
+        env=cluster.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     killed = None
     deadline = time.time() + 120
     while killed is None and sharded.poll() is None and time.time() < deadline:
@@ -119,41 +159,94 @@ def test_worker_killed_mid_shard_is_rerun(cluster, work):
 
 
 def test_driver_killed_resumes_without_ray_to_the_same_files(cluster, work):
-    args = [str(ROOT / "evaluate.py"), "--target", "simple", "--methods", "fitness,ns_xy", "--tasks", "6",
-            "--batch-runs", "1", "--max-evals", "400", *QUIET]
+    args = [
+        str(ROOT / "evaluate.py"),
+        "--target",
+        "simple",
+        "--methods",
+        "fitness,ns_xy",
+        "--tasks",
+        "6",
+        "--batch-runs",
+        "1",
+        "--max-evals",
+        "400",
+        *QUIET,
+    ]
     a, b = work / "resume_local", work / "resume_mixed"
-    local = subprocess.Popen([sys.executable, *args, "--out", str(a)], cwd=work, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-    proc = signal_at_checkpoint([*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.npz",
-                                signal.SIGKILL, env=cluster.env)
+    local = subprocess.Popen(
+        [sys.executable, *args, "--out", str(a)], cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    proc = signal_at_checkpoint(
+        [*args, "--out", str(b), "--ray", cluster.address], work, b / "checkpoint.npz", signal.SIGKILL, env=cluster.env
+    )
     proc.wait(timeout=300)
     assert local.wait(timeout=600) == 0, local.stderr.read()
     assert (b / "checkpoint.npz").exists() and not (b / "summary.json").exists()
-    r = subprocess.run([sys.executable, *args, "--out", str(b), "--resume", "--ray", "none"], cwd=work,
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, *args, "--out", str(b), "--resume", "--ray", "none"], cwd=work, capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     same_files(a, b, EVAL_FILES)
 
 
 def test_unreachable_address_fails_fast(cluster, tmp_path):
     t0 = time.time()
-    r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--ray", f"127.0.0.1:{free_port()}",
-                   "--out", str(tmp_path / "o"), cwd=tmp_path, env=cluster.env)
+    r = run_script(
+        "evaluate.py",
+        "--target",
+        "simple",
+        "--tasks",
+        "2",
+        "--ray",
+        f"127.0.0.1:{free_port()}",
+        "--out",
+        str(tmp_path / "o"),
+        cwd=tmp_path,
+        env=cluster.env,
+    )
     one_line_error(r, "cannot reach a Ray cluster")
     assert time.time() - t0 < 60 and not (tmp_path / "o").exists()
 
 
 def test_cuda_on_a_cluster_without_gpus(cluster, tmp_path):
-    r = run_script("train.py", "--source", "simple", "--runs", "2", "--device", "cuda", "--ray", cluster.address,
-                   "--out", str(tmp_path / "o"), cwd=tmp_path, env=cluster.env)
+    r = run_script(
+        "train.py",
+        "--source",
+        "simple",
+        "--runs",
+        "2",
+        "--device",
+        "cuda",
+        "--ray",
+        cluster.address,
+        "--out",
+        str(tmp_path / "o"),
+        cwd=tmp_path,
+        env=cluster.env,
+    )
     one_line_error(r, "--device cuda", "0 GPUs")
     assert not (tmp_path / "o").exists()
 
 
 def test_a_shard_larger_than_any_node_is_refused(cluster, tmp_path):
-    r = run_script("evaluate.py", "--target", "complex_open_forest", "--methods", "fitness", "--tasks", "200000",
-                   "--batch-runs", "100000", "--ray", cluster.address, "--out", str(tmp_path / "o"), cwd=tmp_path,
-                   env=cluster.env)
+    r = run_script(
+        "evaluate.py",
+        "--target",
+        "complex_open_forest",
+        "--methods",
+        "fitness",
+        "--tasks",
+        "200000",
+        "--batch-runs",
+        "100000",
+        "--ray",
+        cluster.address,
+        "--out",
+        str(tmp_path / "o"),
+        cwd=tmp_path,
+        env=cluster.env,
+    )
     one_line_error(r, "a shard needs about", "lower --batch-runs")
     assert not (tmp_path / "o").exists()
 
@@ -161,8 +254,19 @@ def test_a_shard_larger_than_any_node_is_refused(cluster, tmp_path):
 def test_cluster_without_torchbc_on_the_workers(tmp_path):
     bare = LoopbackCluster(cpus=1, hide=("torchbc",))
     try:
-        r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--ray", bare.address,
-                       "--out", str(tmp_path / "o"), cwd=tmp_path, env=bare.env)
+        r = run_script(
+            "evaluate.py",
+            "--target",
+            "simple",
+            "--tasks",
+            "2",
+            "--ray",
+            bare.address,
+            "--out",
+            str(tmp_path / "o"),
+            cwd=tmp_path,
+            env=bare.env,
+        )
     finally:
         bare.stop()
     one_line_error(r, "cannot import torchbc", "install torchbc on every node")
@@ -193,8 +297,19 @@ def test_a_port_that_is_not_ray_gives_up_after_the_connect_timeout(tmp_path):
     cfg.write_text(f'[ray]\naddress = "127.0.0.1:{server.getsockname()[1]}"\nconnect_timeout_s = 3.0\n')
     try:
         t0 = time.time()
-        r = run_script("evaluate.py", "--target", "simple", "--tasks", "2", "--config", str(cfg),
-                       "--out", str(tmp_path / "o"), cwd=tmp_path, env={**os.environ, "RAY_AUTH_MODE": "disabled"})
+        r = run_script(
+            "evaluate.py",
+            "--target",
+            "simple",
+            "--tasks",
+            "2",
+            "--config",
+            str(cfg),
+            "--out",
+            str(tmp_path / "o"),
+            cwd=tmp_path,
+            env={**os.environ, "RAY_AUTH_MODE": "disabled"},
+        )
     finally:
         stop.set()
         server.close()

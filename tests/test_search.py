@@ -1,20 +1,20 @@
-"""Batched search (torchbc.core.search, SPEC §3-4): sanity against random search,
+"""Batched search (torchbc.core.search, design §4-5): sanity against random search,
 determinism and batch independence, the RunResult contract, and input checks.
 """
 
 from __future__ import annotations
 
 import os
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
 import torch
 
-from torchbc.errors import UsageError
-from torchbc.maze import get_domain
 from torchbc.core.run import run_search
 from torchbc.core.search import RunResult, SearchConfig
+from torchbc.errors import UsageError
+from torchbc.maze import get_domain
 
 SMALL = SearchConfig(max_evals=1500)
 # A mix of runs that succeed early (8: within generation 0), later, or never (measured).
@@ -22,9 +22,11 @@ SEEDS = [0, 2, 6, 8, 9, 17]
 COMBOS = [("novelty", "spirit"), ("novelty", "xy"), ("fitness", None)]
 
 
-@lru_cache(maxsize=None)
+@cache
 def cached(method: str, bc: "str | None", seeds: tuple, max_evals: int = 1500, seed: int = 0) -> tuple:
-    return tuple(run_search("simple", list(seeds), method=method, bc=bc, config=SearchConfig(max_evals=max_evals), seed=seed))
+    return tuple(
+        run_search("simple", list(seeds), method=method, bc=bc, config=SearchConfig(max_evals=max_evals), seed=seed)
+    )
 
 
 def behaviour_equal(a, b) -> bool:
@@ -61,7 +63,7 @@ def solved_counts(n_tasks: int, max_evals: int) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_novelty_beats_random_search_full_budget(request) -> None:
-    """SPEC's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20;
+    """design §5.1's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20;
     minutes of CPU, so it runs only when asked for: -m slow or TORCHBC_SLOW=1)."""
     markexpr = request.config.option.markexpr or ""
     if not os.environ.get("TORCHBC_SLOW") and not ("slow" in markexpr and "not slow" not in markexpr):
@@ -109,9 +111,7 @@ def test_results_do_not_depend_on_the_batch(method: str, bc: "str | None") -> No
 def test_experiment_seed_changes_results() -> None:
     a = cached("novelty", "xy", tuple(SEEDS))
     b = cached("novelty", "xy", tuple(SEEDS), seed=1)
-    assert any(
-        not behaviour_equal(x.first, y.first) or x.evaluations != y.evaluations for x, y in zip(a, b)
-    )
+    assert any(not behaviour_equal(x.first, y.first) or x.evaluations != y.evaluations for x, y in zip(a, b))
 
 
 def test_thread_count_does_not_change_results() -> None:

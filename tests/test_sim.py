@@ -1,7 +1,7 @@
 """The batched simulator (torchbc.core.sim.rollout) against the per-agent reference oracle.
 
 Every test compares, agent by agent and step by step, what `rollout` recorded with
-what tests/reference_sim.py (written from SPEC §2, reading mazes only through
+what tests/reference_sim.py (written from design §2, reading mazes only through
 `Maze.cell`) does for the same policy.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import sys
 from collections import deque
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import reference_sim as ref  # noqa: E402
 
+from torchbc.core.sim import Episodes, TablePolicy, World, rollout, sense_table  # noqa: E402
 from torchbc.errors import UsageError  # noqa: E402
 from torchbc.maze import DOMAINS, get_domain  # noqa: E402
-from torchbc.core.sim import Episodes, TablePolicy, World, rollout, sense_table  # noqa: E402
 
 ALL_DOMAINS = sorted(DOMAINS)
 OPEN_DOMAINS = [d for d in ALL_DOMAINS if DOMAINS[d].open]
@@ -35,12 +35,12 @@ CLOSED_DOMAINS = [d for d in ALL_DOMAINS if not DOMAINS[d].open]
 # --------------------------------------------------------------------------- helpers
 
 
-@lru_cache(maxsize=None)
+@cache
 def maze(domain: str, seed: int, max_steps: int = 200):
     return get_domain(domain).task(seed, max_steps=max_steps)
 
 
-@lru_cache(maxsize=None)
+@cache
 def cells_of(domain: str, seed: int, max_steps: int = 200) -> ref.CellCache:
     return ref.CellCache(maze(domain, seed, max_steps))
 
@@ -173,7 +173,7 @@ def tasks_for(n_tasks: int, per_task: int) -> torch.Tensor:
 
 
 def test_oracle_goal_slices_follow_spec():
-    """The oracle's own goal slices at the exact interval boundaries (SPEC §2)."""
+    """The oracle's own goal slices at the exact interval boundaries (design §2)."""
     g = (0, 0)
     # Agent facing north at (x, y); goal at origin, vector (-x, -y).
     cases = {
@@ -248,7 +248,7 @@ def test_rollout_table_policy_matches_oracle(domain):
     )
     eps = rollout(world, task, TablePolicy(table), max_steps=200)
     tl = table.tolist()
-    refs = oracle(world, task, lambda i: (lambda t, s: tl[i][s]), 200)
+    refs = oracle(world, task, lambda i: lambda t, s: tl[i][s], 200)
     assert_agrees(eps, refs, task, 200)
 
 
@@ -264,7 +264,7 @@ def test_rollout_matrix_policy_matches_oracle(domain):
     pol = MatrixPolicy(acts)
     eps = rollout(world, task, pol, max_steps=200)
     al = acts.tolist()
-    refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), 200)
+    refs = oracle(world, task, lambda i: lambda t, s: al[i][t], 200)
     assert_agrees(eps, refs, task, 200)
     assert max(r.length for r in refs) <= pol.t <= 200  # at most one policy call per step
 
@@ -284,7 +284,7 @@ def test_forward_biased_agents_leave_open_box_and_meet_trees(domain):
     acts[:, 1] = torch.where(torch.arange(b) % 3 == 0, 2, acts[:, 0])
     eps = rollout(world, task, MatrixPolicy(acts), max_steps=200)
     al = acts.tolist()
-    refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), 200)
+    refs = oracle(world, task, lambda i: lambda t, s: al[i][t], 200)
     assert_agrees(eps, refs, task, 200)
 
     left = [i for i, r in enumerate(refs) if any(x < 0 or y < 0 for x, y, *_ in r.steps) or min(r.final) < 0]
@@ -296,7 +296,7 @@ def test_forward_biased_agents_leave_open_box_and_meet_trees(domain):
         assert sensed >= b // 8, f"only {sensed} agents sensed a tree"
         blocked = 0
         for r in refs:
-            for (x, y, h, s, a), nxt in zip(r.steps, r.steps[1:]):
+            for (x, y, _h, s, a), nxt in zip(r.steps, r.steps[1:]):
                 if a == ref.FORWARD and (s >> 12) & 1:
                     blocked += 1
                     assert (nxt[0], nxt[1]) == (x, y)
@@ -314,7 +314,7 @@ def test_closed_agents_stay_in_box(domain):
     eps = rollout(world, task, MatrixPolicy(acts), max_steps=200)
     xy = eps.final_xy
     assert bool(((xy >= 0) & (xy < 20)).all())
-    # in a closed forest the agent can never sense a tree (SPEC §1)
+    # in a closed forest the agent can never sense a tree (design §1)
     valid = eps.states[eps.states >= 0]
     assert bool((valid < 1024).all())
 
@@ -358,7 +358,7 @@ def test_bfs_path_policy_succeeds(domain):
     assert torch.equal(eps.final_xy, goals)
     assert bool((eps.fitness(world) == 0).all())
     al = acts.tolist()
-    refs = oracle(world, task, lambda r: (lambda t, s: al[r][t]), 200)
+    refs = oracle(world, task, lambda r: lambda t, s: al[r][t], 200)
     assert_agrees(eps, refs, task, 200)
 
 
@@ -411,7 +411,7 @@ def test_many_agents_sometimes_succeed():
     # the successful random walkers, checked against the oracle
     idx = eps.success.nonzero().squeeze(1)
     al = acts.tolist()
-    refs = oracle(world, task[idx], lambda i: (lambda t, s: al[int(idx[i])][t]), 200)
+    refs = oracle(world, task[idx], lambda i: lambda t, s: al[int(idx[i])][t], 200)
     assert_agrees(rollout(world, task[idx], MatrixPolicy(acts[idx]), max_steps=200), refs, task[idx], 200)
 
 
@@ -445,10 +445,10 @@ def test_compaction_gives_identical_episodes(domain):
     assert bool(base.success.any()) and not bool(base.success.all())
     assert len(set(runs[0.0][1])) == 1  # never compacted
     assert min(runs[1.0][1]) < max(runs[1.0][1])  # compacted
-    for cb, (e, _) in runs.items():
+    for e, _ in runs.values():
         assert_same_episodes(base, e)
     al = acts.tolist()
-    refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), 200)
+    refs = oracle(world, task, lambda i: lambda t, s: al[i][t], 200)
     assert_agrees(base, refs, task, 200)
 
     # the same with table policies (agent lookup through `agents` after compaction)
@@ -496,7 +496,7 @@ def test_mixed_domains_in_one_world():
         acts = random_actions(task.numel(), ms, seed=21, p_forward=0.75)
         eps = rollout(world, task, MatrixPolicy(acts), max_steps=ms)
         al = acts.tolist()
-        refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), ms)
+        refs = oracle(world, task, lambda i: lambda t, s: al[i][t], ms)
         assert_agrees(eps, refs, task, ms)
 
 
@@ -511,7 +511,7 @@ def test_shorter_episodes_are_prefixes():
         succ = full.success & (full.success_step <= k)
         assert torch.equal(short.success, succ)
         al = acts.tolist()
-        refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), k)
+        refs = oracle(world, task, lambda i: lambda t, s: al[i][t], k)
         assert_agrees(short, refs, task, k)
 
 
@@ -525,7 +525,7 @@ def test_fitness(domain):
     fit = eps.fitness(world)
     assert fit.dtype == torch.float32 and fit.shape == task.shape
     al = acts.tolist()
-    refs = oracle(world, task, lambda i: (lambda t, s: al[i][t]), 200)
+    refs = oracle(world, task, lambda i: lambda t, s: al[i][t], 200)
     for i, r in enumerate(refs):
         want = ref.fitness(world.mazes[int(task[i])], r)
         assert math.isclose(float(fit[i]), want, rel_tol=1e-6, abs_tol=1e-6), (i, float(fit[i]), want)
@@ -572,7 +572,9 @@ def test_world_rejects_mixed_extents_and_empty():
     use_table=st.booleans(),
     compact_below=st.sampled_from([0.0, 0.5, 1.0]),
 )
-def test_property_rollout_matches_oracle(domain, seed, max_steps, n_agents, p_forward, policy_seed, use_table, compact_below):
+def test_property_rollout_matches_oracle(
+    domain, seed, max_steps, n_agents, p_forward, policy_seed, use_table, compact_below
+):
     m = get_domain(domain).task(seed, max_steps=max_steps)
     world = World.from_mazes([m])
     task = torch.zeros(n_agents, dtype=torch.int64)

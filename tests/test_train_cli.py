@@ -14,11 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from torchbc.learners.dataset import BehaviourSet
-from torchbc.learners import load_learner
-
 from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint, signal_when
+
+from torchbc.learners import load_learner
+from torchbc.learners.dataset import BehaviourSet
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -39,8 +38,9 @@ code_size = 3
 
 
 def train(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600, **kw)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=600, **kw
+    )
 
 
 def tiny_config(tmp_path: Path, extra: str = "") -> Path:
@@ -66,8 +66,17 @@ def trained(tmp_path_factory) -> Path:
 
 
 def test_train_writes_every_output(trained: Path) -> None:
-    for f in ("dataset.npz", "runs.csv", "summary.json", "config.toml", "figure4.png", "figure5.png",
-              "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/autoencoder.safetensors"):
+    for f in (
+        "dataset.npz",
+        "runs.csv",
+        "summary.json",
+        "config.toml",
+        "figure4.png",
+        "figure5.png",
+        "bcs/i2s.safetensors",
+        "bcs/xs.safetensors",
+        "bcs/autoencoder.safetensors",
+    ):
         assert (trained / f).is_file(), f
     assert not (trained / "checkpoint.npz").exists()
     for fig in ("figure4.png", "figure5.png"):
@@ -116,8 +125,12 @@ KILL_POINTS = {
 def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: Path, point: str) -> None:
     cfg = tiny_config(tmp_path, "")
     out = tmp_path / "out"
-    signal_when([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
-                tmp_path, lambda: KILL_POINTS[point](out), signal.SIGKILL).wait()
+    signal_when(
+        [str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
+        tmp_path,
+        lambda: KILL_POINTS[point](out),
+        signal.SIGKILL,
+    ).wait()
     assert KILL_POINTS[point](out), "the run ended before the kill point; cannot test resume"
     assert not (out / "summary.json").exists()
     if point == "mid-run":  # settings that differ from the saved ones are refused ...
@@ -132,8 +145,10 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
     for k in ("states", "actions", "success", "task_seed"):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
     for name in ("i2s", "xs"):
-        np.testing.assert_array_equal(load_learner(out / f"bcs/{name}.safetensors").weights_,
-                                      load_learner(trained / f"bcs/{name}.safetensors").weights_)
+        np.testing.assert_array_equal(
+            load_learner(out / f"bcs/{name}.safetensors").weights_,
+            load_learner(trained / f"bcs/{name}.safetensors").weights_,
+        )
     ae_a = load_learner(out / "bcs/autoencoder.safetensors")
     ae_b = load_learner(trained / "bcs/autoencoder.safetensors")
     x = b.spirit()
@@ -150,8 +165,12 @@ def test_resume_after_a_kill_ends_with_the_same_files(tmp_path: Path, trained: P
 def test_ctrl_c_stops_cleanly_and_says_how_to_resume(tmp_path: Path, trained: Path) -> None:
     cfg = tiny_config(tmp_path, "")
     ckpt = tmp_path / "out" / "checkpoint.npz"
-    proc = signal_at_checkpoint([str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
-                                tmp_path, ckpt, signal.SIGINT)
+    proc = signal_at_checkpoint(
+        [str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "2"],
+        tmp_path,
+        ckpt,
+        signal.SIGINT,
+    )
     _, err = proc.communicate(timeout=120)
     assert ckpt.exists()
     if proc.returncode == 0:
@@ -174,12 +193,16 @@ def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> 
     # a finished training extends too (runs.csv and dataset.npz are read back), and shrinks to a prefix
     r = train("--out", "out", "--resume", "--runs", "3", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "out" / "runs.csv").read_text().splitlines() == (trained / "runs.csv").read_text().splitlines()[:4]
+    assert (tmp_path / "out" / "runs.csv").read_text().splitlines() == (trained / "runs.csv").read_text().splitlines()[
+        :4
+    ]
     r = train("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
-    np.testing.assert_array_equal(load_learner(tmp_path / "out/bcs/i2s.safetensors").weights_,
-                                  load_learner(trained / "bcs/i2s.safetensors").weights_)
+    np.testing.assert_array_equal(
+        load_learner(tmp_path / "out/bcs/i2s.safetensors").weights_,
+        load_learner(trained / "bcs/i2s.safetensors").weights_,
+    )
 
 
 @pytest.mark.parametrize(
@@ -193,11 +216,16 @@ def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> 
         (["--device", "tpu"], ["--device 'tpu'"]),
         (["--config", "missing.toml"], ["config file 'missing.toml' not found"]),
         (["--first-task", "999999", "--runs", "5"], ["go past the train range"]),
-        (["--source", "complex_open_forest", "--runs", "100000", "--batch-runs", "100000"],
-         ["--batch-runs 100000 on 'complex_open_forest' needs about", "would fit"]),
+        (
+            ["--source", "complex_open_forest", "--runs", "100000", "--batch-runs", "100000"],
+            ["--batch-runs 100000 on 'complex_open_forest' needs about", "would fit"],
+        ),
         (["--ray", "localhost"], ["ray address 'localhost' is not valid", "HOST:PORT"]),
-        pytest.param(["--device", "cuda"], ["--device 'cuda': CUDA is not available"],
-                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
+        pytest.param(
+            ["--device", "cuda"],
+            ["--device 'cuda': CUDA is not available"],
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA"),
+        ),
     ],
 )
 def test_bad_arguments_give_one_line_errors_and_write_nothing(tmp_path: Path, args, needles, capsys) -> None:
@@ -284,14 +312,18 @@ def test_repeated_kills_at_any_moment_lose_and_repeat_nothing(tmp_path: Path, tr
     fresh = [str(ROOT / "train.py"), "--config", str(cfg), "--out", "out", "--quiet", "--batch-runs", "1"]
     resume = [str(ROOT / "train.py"), "--out", "out", "--resume", "--quiet"]
     out = tmp_path / "out"
-    kills = run_with_kills(fresh, resume, [0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0, 13.0], tmp_path, out / "config.toml")
+    kills = run_with_kills(
+        fresh, resume, [0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0, 13.0], tmp_path, out / "config.toml"
+    )
     assert kills >= 3
     assert (out / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     a, b = BehaviourSet.load(out / "dataset.npz"), BehaviourSet.load(trained / "dataset.npz")
     np.testing.assert_array_equal(a.states, b.states)
     for name in ("i2s", "xs"):
-        np.testing.assert_array_equal(load_learner(out / f"bcs/{name}.safetensors").weights_,
-                                      load_learner(trained / f"bcs/{name}.safetensors").weights_)
+        np.testing.assert_array_equal(
+            load_learner(out / f"bcs/{name}.safetensors").weights_,
+            load_learner(trained / f"bcs/{name}.safetensors").weights_,
+        )
     assert [st for st, _ in scalars(out / "tb/collect", "collect/successes")] == list(range(1, 7))
     leftovers = [p.name for p in out.rglob("*.tmp")]
     assert not leftovers, leftovers

@@ -13,14 +13,17 @@ import io
 import json
 import os
 import tempfile
-from typing import IO, Any, Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import IO, Any
 
 import numpy as np
 
 from torchbc.errors import UsageError
 
 
-def write_atomic(path: "str | os.PathLike", write: Callable[[IO], None], binary: bool = False, what: str = "--out") -> None:
+def write_atomic(
+    path: "str | os.PathLike", write: Callable[[IO], None], binary: bool = False, what: str = "--out"
+) -> None:
     """Call `write(f)` on a temporary file next to `path`, then move it onto `path`.
 
     On any failure the temporary file is removed and `path` is left as it was;
@@ -56,7 +59,9 @@ def write_json(path: "str | os.PathLike", obj: Any, what: str = "--out") -> None
     write_atomic(path, lambda f: f.write(json.dumps(obj, indent=2) + "\n"), what=what)
 
 
-def write_csv(path: "str | os.PathLike", header: Sequence[str], rows: Iterable[Sequence[Any]], what: str = "--out") -> None:
+def write_csv(
+    path: "str | os.PathLike", header: Sequence[str], rows: Iterable[Sequence[Any]], what: str = "--out"
+) -> None:
     def write(f: IO) -> None:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(header)

@@ -1,4 +1,4 @@
-"""Each claim of the paper (SPEC §8) set beside what torchbc measured.
+"""Each claim of the paper (design §10) set beside what torchbc measured.
 
     python -m torchbc.cli.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
 
@@ -19,9 +19,9 @@ import numpy as np
 
 from torchbc.analysis.curves import mcnemar
 from torchbc.errors import UsageError
+from torchbc.experiment.methods import PAPER_SOURCES
 from torchbc.experiment.report import SUMMARY
 from torchbc.fileio import read_csv
-from torchbc.experiment.methods import PAPER_SOURCES
 
 ALPHA = 0.05
 NON_SPIRIT_BASELINES = ("fitness", "ns_xy", "ns_action_history")  # what SPIRIT is compared with
@@ -39,7 +39,9 @@ def per_task(folder: str, budget: "int | None" = None) -> dict[str, np.ndarray]:
     """label -> per task, in task order: solved (bool), or with `budget` the speed score
     1 − evaluations / budget if solved, else 0 (its mean is the area under the percent-solved curve)."""
     out: dict[str, list] = {}
-    for r in read_csv(os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"):
+    for r in read_csv(
+        os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"
+    ):
         ok = r["solved"] == "1"
         v = ok if budget is None else (1 - int(r["evaluations"]) / budget if ok else 0.0)
         out.setdefault(r["method"], []).append((int(r["task_seed"]), v))
@@ -103,18 +105,27 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         if x is not None:
             vs_xs.append((t, *_cmp(solved[t], a, x)))
     if best:
-        meas = "; ".join(f"{t}: {a} {_fmt(stats[t][a]['solved_fraction'], stats[t][a]['stderr'])}, "
-                         f"closest {c[0]} {c[2]}" for t, a, top, c, _ in best)
+        meas = "; ".join(
+            f"{t}: {a} {_fmt(stats[t][a]['solved_fraction'], stats[t][a]['stderr'])}, closest {c[0]} {c[2]}"
+            for t, a, top, c, _ in best
+        )
         n_top = sum(top.startswith("ns_spirit_i2s") for _, _, top, _, _ in best)
         n_sig = sum(p < ALPHA for *_, p in best)
-        verdict = (f"highest in {n_top}/{len(best)} targets; significantly above every other method in {n_sig}/{len(best)}")
+        verdict = (
+            f"highest in {n_top}/{len(best)} targets; significantly above every other method in {n_sig}/{len(best)}"
+        )
         rows.append(("ns_spirit_i2s is best in all six targets", meas, verdict))
     if vs_xs:
         meas = "; ".join(f"{t}: {d}" for t, _, d in vs_xs)
         n_pos = sum(r["difference"] > 0 for _, r, _ in vs_xs)
         n_sig = sum(r["difference"] > 0 and r["p_value"] < ALPHA for _, r, _ in vs_xs)
-        rows.append(("ns_spirit_i2s > ns_spirit_xs everywhere", meas,
-                     f"i2s ahead in {n_pos}/{len(vs_xs)}, significantly in {n_sig}/{len(vs_xs)}"))
+        rows.append(
+            (
+                "ns_spirit_i2s > ns_spirit_xs everywhere",
+                meas,
+                f"i2s ahead in {n_pos}/{len(vs_xs)}, significantly in {n_sig}/{len(vs_xs)}",
+            )
+        )
 
     # 2b. speed: does I2S solve sooner than plain SPIRIT (area under the curve, paired per task)?
     speed = []
@@ -129,9 +140,14 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         meas = "; ".join(f"{t}: {100 * d:+.1f} ± {100 * se:.1f} pts (p = {p:.2g})" for t, d, se, p in speed)
         n_pos = sum(d > 0 for _, d, _, _ in speed)
         n_sig = sum(d > 0 and p < ALPHA for _, d, _, p in speed)
-        rows.append(("(speed, not a paper claim) ns_spirit_i2s solves sooner than ns_spirit: area under the "
-                     "percent-solved curve, paired per task", meas,
-                     f"i2s ahead in {n_pos}/{len(speed)}, significantly in {n_sig}/{len(speed)}"))
+        rows.append(
+            (
+                "(speed, not a paper claim) ns_spirit_i2s solves sooner than ns_spirit: area under the "
+                "percent-solved curve, paired per task",
+                meas,
+                f"i2s ahead in {n_pos}/{len(speed)}, significantly in {n_sig}/{len(speed)}",
+            )
+        )
 
     # 3. SPIRIT vs baselines without trees / with trees
     for forest in (False, True):
@@ -147,11 +163,21 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         if not parts:
             continue
         if forest:
-            rows.append(("In forest targets ns_spirit does about as well as the baselines", "; ".join(parts),
-                         f"{sig}/{len(parts)} comparisons differ significantly (spirit ahead in {wins})"))
+            rows.append(
+                (
+                    "In forest targets ns_spirit does about as well as the baselines",
+                    "; ".join(parts),
+                    f"{sig}/{len(parts)} comparisons differ significantly (spirit ahead in {wins})",
+                )
+            )
         else:
-            rows.append(("Without trees, ns_spirit beats every other baseline", "; ".join(parts),
-                         f"spirit ahead in {wins}/{len(parts)}, significantly in {sig}/{len(parts)}"))
+            rows.append(
+                (
+                    "Without trees, ns_spirit beats every other baseline",
+                    "; ".join(parts),
+                    f"spirit ahead in {wins}/{len(parts)}, significantly in {sig}/{len(parts)}",
+                )
+            )
 
     # 4. gain of learned BCs grows with difficulty, largest in complex_open_forest
     gains = {}
@@ -165,10 +191,18 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         gains[t] = (r["difference"], r["difference_stderr"], b)
     if gains:
         order = sorted(gains, key=lambda t: -gains[t][0])
-        meas = "; ".join(f"{t}: {100 * g:+.1f} ± {100 * se:.1f} pts over {b}" for t, (g, se, b) in
-                         sorted(gains.items(), key=lambda x: -x[1][0]))
-        rows.append(("The gain of learned BCs grows with difficulty; largest in complex_open_forest", meas,
-                     f"largest gain in {order[0]}" + (" (as claimed)" if order[0] == "complex_open_forest" else " (not as claimed)")))
+        meas = "; ".join(
+            f"{t}: {100 * g:+.1f} ± {100 * se:.1f} pts over {b}"
+            for t, (g, se, b) in sorted(gains.items(), key=lambda x: -x[1][0])
+        )
+        rows.append(
+            (
+                "The gain of learned BCs grows with difficulty; largest in complex_open_forest",
+                meas,
+                f"largest gain in {order[0]}"
+                + (" (as claimed)" if order[0] == "complex_open_forest" else " (not as claimed)"),
+            )
+        )
 
     # 5. forest targets: simple_forest-trained beat simple_open_forest-trained
     parts, pos, sig = [], 0, 0
@@ -181,28 +215,51 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
                 pos += r["difference"] > 0
                 sig += r["difference"] > 0 and r["p_value"] < ALPHA
     if parts:
-        rows.append(("In forest targets, learners trained on simple_forest beat those trained on simple_open_forest",
-                     "; ".join(parts), f"closed-source ahead in {pos}/{len(parts)}, significantly in {sig}/{len(parts)}"))
+        rows.append(
+            (
+                "In forest targets, learners trained on simple_forest beat those trained on simple_open_forest",
+                "; ".join(parts),
+                f"closed-source ahead in {pos}/{len(parts)}, significantly in {sig}/{len(parts)}",
+            )
+        )
 
     # 6, 7: figures 4 and 5 from the Complex training
     if train_summary is not None:
         f4 = train_summary.get("figure4", {})
         if "i2s λ=1" in f4 and "i2s λ=8" in f4:
-            meas = "; ".join(f"{k}: top 200 hold {100 * v['top_200']:.1f} % of the weight (of {v['nonzero']} non-zero features)"
-                             for k, v in f4.items() if "top_200" in v)
+            meas = "; ".join(
+                f"{k}: top 200 hold {100 * v['top_200']:.1f} % of the weight (of {v['nonzero']} non-zero features)"
+                for k, v in f4.items()
+                if "top_200" in v
+            )
             conc = all(f4[f"{n} λ=8"]["top_200"] > f4[f"{n} λ=1"]["top_200"] for n in ("i2s", "xs") if f"{n} λ=8" in f4)
-            rows.append(("Figure 4: weight mass concentrates in the top couple hundred features, more for λ = 8", meas,
-                         "reproduced" if conc and f4["i2s λ=8"]["top_200"] > 0.8 else "not reproduced"))
+            rows.append(
+                (
+                    "Figure 4: weight mass concentrates in the top couple hundred features, more for λ = 8",
+                    meas,
+                    "reproduced" if conc and f4["i2s λ=8"]["top_200"] > 0.8 else "not reproduced",
+                )
+            )
         g = train_summary.get("figure5_against_greedy", {}).get("i2s λ=1")
         if g:
-            meas = (f"against the greedy move: {100 * g['top_10']:.0f} % of the 10 strongest, {100 * g['top_50']:.0f} % of "
-                    f"the 50 strongest, {100 * g['base_rate']:.0f} % of all {g['n_positive']} non-zero features")
-            rows.append(("Figure 5: most of the strongest I2S features go against the greedy move", meas,
-                         "reproduced" if g["top_10"] > 0.5 and g["top_10"] > g["base_rate"] else "not reproduced"))
+            meas = (
+                f"against the greedy move: {100 * g['top_10']:.0f} % of the 10 strongest, {100 * g['top_50']:.0f} % of "
+                f"the 50 strongest, {100 * g['base_rate']:.0f} % of all {g['n_positive']} non-zero features"
+            )
+            rows.append(
+                (
+                    "Figure 5: most of the strongest I2S features go against the greedy move",
+                    meas,
+                    "reproduced" if g["top_10"] > 0.5 and g["top_10"] > g["base_rate"] else "not reproduced",
+                )
+            )
     return rows
 
 
 def markdown(rows: list[tuple[str, str, str]]) -> str:
-    lines = ["| claim (SPEC §8) | measured (solved %, ± standard error; paired differences) | verdict |", "|---|---|---|"]
+    lines = [
+        "| claim (design §10) | measured (solved %, ± standard error; paired differences) | verdict |",
+        "|---|---|---|",
+    ]
     lines += [f"| {c} | {m} | {v} |" for c, m, v in rows]
     return "\n".join(lines) + "\n"

@@ -1,4 +1,4 @@
-"""Percent-solved curves and paired statistics over test tasks (SPEC §7, paper Figure 6).
+"""Percent-solved curves and paired statistics over test tasks (design §8, paper Figure 6).
 
 A run either solves its task after `evaluations` evaluations or fails within
 the budget. The curve at budget e is the fraction of tasks solved with at most e

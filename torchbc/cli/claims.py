@@ -1,13 +1,7 @@
-"""Each claim of the paper (SPEC §8) set beside what torchbc measured.
+"""`python -m torchbc.cli.claims --eval DIR [--train DIR] [--out FILE]`: the claims table.
 
-    python -m torchbc.cli.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
-
-reads a combined evaluation (`python -m torchbc.cli.paper run` or `evaluate.py` over
-several targets) and the `train.py` summary of the Complex source, and writes a
-Markdown table: for every claim, the measured numbers with standard errors, the
-paired test behind the verdict (McNemar's exact test on the same test tasks), and
-the verdict. A difference counts as shown when its two-sided p < 0.05; otherwise
-the claim is "not shown at this task count", which is not the same as refuted.
+Sets each claim of the paper (design §10) beside the measured results of a
+combined evaluation, with paired tests; see `torchbc.analysis.claims`.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ import argparse
 import os
 import platform
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -156,7 +157,9 @@ def _lock(path: str) -> None:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         f.close()
-        raise UsageError(f"--out {path!r} is in use by another torchbc run; wait for it or use another folder") from None
+        raise UsageError(
+            f"--out {path!r} is in use by another torchbc run; wait for it or use another folder"
+        ) from None
     _held.append(f)
 
 
@@ -193,16 +196,60 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
     return load_config(cls, args.config, overrides)
 
 
+def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any], int]) -> int:
+    """`body(executor)` with the executor that `settings` (RaySettings) and `device` name, closed afterwards.
+
+    The executor is made before anything is written, so a bad device, an unusable
+    cluster or a memory estimate that cannot fit stops the command with nothing done.
+    """
+    from torchbc.experiment.distributed import make_executor
+
+    executor = make_executor(settings, device, need)
+    try:
+        return body(executor)
+    finally:
+        executor.close()
+
+
+def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) -> None:
+    """The flags every run command has: --out, --config, --device, --resume, --ray, --threads, --quiet.
+
+    out: the default --out folder; what: what --resume continues ("training", "evaluation").
+    """
+    p.add_argument("--out", default=out, help=f"output folder; must be new or empty unless --resume (default {out})")
+    p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
+    p.add_argument(
+        "--device", default="cpu", help="torch device for the search (and the autoencoder): cpu, cuda, cuda:N"
+    )
+    p.add_argument(
+        "--resume", action="store_true", help=f"continue the interrupted {what} in --out with its saved settings"
+    )
+    add_ray_flag(p, cls)
+    add_threads_flag(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
 def add_threads_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice, all cores). With "
-                   "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="CPU threads for torch (default: torch's choice, all cores). With "
+        "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here",
+    )
 
 
 def add_ray_flag(p: argparse.ArgumentParser, cls: type) -> None:
-    add_setting(p, "--ray", cls, "ray.address", metavar="auto|local|ADDRESS|none", help="run the batches as shards on Ray: auto (the "
-                   "cluster started on this machine with 'ray start --head'), local (a private Ray instance), a head "
-                   "node's HOST:PORT or ray://HOST:PORT, or none (in this process; the default). Needs pip install "
-                   "'torchbc[ray]'. Results equal a run without Ray; a --resume keeps the saved choice unless given")
+    add_setting(
+        p,
+        "--ray",
+        cls,
+        "ray.address",
+        metavar="auto|local|ADDRESS|none",
+        help="run the batches as shards on Ray: auto (the "
+        "cluster started on this machine with 'ray start --head'), local (a private Ray instance), a head "
+        "node's HOST:PORT or ray://HOST:PORT, or none (in this process; the default). Needs pip install "
+        "'torchbc[ray]'. Results equal a run without Ray; a --resume keeps the saved choice unless given",
+    )
 
 
 def apply_threads(n: "int | None") -> None:

@@ -15,12 +15,12 @@ import time
 
 import torch
 
-from torchbc.errors import UsageError
-from torchbc.maze import DOMAINS, get_domain
 from torchbc.cli.maze import run_trace, write_atomic
-from torchbc.maze.render import render_maze, save_figure
 from torchbc.core.run import run_search
 from torchbc.core.sim import TablePolicy, World, rollout
+from torchbc.errors import UsageError
+from torchbc.maze import DOMAINS, get_domain
+from torchbc.maze.render import render_maze, save_figure
 
 
 def main(argv: "list[str] | None" = None) -> int:
@@ -41,7 +41,9 @@ def main(argv: "list[str] | None" = None) -> int:
         t0 = time.perf_counter()
         mazes = get_domain(name).tasks(range(10))
         cx = [m.complexity for m in mazes]
-        print(f"   {name:>20}: complexity {min(cx)}-{max(cx)} (mean {sum(cx) / 10:.1f}), {time.perf_counter() - t0:.2f} s")
+        print(
+            f"   {name:>20}: complexity {min(cx)}-{max(cx)} (mean {sum(cx) / 10:.1f}), {time.perf_counter() - t0:.2f} s"
+        )
 
     print("2. Batched simulator: 16,384 random-table agents in 64 Complex mazes")
     world = World.from_mazes(get_domain("complex").tasks(range(64)))
@@ -50,8 +52,10 @@ def main(argv: "list[str] | None" = None) -> int:
     t0 = time.perf_counter()
     ep = rollout(world, torch.arange(16384) % 64, TablePolicy(table))
     dt = time.perf_counter() - t0
-    print(f"   {int(ep.length.sum()):,} agent-steps in {dt:.2f} s ({ep.length.sum().item() / dt:,.0f}/s); "
-          f"{int(ep.success.sum())} reached the goal")
+    print(
+        f"   {int(ep.length.sum()):,} agent-steps in {dt:.2f} s ({ep.length.sum().item() / dt:,.0f}/s); "
+        f"{int(ep.success.sum())} reached the goal"
+    )
 
     print(f"3. Novelty search (SPIRIT) on {args.tasks} Simple tasks, 10,000 evaluations at most each")
     t0 = time.perf_counter()

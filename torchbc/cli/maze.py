@@ -1,4 +1,4 @@
-"""The maze command line, `python -m torchbc.maze` (SPEC §1–2).
+"""The maze command line, `python -m torchbc.maze` (design §1–2).
 
 Subcommands:
 
@@ -21,14 +21,23 @@ import argparse
 import json
 import os
 import re
-from typing import IO, Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from typing import IO
 
 from torchbc.cli.common import Parser, run_main
 from torchbc.errors import UsageError, check_choice, check_int_range
 from torchbc.fileio import write_atomic
 from torchbc.maze.domains import DOMAINS, get_domain
-from torchbc.sensors import ACTION_FORWARD, ACTION_LEFT, ACTION_RIGHT, HEADING_VECTORS, HEADINGS, N_ACTIONS, front_blocked
 from torchbc.maze.generate import FREE, Maze
+from torchbc.sensors import (
+    ACTION_FORWARD,
+    ACTION_LEFT,
+    ACTION_RIGHT,
+    HEADING_VECTORS,
+    HEADINGS,
+    N_ACTIONS,
+    front_blocked,
+)
 
 PROG = "python -m torchbc.maze"
 MAX_SEED = (1 << 63) - 1
@@ -203,7 +212,9 @@ def load_trace(path: str, flag: str = "--trace") -> dict:
     except OSError as e:
         raise UsageError(f"{flag} {path!r} cannot be read: {e.strerror or e}") from None
     except UnicodeDecodeError:
-        raise UsageError(f"{flag} {path!r} is not a text (JSON) file; allowed: a file written by '{PROG} trace'") from None
+        raise UsageError(
+            f"{flag} {path!r} is not a text (JSON) file; allowed: a file written by '{PROG} trace'"
+        ) from None
     try:
         trace = json.loads(text)
     except json.JSONDecodeError as e:
@@ -330,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
     p = _Parser(
         prog=PROG,
-        description="Export, trace and render the generative maze tasks of torchbc (SPEC §1-2).\n"
+        description="Export, trace and render the generative maze tasks of torchbc (design §1-2).\n"
         "A task is fixed by (domain, seed): the same pair gives the same maze everywhere.",
         epilog=_domain_help() + "\n\nBad input prints one 'error: ...' line and exits with status 2.",
         formatter_class=fmt,
@@ -341,14 +352,19 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sp: argparse.ArgumentParser, out_help: str) -> None:
         sp.add_argument("--domain", required=True, metavar="D", help="domain name (see the list below)")
         sp.add_argument(
-            "--max-steps", type=int, default=200, metavar="N",
+            "--max-steps",
+            type=int,
+            default=200,
+            metavar="N",
             help="episode length the task is built for; open mazes materialise cells within N+1 of the "
             "start (default: 200)",
         )
         sp.add_argument("--out", required=True, metavar="FILE", help=out_help)
 
     e = sub.add_parser(
-        "export", formatter_class=fmt, epilog=_domain_help(),
+        "export",
+        formatter_class=fmt,
+        epilog=_domain_help(),
         help="write tasks as JSON lines",
         description="Write one JSON object per line for each task of --domain with a seed in --seeds.\n"
         "Keys: domain, seed, walls ([x, y] wall cells: internal walls and what is left of the ring),\n"
@@ -356,11 +372,15 @@ def build_parser() -> argparse.ArgumentParser:
         "(N/E/S/W), goal, complexity (moves on a shortest start-goal path).",
     )
     common(e, "output file (JSON lines); written atomically")
-    e.add_argument("--seeds", required=True, metavar="A:B", help="half-open seed range: seeds A, A+1, ..., B-1 (0 <= A < B)")
+    e.add_argument(
+        "--seeds", required=True, metavar="A:B", help="half-open seed range: seeds A, A+1, ..., B-1 (0 <= A < B)"
+    )
     e.set_defaults(func=cmd_export)
 
     t = sub.add_parser(
-        "trace", formatter_class=fmt, epilog=_domain_help() + f"\n\npolicies: {', '.join(POLICIES)}",
+        "trace",
+        formatter_class=fmt,
+        epilog=_domain_help() + f"\n\npolicies: {', '.join(POLICIES)}",
         help="record one episode of a seeded policy",
         description="Run one episode of a policy in the task (--domain, --seed) through torchbc.core.sim.rollout\n"
         "and write {maze, policy, policy_seed, max_steps, steps, final, success} as JSON. Each step is\n"
@@ -370,12 +390,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(t, "output file (JSON); written atomically")
     t.add_argument("--seed", required=True, metavar="S", help="task seed (integer >= 0)")
-    t.add_argument("--policy", default="random", metavar="NAME", help=f"policy to run: {', '.join(POLICIES)} (default: random)")
-    t.add_argument("--policy-seed", default="0", metavar="K", help="seed of the policy's random draws (integer >= 0, default: 0)")
+    t.add_argument(
+        "--policy", default="random", metavar="NAME", help=f"policy to run: {', '.join(POLICIES)} (default: random)"
+    )
+    t.add_argument(
+        "--policy-seed", default="0", metavar="K", help="seed of the policy's random draws (integer >= 0, default: 0)"
+    )
     t.set_defaults(func=cmd_trace)
 
     r = sub.add_parser(
-        "render", formatter_class=fmt, epilog=_domain_help(),
+        "render",
+        formatter_class=fmt,
+        epilog=_domain_help(),
         help="draw a task (and a trajectory) as an image",
         description="Draw the task (--domain, --seed) like the paper's Figure 3: walls dark, trees green,\n"
         "start as a triangle pointing along the heading, goal as a star. Open mazes show the box plus a\n"
@@ -384,7 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(r, "output image (.png, .svg or .pdf); written atomically")
     r.add_argument("--seed", required=True, metavar="S", help="task seed (integer >= 0)")
-    r.add_argument("--trace", metavar="FILE", help="trace file whose trajectory to draw (from 'trace', same domain and seed)")
+    r.add_argument(
+        "--trace", metavar="FILE", help="trace file whose trajectory to draw (from 'trace', same domain and seed)"
+    )
     r.set_defaults(func=cmd_render)
     return p
 

@@ -1,4 +1,4 @@
-"""The paper's whole experiment in one command (SPEC §7, Figure 6):
+"""The paper's whole experiment in one command (design §8, Figure 6):
 
     python -m torchbc.cli.paper run --tasks 200 --out runs/paper
 
@@ -44,9 +44,9 @@ def _step(main, folder: str, fresh: list[str], args) -> None:
 
 
 def run(args) -> int:
-    from torchbc.experiment.report import combine
     from torchbc.cli.evaluate import main as evaluate_main
     from torchbc.cli.train import main as train_main
+    from torchbc.experiment.report import combine
 
     os.makedirs(args.out, exist_ok=True)
     targets = args.targets.split(",") if args.targets else list(TARGETS)
@@ -63,8 +63,18 @@ def run(args) -> int:
     folders = []
     for t in targets:
         folder = os.path.join(args.out, t)
-        fresh = ["--target", t, "--bcs", *[bcs[s] for s in PAPER_SOURCES[t]], "--pairing", "paper",
-                 "--tasks", str(args.tasks), "--device", args.device]
+        fresh = [
+            "--target",
+            t,
+            "--bcs",
+            *[bcs[s] for s in PAPER_SOURCES[t]],
+            "--pairing",
+            "paper",
+            "--tasks",
+            str(args.tasks),
+            "--device",
+            args.device,
+        ]
         if args.max_evals:
             fresh += ["--max-evals", str(args.max_evals)]
         _step(evaluate_main, folder, fresh, args)
@@ -79,13 +89,17 @@ def build_parser() -> Parser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train on the sources and evaluate the six targets")
     r.add_argument("--tasks", type=int, default=200, help="test tasks per target (the paper used 5,000; default 200)")
-    r.add_argument("--train-runs", type=int, help="source runs per source (default the paper's: 11,000 complex, 2,000 forests)")
+    r.add_argument(
+        "--train-runs", type=int, help="source runs per source (default the paper's: 11,000 complex, 2,000 forests)"
+    )
     r.add_argument("--targets", help="comma-separated subset of the six targets (default all)")
     r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
     r.add_argument("--out", default="runs/paper", help="experiment folder (default runs/paper); rerun to continue")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
-    r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)")
+    r.add_argument(
+        "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)"
+    )
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     c = sub.add_parser("combine", help="combine finished single-target evaluations into one figure and table")
     c.add_argument("--out", required=True, help="folder for figure6.png, table.md, table.csv, curves.csv, summary.json")

@@ -1,4 +1,4 @@
-"""Behaviour characterizations (SPEC §5) as batched tensor operations.
+"""Behaviour characterizations (design §6) as batched tensor operations.
 
 Many independent searches ("runs") are batched, each with its own task. A BC
 turns the episodes of all runs into features grouped per run, `[R, P, D]`, and
@@ -16,7 +16,7 @@ Registered BCs (`BCS`, looked up by `get_bc`):
   visits to j in which k was taken, 1/3 for states never visited; Euclidean.
   Stored per run over the states its task can produce, as deviations from 1/3,
   so a forest run has a few thousand features instead of 196,608.
-- `weighted`: `w ⊙ f(x)` of a Euclidean base BC (SPEC §5), compared by the base's
+- `weighted`: `w ⊙ f(x)` of a Euclidean base BC (design §6), compared by the base's
   Euclidean distance.
 """
 
@@ -28,10 +28,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from torchbc.errors import UsageError, check_choice
 from torchbc.core.distance import PRECISIONS, pairwise_euclidean, pairwise_hamming
-from torchbc.sensors import N_ACTIONS, PAD_ACTION
 from torchbc.core.sim import Episodes, World
+from torchbc.errors import UsageError, check_choice
+from torchbc.sensors import N_ACTIONS, PAD_ACTION
+
 
 def _n_per_run(episodes: Episodes, n_runs: int) -> int:
     b = episodes.states.shape[0]
@@ -134,7 +135,7 @@ def _spirit_counts(index: torch.Tensor, actions: torch.Tensor, n_slots: int) -> 
 
 def _deviation(counts: torch.Tensor) -> torch.Tensor:
     """p − 1/3 from visit counts [..., 3] (overwritten in place); 0 for states never visited."""
-    visits = counts[..., 0] + counts[..., 1] + counts[..., 2]  # N_ACTIONS == 3 (SPEC §2)
+    visits = counts[..., 0] + counts[..., 1] + counts[..., 2]  # N_ACTIONS == 3 (design §2)
     uniform = (visits > 0).to(counts.dtype).mul_(1.0 / N_ACTIONS)
     inv = visits.clamp_min_(1.0).reciprocal_()
     return counts.mul_(inv[..., None]).sub_(uniform[..., None])
@@ -217,12 +218,13 @@ class SpiritContext:
 
     def select(self, idx: torch.Tensor) -> "SpiritContext":
         """The context of runs `idx` only; the local width stays, so archived features stay comparable."""
-        return SpiritContext(tasks=self.tasks[idx], states=self.states[idx], n_local=self.n_local[idx],
-                             n_states=self.n_states)
+        return SpiritContext(
+            tasks=self.tasks[idx], states=self.states[idx], n_local=self.n_local[idx], n_states=self.n_states
+        )
 
 
 class SpiritBC(BC):
-    """SPIRIT_o (SPEC §5) in a per-run local layout: float32 [R, P, S_max · 3].
+    """SPIRIT_o (design §6) in a per-run local layout: float32 [R, P, S_max · 3].
 
     Feature i·3 + k of run r is p − 1/3 for the run's i-th state (in increasing
     order of state index) and action k, 0 if the state was never visited and on
@@ -277,9 +279,7 @@ class SpiritBC(BC):
         """[R, S_max · 3]: w[state · 3 + k] at each local feature, 0 on padding."""
         w = w.reshape(-1).to(device=ctx.states.device, dtype=torch.float32)
         pad = ctx.states >= ctx.n_states
-        idx = ctx.states.clamp_max(ctx.n_states - 1)[:, :, None] * N_ACTIONS + torch.arange(
-            N_ACTIONS, device=w.device
-        )
+        idx = ctx.states.clamp_max(ctx.n_states - 1)[:, :, None] * N_ACTIONS + torch.arange(N_ACTIONS, device=w.device)
         out = w[idx]  # [R, S_max, 3]
         out[pad] = 0.0
         return out.reshape(ctx.n_runs, -1)
@@ -305,7 +305,7 @@ class WeightedContext:
 
 
 class WeightedBC(BC):
-    """`w ⊙ f(x)` of a Euclidean base BC, compared by Euclidean distance (SPEC §5).
+    """`w ⊙ f(x)` of a Euclidean base BC, compared by Euclidean distance (design §6).
 
     base: a BC or its registered name (default `spirit`); it must be Euclidean.
     w: float [n] over the base's global features (for spirit n = n_states · 3,
@@ -336,9 +336,7 @@ class WeightedBC(BC):
                 raise UsageError(f"the weighted BC over {self.base.name!r} needs an explicit weight vector")
             w = torch.ones(n)
         elif n is not None and w.numel() != n:
-            raise UsageError(
-                f"the weight vector has {w.numel()} entries; the {self.base.name!r} BC has {n} features"
-            )
+            raise UsageError(f"the weight vector has {w.numel()} entries; the {self.base.name!r} BC has {n} features")
         w = w.to(world.device)
         weights = self.base.weight_view(w, base_ctx).to(torch.float32).expand(tasks.numel(), -1)
         return WeightedContext(base=base_ctx, weights=weights.contiguous())

@@ -1,4 +1,4 @@
-"""DNN neuroevolution controllers (SPEC §3), a whole population as padded tensors.
+"""DNN neuroevolution controllers (design §4), a whole population as padded tensors.
 
 Encoding: a direct encoding of a neural network with a variable topology. Each
 genome is a padded weight matrix `weight[g, target, source]` with a `mask` of
@@ -32,7 +32,7 @@ from torchbc.sensors import N_ACTIONS
 
 @dataclass(frozen=True)
 class DNNConfig:
-    """Parameters of the DNN encoding and its mutations (SPEC §3 defaults).
+    """Parameters of the DNN encoding and its mutations (design §4 defaults).
 
     Attributes:
         n_sensors: binary sensor inputs (10, or 16 with tree sensors); set from the

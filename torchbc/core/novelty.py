@@ -1,4 +1,4 @@
-"""k-nearest-neighbour novelty and the novelty archive (SPEC §4), batched over runs.
+"""k-nearest-neighbour novelty and the novelty archive (design §5), batched over runs.
 
 Every tensor has the run dimension first: R independent searches, each with its
 own population `[R, P, D]` and its own archive rows `[R, cap, D]` (padded; the
@@ -9,7 +9,7 @@ so a run's archive never depends on which other runs share the batch.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -39,7 +39,7 @@ def knn_novelty(
     k: int,
     distance: Distance,
 ) -> torch.Tensor:
-    """Mean distance of each individual to its k nearest neighbours (SPEC §4).
+    """Mean distance of each individual to its k nearest neighbours (design §5).
 
     pop: [R, P, D], the current population of each run.
     archive: [R, A, D], each run's archive rows; only the first archive_size[r]
@@ -87,7 +87,7 @@ class Archive:
             rest is padding. `cap` grows in chunks as runs fill up, never past
             `max_size`.
         size: int64 [R].
-        max_size: the most members a run's archive holds (SPEC §4: 1,000).
+        max_size: the most members a run's archive holds (design §5: 1,000).
         chunk: the capacity grows to a multiple of this (at least doubling).
     """
 
@@ -153,7 +153,7 @@ class Archive:
         u_slot: torch.Tensor,
         p_add: float = DEFAULT_P_ADD,
     ) -> "Archive":
-        """Offer each run's candidates to its archive, in order (SPEC §4); returns self.
+        """Offer each run's candidates to its archive, in order (design §5); returns self.
 
         candidates: [R, P, D], e.g. the features of a run's evaluated individuals.
         u_add: [R, P] uniforms in [0, 1): candidate (r, i) is added iff u_add < p_add.

@@ -12,8 +12,8 @@ costing compute.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 import torch
 
@@ -66,8 +66,15 @@ def run_search(
     if mazes is None:
         mazes = dom.tasks(task_seeds, max_steps=cfg.max_steps)
     world = World.from_mazes(mazes, device=dev)
-    search = Search(cfg, dnn, scorer, [run_seed(seed, s) for s in task_seeds], task_seeds,
-                    distance=bc_obj.distance if bc_obj else None, device=dev)
+    search = Search(
+        cfg,
+        dnn,
+        scorer,
+        [run_seed(seed, s) for s in task_seeds],
+        task_seeds,
+        distance=bc_obj.distance if bc_obj else None,
+        device=dev,
+    )
     tasks = torch.arange(len(task_seeds), dtype=torch.int64, device=dev)  # World task of each run in the batch
     ctx = bc_obj.context(world, tasks) if bc_obj else None
     p = cfg.pop_size

@@ -32,8 +32,9 @@ class Scorer(ABC):
     fresh_population: ClassVar[bool] = False
 
     @abstractmethod
-    def score(self, fitness: torch.Tensor, features: "torch.Tensor | None", archive: "Archive | None",
-              distance: Any, k: int) -> torch.Tensor:
+    def score(
+        self, fitness: torch.Tensor, features: "torch.Tensor | None", archive: "Archive | None", distance: Any, k: int
+    ) -> torch.Tensor:
         """float32 [R, P] from fitness [R, P] and features [R, P, D] (None unless `needs_bc`).
 
         archive: the runs' novelty archives as they stand before this generation

@@ -29,8 +29,9 @@ share its batch, in which order, or when they end.
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Hashable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,7 +46,7 @@ from torchbc.rng import RunRandom
 
 @dataclass(frozen=True)
 class SearchConfig:
-    """Settings of one search run (SPEC §3-4 defaults).
+    """Settings of one search run (design §4-5 defaults).
 
     The method (novelty, fitness or random search) is not a setting of its own:
     it is the scorer the search is built with (`torchbc.core.scorers`).

@@ -1,4 +1,4 @@
-"""A tensorized maze simulator: many (task × agent) episodes stepped at once (SPEC §2).
+"""A tensorized maze simulator: many (task × agent) episodes stepped at once (design §2).
 
 Everything a maze fixes is precomputed once into a `World`: the sensor state of
 every pose (cell × heading) of every task. A step is then a gather of the state,
@@ -11,13 +11,15 @@ The sensor bits, actions and headings are those of `torchbc.sensors`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from torchbc.errors import UsageError
+from torchbc.maze.generate import FREE, TREE, WALL, Maze
 from torchbc.sensors import (
     ACTION_FORWARD,
     ACTION_LEFT,
@@ -30,13 +32,12 @@ from torchbc.sensors import (
     TREE_BIT0,
     WALL_BIT0,
 )
-from torchbc.maze.generate import FREE, TREE, WALL, Maze
 
 
 def goal_slice(f: np.ndarray, l: np.ndarray) -> np.ndarray:
     """Which goal slice (0 front, 1 right, 2 back, 3 left) holds a goal at (forward f, left l).
 
-    Exact integer form of SPEC §2's half-open angle intervals; -1 on the goal.
+    Exact integer form of design §2's half-open angle intervals; -1 on the goal.
     """
     out = np.full(np.broadcast(f, l).shape, -1, dtype=np.int64)
     out[(f > 0) & (-f <= l) & (l < f)] = 0
@@ -244,7 +245,7 @@ class TablePolicy:
 
 @dataclass(frozen=True, eq=False)
 class Episodes:
-    """What a batch of episodes recorded (SPEC §2).
+    """What a batch of episodes recorded (design §2).
 
     Attributes:
         states: int32 [B, max_steps], the sensor state before each action; -1 after the end.

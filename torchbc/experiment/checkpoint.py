@@ -14,7 +14,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -37,8 +38,11 @@ def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
     """The settings that determine a run's results, flattened to dotted keys: all but `not_results` (scheduling)."""
     from torchbc.experiment.config import to_dict
 
-    return {k: v for k, v in _flatten(to_dict(cfg)).items()
-            if k not in not_results and not any(k.startswith(n + ".") for n in not_results)}
+    return {
+        k: v
+        for k, v in _flatten(to_dict(cfg)).items()
+        if k not in not_results and not any(k.startswith(n + ".") for n in not_results)
+    }
 
 
 def result_hash(cfg: Any, not_results: tuple[str, ...]) -> str:
@@ -63,7 +67,10 @@ class Checkpoint:
         save_npz(self.path, {"header": np.array(json.dumps(head)), **arrays})
 
     def load(self, arrays: Mapping[str, str]) -> tuple[dict, dict[str, np.ndarray]]:
-        """(header, arrays) of the checkpoint, checked; `arrays` maps each array it must hold to its dtype kind ("i", "b", "U", ...)."""
+        """(header, arrays) of the checkpoint, checked.
+
+        arrays: each array it must hold, with its dtype kind ("i", "b", "U", ...).
+        """
         try:
             z = load_npz(self.path, "checkpoint")
         except UsageError as e:
@@ -75,8 +82,10 @@ class Checkpoint:
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise UsageError(f"checkpoint {self.path!r} is not a torchbc checkpoint; start again in another --out")
         if header.get("version") != FORMAT_VERSION:
-            raise UsageError(f"checkpoint {self.path!r} has format version {header.get('version')!r}; "
-                             f"this torchbc reads {FORMAT_VERSION}")
+            raise UsageError(
+                f"checkpoint {self.path!r} has format version {header.get('version')!r}; "
+                f"this torchbc reads {FORMAT_VERSION}"
+            )
         if header.get("command") != self.command or header.get("hash") != self.hash:
             raise UsageError(f"checkpoint {self.path!r} belongs to other settings; start again in another --out")
         for name, kind in arrays.items():

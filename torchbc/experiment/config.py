@@ -263,7 +263,9 @@ def _toml_table(table: Mapping[str, Any], path: list[str], lines: list[str]) -> 
     if path:
         lines += [""] if lines else []
         lines.append(f"[{'.'.join(path)}]")
-    lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in table.items() if v is not None and not isinstance(v, Mapping)]
+    lines += [
+        f"{_toml_key(k)} = {_toml_value(v)}" for k, v in table.items() if v is not None and not isinstance(v, Mapping)
+    ]
     for k, v in table.items():
         if isinstance(v, Mapping):
             _toml_table(v, path + [_toml_key(k)], lines)

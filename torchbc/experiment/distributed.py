@@ -17,17 +17,18 @@ from __future__ import annotations
 import os
 import socket
 import sys
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import torch
 
 from torchbc.cli.common import parse_device, pick_device
+from torchbc.core.controllers import DNNConfig
+from torchbc.core.run import run_search
+from torchbc.core.search import RunResult, SearchConfig
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
-from torchbc.core.run import run_search
-from torchbc.core.controllers import DNNConfig
-from torchbc.core.search import RunResult, SearchConfig
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0
@@ -61,8 +62,17 @@ def run_shard(shard: Shard, device: "str | torch.device") -> list[RunResult]:
         _mazes.clear()
         _mazes["mazes"] = get_domain(shard.domain).tasks(list(shard.seeds), max_steps=shard.config.max_steps)
         _mazes["key"] = key
-    return run_search(shard.domain, list(shard.seeds), method=shard.method, bc=shard.bc, config=shard.config,
-                      dnn=shard.dnn, seed=shard.seed, device=device, mazes=_mazes["mazes"])
+    return run_search(
+        shard.domain,
+        list(shard.seeds),
+        method=shard.method,
+        bc=shard.bc,
+        config=shard.config,
+        dnn=shard.dnn,
+        seed=shard.seed,
+        device=device,
+        mazes=_mazes["mazes"],
+    )
 
 
 def _ray_shard(shard: Shard, bc: Any, device: str) -> list[RunResult]:
@@ -101,7 +111,7 @@ def _first_line(e: BaseException) -> str:
 
 def check_reachable(address: str) -> None:
     """A quick TCP check of HOST:PORT, so an unreachable cluster fails in seconds, not after Ray's long retries."""
-    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    hostport = address[len("ray://") :] if address.startswith("ray://") else address
     host, _, port = hostport.rpartition(":")
     host = host.strip("[]")
     try:
@@ -109,8 +119,10 @@ def check_reachable(address: str) -> None:
             pass
     except OSError as e:
         why = e.strerror or type(e).__name__
-        raise UsageError(f"--ray {address}: cannot reach a Ray cluster there ({why}); start one with "
-                         "'ray start --head' and give its address, or use --ray local") from None
+        raise UsageError(
+            f"--ray {address}: cannot reach a Ray cluster there ({why}); start one with "
+            "'ray start --head' and give its address, or use --ray local"
+        ) from None
 
 
 # Sent by value (its module is not importable), so it runs even where torchbc is missing.
@@ -168,8 +180,12 @@ class RayExecutor:
         local_ok = torch.cuda.is_available() and (dev.index or 0) < torch.cuda.device_count()
         self.local_device = dev if dev.type == "cpu" or local_ok else torch.device("cpu")
         self._remote = ray.remote(_ray_shard).options(
-            num_cpus=settings.cpus_per_shard, num_gpus=settings.gpus_per_shard if dev.type == "cuda" else 0,
-            memory=int(shard_mb * 2**20) or None, max_retries=settings.retries, retry_exceptions=False)
+            num_cpus=settings.cpus_per_shard,
+            num_gpus=settings.gpus_per_shard if dev.type == "cuda" else 0,
+            memory=int(shard_mb * 2**20) or None,
+            max_retries=settings.retries,
+            retry_exceptions=False,
+        )
 
     def _init(self, **kw: Any) -> None:
         import threading
@@ -177,16 +193,20 @@ class RayExecutor:
         # ray.init can wait without end on a GCS it reached but cannot use (e.g. a cluster that
         # registered another IP of this machine); nothing is written yet, so give up cleanly.
         wait = self.settings.connect_timeout_s
-        msg = (f"error: --ray {self.settings.address}: the Ray cluster did not accept this process within {wait:g} s "
-               "(for a cluster started on this machine try --ray auto; see ray.connect_timeout_s)")
+        msg = (
+            f"error: --ray {self.settings.address}: the Ray cluster did not accept this process within {wait:g} s "
+            "(for a cluster started on this machine try --ray auto; see ray.connect_timeout_s)"
+        )
         timer = threading.Timer(wait, _give_up, args=(msg,))
         timer.daemon = True
         timer.start()
         try:
             self.ray.init(logging_level="ERROR", log_to_driver=False, include_dashboard=False, **kw)
         except Exception as e:  # ConnectionError, AuthenticationError, ValueError, RuntimeError, ...
-            raise UsageError(f"--ray {self.settings.address}: cannot connect to a Ray cluster ({_first_line(e)}); "
-                             "--ray none runs without Ray") from None
+            raise UsageError(
+                f"--ray {self.settings.address}: cannot connect to a Ray cluster ({_first_line(e)}); "
+                "--ray none runs without Ray"
+            ) from None
         finally:
             timer.cancel()
 
@@ -200,36 +220,51 @@ class RayExecutor:
         if cpus < s.cpus_per_shard:
             raise UsageError(f"{where} has {cpus:g} CPUs; ray.cpus_per_shard = {s.cpus_per_shard} could never run")
         if dev.type == "cuda" and gpus < s.gpus_per_shard:
-            raise UsageError(f"--device {dev}: {where} has {gpus:g} GPUs; ray.gpus_per_shard = {s.gpus_per_shard:g} "
-                             "could never run; use --device cpu or a cluster with GPUs")
+            raise UsageError(
+                f"--device {dev}: {where} has {gpus:g} GPUs; ray.gpus_per_shard = {s.gpus_per_shard:g} "
+                "could never run; use --device cpu or a cluster with GPUs"
+            )
         slots = gpus / s.gpus_per_shard if dev.type == "cuda" else cpus / s.cpus_per_shard
         self.slots = max(1, int(slots))
         self.max_in_flight = s.max_in_flight or 2 * self.slots
         self.nodes = [n for n in ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
         most = max((n["Resources"].get("memory", 0) / 2**20 for n in self.nodes), default=0.0)
         if self.shard_mb and most < self.shard_mb:
-            raise UsageError(f"{where}: a shard needs about {self.shard_mb / 1024:.1f} GB but no node offers more than "
-                             f"{most / 1024:.1f} GB to Ray tasks; lower --batch-runs")
+            raise UsageError(
+                f"{where}: a shard needs about {self.shard_mb / 1024:.1f} GB but no node offers more than "
+                f"{most / 1024:.1f} GB to Ray tasks; lower --batch-runs"
+            )
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         probe = ray.remote(_probe_function())
-        refs = [probe.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-                .remote() for n in self.nodes]
+        refs = [
+            probe.options(
+                num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
+            ).remote()
+            for n in self.nodes
+        ]
         try:
             answers = ray.get(refs, timeout=PROBE_TIMEOUT_S)
         except Exception as e:
-            raise UsageError(f"{where}: workers did not answer a check within {PROBE_TIMEOUT_S:.0f} s "
-                             f"({_first_line(e)})") from None
+            raise UsageError(
+                f"{where}: workers did not answer a check within {PROBE_TIMEOUT_S:.0f} s ({_first_line(e)})"
+            ) from None
         for n, (version, err, exe) in zip(self.nodes, answers):
             ip = n.get("NodeManagerAddress", "?")
             if version is None:
-                raise UsageError(f"{where}: workers on node {ip} cannot import torchbc ({err}; python {exe}); "
-                                 "install torchbc on every node (pip install 'torchbc[ray]') and restart the cluster")
+                raise UsageError(
+                    f"{where}: workers on node {ip} cannot import torchbc ({err}; python {exe}); "
+                    "install torchbc on every node (pip install 'torchbc[ray]') and restart the cluster"
+                )
             if version != __version__:
-                raise UsageError(f"{where}: workers on node {ip} run torchbc {version}, this process {__version__}; "
-                                 "install the same version on every node")
-        self.description = (f"Ray cluster ({s.address}): {len(self.nodes)} node(s), {cpus:g} CPUs, {gpus:g} GPUs; "
-                            f"up to {self.max_in_flight} shards in flight")
+                raise UsageError(
+                    f"{where}: workers on node {ip} run torchbc {version}, this process {__version__}; "
+                    "install the same version on every node"
+                )
+        self.description = (
+            f"Ray cluster ({s.address}): {len(self.nodes)} node(s), {cpus:g} CPUs, {gpus:g} GPUs; "
+            f"up to {self.max_in_flight} shards in flight"
+        )
 
     def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[RunResult]]]:
         ray = self.ray
@@ -269,12 +304,15 @@ class RayExecutor:
             cause = getattr(e, "cause", None)
             if isinstance(cause, UsageError):
                 raise cause from None
-            raise UsageError(f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) failed on a Ray worker: "
-                             f"{_first_line(cause or e)}") from None
+            raise UsageError(
+                f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) failed on a Ray worker: {_first_line(cause or e)}"
+            ) from None
         except ray.exceptions.RayError as e:
-            raise UsageError(f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) was lost after "
-                             f"{self.settings.retries} retries ({_first_line(e)}); the checkpoint holds every shard "
-                             "finished before it: run again with --resume") from None
+            raise UsageError(
+                f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) was lost after "
+                f"{self.settings.retries} retries ({_first_line(e)}); the checkpoint holds every shard "
+                "finished before it: run again with --resume"
+            ) from None
 
     def close(self) -> None:
         if self.started and self.ray.is_initialized():

@@ -1,11 +1,10 @@
-"""`python evaluate.py`: every method on held-out test tasks, and the Figure 6 curves (SPEC §7).
+"""The evaluation pipeline behind `evaluate.py` (design §8): every method on the same test tasks.
 
-Each method (objective search, novelty search with a hand-made, generic or
-learned BC) runs once on each of the same N test tasks, drawn from the test seed
-range, which never overlaps the training range. Results per task, percent-solved
-curves with standard errors, paired significance tests, figures and TensorBoard
-logs go to --out. Progress is checkpointed after each batch of runs; `--resume`
-finishes an interrupted evaluation with the same results.
+`load_bc_folder` reads a train.py output; `plan_methods` turns the settings and
+the BC folders into the methods of each target (labelled by source when a
+target has several); `run_evaluation` runs every (target, method, task) not yet
+done as shards, checkpointing after each (`Results`), and writes the outputs
+(`torchbc.experiment.report`).
 """
 
 from __future__ import annotations
@@ -15,6 +14,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -83,7 +83,10 @@ def load_bc_folder(path: str) -> BCFolder:
         if os.path.isfile(f):
             est = load_learner(f, what="--bcs file")
             if est.n_features_in_ != n_spirit_features(n_states):
-                raise UsageError(f"--bcs file {f!r} has {est.n_features_in_} features; source {source!r} has {n_spirit_features(n_states)}")
+                raise UsageError(
+                    f"--bcs file {f!r} has {est.n_features_in_} features; "
+                    f"source {source!r} has {n_spirit_features(n_states)}"
+                )
             learners[name] = est
     if not learners:
         raise UsageError(f"--bcs {path!r} holds no learned BC (bcs/*.safetensors)")
@@ -123,9 +126,12 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
         if not have and cfg.methods:
             if not folders:
                 raise UsageError(f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py)")
-            why = ", ".join(f"{f.path!r} (source {f.source}, {n_spirit_features(f.n_states)} features)" for f in folders)
+            why = ", ".join(
+                f"{f.path!r} (source {f.source}, {n_spirit_features(f.n_states)} features)" for f in folders
+            )
             raise UsageError(
-                f"method {m!r} on target {target!r} ({n_spirit_features(n_states)} SPIRIT features) has no usable learned BC among {why}"
+                f"method {m!r} on target {target!r} ({n_spirit_features(n_states)} SPIRIT features) "
+                f"has no usable learned BC among {why}"
             )
         sources = [f.source for f in have]
         for f in have:
@@ -134,11 +140,12 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
     return out
 
 
-def result_hash(cfg: EvalConfig) -> str:
-    return _result_hash(cfg, NOT_RESULTS)
+result_hash = partial(_result_hash, not_results=NOT_RESULTS)
+"""result_hash(cfg): the hash of the settings that determine the results (what a checkpoint must match)."""
 
 
 def checkpoint(cfg: EvalConfig, out: str) -> Checkpoint:
+    """The checkpoint of the evaluate in folder `out`."""
     return Checkpoint(os.path.join(out, CHECKPOINT), "evaluate", result_hash(cfg))
 
 
@@ -155,11 +162,16 @@ class Results:
 
     def save(self, ckpt: Checkpoint) -> None:
         keys = list(self.rows)
-        ckpt.save({"elapsed_s": self.elapsed},
-                  {"target": np.array([k[0] for k in keys], dtype=str), "method": np.array([k[1] for k in keys], dtype=str),
-                   "task_seed": np.array([k[2] for k in keys], dtype=np.int64),
-                   "solved": np.array([self.rows[k][0] for k in keys], dtype=bool),
-                   "evaluations": np.array([self.rows[k][1] for k in keys], dtype=np.int64)})
+        ckpt.save(
+            {"elapsed_s": self.elapsed},
+            {
+                "target": np.array([k[0] for k in keys], dtype=str),
+                "method": np.array([k[1] for k in keys], dtype=str),
+                "task_seed": np.array([k[2] for k in keys], dtype=np.int64),
+                "solved": np.array([self.rows[k][0] for k in keys], dtype=bool),
+                "evaluations": np.array([self.rows[k][1] for k in keys], dtype=np.int64),
+            },
+        )
 
     @classmethod
     def from_outputs(cls, cfg: EvalConfig, out: str) -> "Results":
@@ -193,7 +205,9 @@ class Results:
         return res
 
 
-def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, executor: Any, quiet: bool) -> None:
+def run_all(
+    cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, executor: Any, quiet: bool
+) -> None:
     """Every (target, method, task) not yet in `res`, as shards of `batch_runs` runs, checkpointing after each.
 
     Tasks are taken a block of `batch_runs` at a time, every method on the block
@@ -219,10 +233,13 @@ def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: 
                 if (target, m.label) not in bcs:
                     bcs[(target, m.label)] = m.search()
                 kind, bc = bcs[(target, m.label)]
-                shards.append(Shard(len(shards), target, todo, kind, bc, cfg.search, cfg.seed, cfg.dnn, tag=(target, m.label)))
+                shards.append(
+                    Shard(len(shards), target, todo, kind, bc, cfg.search, cfg.seed, cfg.dnn, tag=(target, m.label))
+                )
     wanted = len(seeds) * sum(len(ms) for ms in plans.values())
-    bar = tqdm(total=wanted, initial=wanted - sum(len(s.seeds) for s in shards), unit="run", desc="evaluate",
-               disable=quiet)
+    bar = tqdm(
+        total=wanted, initial=wanted - sum(len(s.seeds) for s in shards), unit="run", desc="evaluate", disable=quiet
+    )
     t_last = time.perf_counter()
     try:
         for shard, runs in executor.map(shards):
@@ -240,10 +257,9 @@ def run_all(cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: 
         bar.close()
 
 
-
-
-def run_evaluation(cfg: EvalConfig, plans: dict[str, list[Method]], out: str, executor: Any, resume: bool = False,
-                   quiet: bool = False) -> int:
+def run_evaluation(
+    cfg: EvalConfig, plans: dict[str, list[Method]], out: str, executor: Any, resume: bool = False, quiet: bool = False
+) -> int:
     """The whole of evaluate.py once its settings and methods are resolved (or continue it with `resume`)."""
     device = executor.local_device
     prepare_out(out, resume, CONFIG)
@@ -254,8 +270,10 @@ def run_evaluation(cfg: EvalConfig, plans: dict[str, list[Method]], out: str, ex
     elif resume and os.path.isfile(os.path.join(out, SUMMARY)):
         res = Results.from_outputs(cfg, out)
         seeds = TEST.seeds(cfg.first_test, cfg.tasks)
-        if all((t, m.label, s) in res.rows for t, ms in plans.items() for m in ms for s in seeds) and \
-                from_dict(EvalConfig, load_toml(os.path.join(out, CONFIG))).tasks == cfg.tasks:
+        if (
+            all((t, m.label, s) in res.rows for t, ms in plans.items() for m in ms for s in seeds)
+            and from_dict(EvalConfig, load_toml(os.path.join(out, CONFIG))).tasks == cfg.tasks
+        ):
             print(f"{out}: evaluation already finished (summary.json exists); nothing to do")
             return 0
         write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
@@ -264,8 +282,11 @@ def run_evaluation(cfg: EvalConfig, plans: dict[str, list[Method]], out: str, ex
         res = Results(cfg)
     if not quiet:
         for t, ms in plans.items():
-            print(f"evaluate: {t}: {', '.join(m.label for m in ms)} on test tasks {TEST.name}[{cfg.first_test}:"
-                  f"{cfg.first_test + cfg.tasks}]", file=sys.stderr)
+            print(
+                f"evaluate: {t}: {', '.join(m.label for m in ms)} on test tasks {TEST.name}[{cfg.first_test}:"
+                f"{cfg.first_test + cfg.tasks}]",
+                file=sys.stderr,
+            )
     log(executor, quiet)
     run_all(cfg, plans, res, out, executor, quiet)
     summary = write_outputs(cfg, plans, res, out, device, result_hash(cfg), executor.description)

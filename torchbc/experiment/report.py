@@ -49,9 +49,15 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
 
     os.makedirs(folder, exist_ok=True)
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
-    write_csv(os.path.join(folder, "per_task.csv"), PER_TASK_HEADER,
-              [(label, s, int(d["solved"][i]), int(d["evaluations"][i])) for label, d in data.items()
-               for i, s in enumerate(seeds)])
+    write_csv(
+        os.path.join(folder, "per_task.csv"),
+        PER_TASK_HEADER,
+        [
+            (label, s, int(d["solved"][i]), int(d["evaluations"][i]))
+            for label, d in data.items()
+            for i, s in enumerate(seeds)
+        ],
+    )
     curves = {label: (d["grid"], d["fraction"], d["stderr"]) for label, d in data.items()}
     write_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, curve_rows(target, curves))
     fig = figure6(curves, f"{target}: {cfg.tasks} test tasks")
@@ -63,19 +69,32 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
         for e, p in zip(d["grid"], d["fraction"]):
             writer.add_scalar(f"{target}/{label}", 100.0 * float(p), int(e))
     writer.close()
-    methods = {label: {"method": d["method"].method, "bcs": d["method"].folder.path if d["method"].folder else None,
-                       "source": d["method"].folder.source if d["method"].folder else None,
-                       **summary_stats(d["solved"], d["evaluations"])} for label, d in data.items()}
+    methods = {
+        label: {
+            "method": d["method"].method,
+            "bcs": d["method"].folder.path if d["method"].folder else None,
+            "source": d["method"].folder.source if d["method"].folder else None,
+            **summary_stats(d["solved"], d["evaluations"]),
+        }
+        for label, d in data.items()
+    }
     paired = [{"a": a, "b": b, **mcnemar(data[a]["solved"], data[b]["solved"])} for a, b in combinations(data, 2)]
-    return {"target": target, "tasks": cfg.tasks,
-            "test_seeds": {"range": TEST.name, "first": seeds[0], "last": seeds[-1]},
-            "methods": methods, "paired_tests": paired}
+    return {
+        "target": target,
+        "tasks": cfg.tasks,
+        "test_seeds": {"range": TEST.name, "first": seeds[0], "last": seeds[-1]},
+        "methods": methods,
+        "paired_tests": paired,
+    }
 
 
 def curve_rows(target: str, curves: dict) -> list[tuple]:
     """curves.csv rows from {label: (grid, fraction, stderr)}."""
-    return [(target, label, int(e), repr(float(p)), repr(float(s))) for label, (g, fr, se) in curves.items()
-            for e, p, s in zip(g, fr, se)]
+    return [
+        (target, label, int(e), repr(float(p)), repr(float(s)))
+        for label, (g, fr, se) in curves.items()
+        for e, p, s in zip(g, fr, se)
+    ]
 
 
 def table_markdown(summaries: list[dict]) -> str:
@@ -94,13 +113,28 @@ def table_markdown(summaries: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(cfg: EvalConfig, plans: dict[str, list], res: Any, out: str, device: Any, result_hash: str,
-                  ran_on: str = "this process") -> dict:
+def write_outputs(
+    cfg: EvalConfig,
+    plans: dict[str, list],
+    res: Any,
+    out: str,
+    device: Any,
+    result_hash: str,
+    ran_on: str = "this process",
+) -> dict:
     """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
-    common = {"format": "torchbc.evaluate", "version": 1, "settings": to_dict(cfg), "result_hash": result_hash,
-              "search_s": round(res.elapsed, 2), "device": str(device), "ran_on": ran_on,
-              "peak_rss_mb": peak_rss_mb(), "versions": versions()}
+    common = {
+        "format": "torchbc.evaluate",
+        "version": 1,
+        "settings": to_dict(cfg),
+        "result_hash": result_hash,
+        "search_s": round(res.elapsed, 2),
+        "device": str(device),
+        "ran_on": ran_on,
+        "peak_rss_mb": peak_rss_mb(),
+        "versions": versions(),
+    }
     folders = []
     for target, methods in plans.items():
         data = target_results(cfg, target, methods, res)
@@ -124,12 +158,16 @@ def read_target(folder: str) -> tuple[dict, dict]:
         with open(path, encoding="utf-8") as f:
             s = json.load(f)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UsageError(f"{folder!r} is not a finished evaluation (cannot read summary.json: {type(e).__name__})") from None
+        raise UsageError(
+            f"{folder!r} is not a finished evaluation (cannot read summary.json: {type(e).__name__})"
+        ) from None
     if not isinstance(s, dict) or s.get("format") != "torchbc.evaluate" or "methods" not in s:
         raise UsageError(f"{folder!r}: summary.json is not a single-target evaluate.py summary")
     curves: dict[str, list] = {}
     for r in read_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, "curves"):
-        curves.setdefault(r["method"], []).append((int(r["evaluations"]), float(r["solved_fraction"]), float(r["stderr"])))
+        curves.setdefault(r["method"], []).append(
+            (int(r["evaluations"]), float(r["solved_fraction"]), float(r["stderr"]))
+        )
     return s, {m: tuple(np.array(c).T) for m, c in curves.items()}
 
 
@@ -145,15 +183,45 @@ def combine(folders: list[str], out: str) -> dict:
     summaries = [s for s, _ in loaded]
     fig = figure6_panels({s["target"]: c for s, c in loaded})
     write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-    write_csv(os.path.join(out, "curves.csv"), CURVES_HEADER, [row for s, c in loaded for row in curve_rows(s["target"], c)])
-    write_csv(os.path.join(out, "table.csv"), ("target", "method", "source", "tasks", "solved", "solved_fraction", "stderr",
-                                               "mean_evaluations_to_solve", "median_evaluations_to_solve"),
-              [(s["target"], label, m.get("source") or "", m["tasks"], m["solved"], repr(m["solved_fraction"]),
-                repr(m["stderr"]), m["mean_evaluations_to_solve"], m["median_evaluations_to_solve"])
-               for s in summaries for label, m in s["methods"].items()])
+    write_csv(
+        os.path.join(out, "curves.csv"), CURVES_HEADER, [row for s, c in loaded for row in curve_rows(s["target"], c)]
+    )
+    write_csv(
+        os.path.join(out, "table.csv"),
+        (
+            "target",
+            "method",
+            "source",
+            "tasks",
+            "solved",
+            "solved_fraction",
+            "stderr",
+            "mean_evaluations_to_solve",
+            "median_evaluations_to_solve",
+        ),
+        [
+            (
+                s["target"],
+                label,
+                m.get("source") or "",
+                m["tasks"],
+                m["solved"],
+                repr(m["solved_fraction"]),
+                repr(m["stderr"]),
+                m["mean_evaluations_to_solve"],
+                m["median_evaluations_to_solve"],
+            )
+            for s in summaries
+            for label, m in s["methods"].items()
+        ],
+    )
     table = table_markdown(summaries)
     write_atomic(os.path.join(out, "table.md"), lambda f: f.write(table))
-    summary = {"format": "torchbc.evaluate-combined", "version": 1, "targets": summaries,
-               "folders": [os.path.relpath(f, out) for f in folders]}
+    summary = {
+        "format": "torchbc.evaluate-combined",
+        "version": 1,
+        "targets": summaries,
+        "folders": [os.path.relpath(f, out) for f in folders],
+    }
     write_json(os.path.join(out, SUMMARY), summary)
     return summary

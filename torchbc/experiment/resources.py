@@ -78,8 +78,10 @@ def available_mb() -> "float | None":
             with open(path, encoding="ascii") as f:
                 text = f.read().strip()
             if text.isdigit() and int(text) < 2**60:
-                with open(path.replace("memory.max", "memory.current").replace("limit_in_bytes", "usage_in_bytes"),
-                          encoding="ascii") as g:
+                with open(
+                    path.replace("memory.max", "memory.current").replace("limit_in_bytes", "usage_in_bytes"),
+                    encoding="ascii",
+                ) as g:
                     used = int(g.read().strip())
                 found.append((int(text) - used) / 2**20)
                 break
@@ -96,4 +98,5 @@ def check_fits(est: Estimate, available: "float | None", where: str = "this mach
     hint = f"--batch-runs {fit} or less would fit" if fit >= 1 else "no batch size fits; free memory first"
     raise UsageError(
         f"--batch-runs {est.runs} on {est.domain!r} needs about {est.total_mb / 1024:.1f} GB "
-        f"({est.run_mb:.0f} MB per run at once), but {where} has {available / 1024:.1f} GB available; {hint}")
+        f"({est.run_mb:.0f} MB per run at once), but {where} has {available / 1024:.1f} GB available; {hint}"
+    )

@@ -10,8 +10,9 @@ name the key (see `torchbc.experiment.config`).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 from torchbc.core.controllers import DNNConfig
 from torchbc.core.search import SearchConfig
@@ -21,6 +22,7 @@ from torchbc.experiment.tasks import TEST, TRAIN
 from torchbc.learners import LEARNERS
 from torchbc.learners.registry import default_learners
 from torchbc.maze import DOMAINS
+
 
 @dataclass(frozen=True)
 class LearnerSettings:
@@ -51,7 +53,9 @@ class LearnerSettings:
 
         unknown = [k for k in data if k != "names" and k not in LEARNERS]
         if unknown:
-            raise UsageError(f"unknown key {where + '.' + unknown[0]!r} in config; allowed: names, {', '.join(LEARNERS)}")
+            raise UsageError(
+                f"unknown key {where + '.' + unknown[0]!r} in config; allowed: names, {', '.join(LEARNERS)}"
+            )
         params = {n: from_dict(LEARNERS[n].settings_class, data[n], f"{where}.{n}") for n in LEARNERS if n in data}
         if "names" in data:
             return cls(names=convert(tuple[str, ...], data["names"], f"{where}.names"), params=params)
@@ -99,7 +103,7 @@ class RaySettings:
     def __post_init__(self) -> None:
         a = self.address
         if a not in ("", "none", "auto", "local"):
-            hostport = a[len("ray://"):] if a.startswith("ray://") else a
+            hostport = a[len("ray://") :] if a.startswith("ray://") else a
             host, _, port = hostport.rpartition(":")
             if not host or not port.isdigit() or not 0 < int(port) < 65536 or any(c.isspace() for c in hostport):
                 raise UsageError(f"ray address {a!r} is not valid; allowed: {RAY_ADDRESS_FORMS}")
@@ -111,41 +115,54 @@ class RaySettings:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """`train.py`: gather I and S on a source domain and fit the learners.
+class RunSettings:
+    """What every command that runs searches shares.
+
+    seed: the experiment seed (each run's random stream is (seed, task seed)).
+    batch_runs: runs searched together as one batch; a checkpoint follows each.
+    search, dnn: the search's and the controllers' settings ([search], [dnn]).
+    ray: where the batches run (see RaySettings).
+    """
+
+    seed: int = 0
+    batch_runs: int = 64
+    search: SearchConfig = field(default_factory=SearchConfig)
+    dnn: DNNConfig = field(default_factory=DNNConfig)
+    ray: RaySettings = field(default_factory=RaySettings)
+
+    def __post_init__(self) -> None:
+        check_int_range("seed", self.seed, 0, 2**63 - 1)
+        check_int_range("batch_runs", self.batch_runs, 1, 100_000)
+
+
+@dataclass(frozen=True)
+class TrainConfig(RunSettings):
+    """`train.py`: gather I and S on a source domain and fit the learners (and RunSettings).
 
     source: the source domain. runs: source runs (novelty search with SPIRIT),
     on tasks `first_task` .. `first_task + runs − 1` of the training seed range.
-    seed: the experiment seed (each run's random stream is (seed, task seed)).
-    batch_runs: runs searched together as one batch; a checkpoint follows each.
-    ray: where the batches run (see RaySettings).
+    learners: which learners to fit, and their settings.
     """
 
     source: str = "complex"
     runs: int = 200
     first_task: int = 0
-    seed: int = 0
-    batch_runs: int = 64
-    search: SearchConfig = field(default_factory=SearchConfig)
-    dnn: DNNConfig = field(default_factory=DNNConfig)
     learners: LearnerSettings = field(default_factory=LearnerSettings)
-    ray: RaySettings = field(default_factory=RaySettings)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         check_choice("source domain", self.source, tuple(DOMAINS))
         check_int_range("runs", self.runs, 1, len(TRAIN))
         check_int_range("first_task", self.first_task, 0, len(TRAIN) - 1)
         TRAIN.seeds(self.first_task, self.runs)
-        check_int_range("seed", self.seed, 0, 2**63 - 1)
-        check_int_range("batch_runs", self.batch_runs, 1, 100_000)
 
 
 # ----------------------------------------------------------------------------- evaluate.py
 
 
 @dataclass(frozen=True)
-class EvalConfig:
-    """`evaluate.py`: every method on held-out test tasks of one or more targets.
+class EvalConfig(RunSettings):
+    """`evaluate.py`: every method on held-out test tasks of one or more targets (and RunSettings).
 
     targets: target domains. methods: which to run (empty: every method the
     given BCs allow). bcs: `train.py` output folders with learned BCs.
@@ -162,14 +179,10 @@ class EvalConfig:
     pairing: Literal["compatible", "paper"] = "compatible"
     tasks: int = 100
     first_test: int = 0
-    seed: int = 0
-    batch_runs: int = 64
     curve_points: int = 101
-    search: SearchConfig = field(default_factory=SearchConfig)
-    dnn: DNNConfig = field(default_factory=DNNConfig)
-    ray: RaySettings = field(default_factory=RaySettings)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.targets:
             raise UsageError("targets is empty; allowed: a list of domains from " + ", ".join(DOMAINS))
         for t in self.targets:
@@ -183,6 +196,4 @@ class EvalConfig:
         check_int_range("tasks", self.tasks, 1, len(TEST))
         check_int_range("first_test", self.first_test, 0, len(TEST) - 1)
         TEST.seeds(self.first_test, self.tasks)
-        check_int_range("seed", self.seed, 0, 2**63 - 1)
-        check_int_range("batch_runs", self.batch_runs, 1, 100_000)
         check_int_range("curve_points", self.curve_points, 2, 100_001)

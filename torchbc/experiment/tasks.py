@@ -1,4 +1,4 @@
-"""Disjoint task-seed ranges for training and testing (SPEC §7).
+"""Disjoint task-seed ranges for training and testing (design §8).
 
 A task is (domain, seed); the same pair gives the same maze everywhere. Source
 runs of `train.py` draw their tasks from `TRAIN`, `evaluate.py` from `TEST`, and

@@ -1,11 +1,11 @@
-"""`python train.py`: learn BCs from novelty-search runs on a source domain (SPEC §6).
+"""The training pipeline behind `train.py` (design §7-8): source runs → I and S → learned BCs.
 
-Runs novelty search with SPIRIT on source tasks (the training seed range, never
-used for testing), keeps the first and the successful behaviour of every run
-that succeeds (the sets I and S), fits every learner on them, and writes the
-learned BCs with the data, tables, figures and TensorBoard logs into --out.
-Progress is checkpointed after each batch of runs; `--resume` continues an
-interrupted training without losing or repeating a source run.
+`run_training(cfg, out, executor)` does it all: the source runs go out as
+shards (`collect`), finished ones are checkpointed after every shard
+(`Progress`), then every configured learner is fitted and saved
+(`fit_learners`), Figures 4 and 5 are drawn (`make_figures`) and the results
+written (`write_results`, summary.json last, so its presence marks a finished
+training).
 """
 
 from __future__ import annotations
@@ -16,21 +16,22 @@ import os
 import shutil
 import sys
 import time
+from functools import partial
 from typing import Any
 
 import numpy as np
 
 from torchbc.cli.common import peak_rss_mb, prepare_out, versions
+from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
-from torchbc.learners.dataset import BehaviourSet
 from torchbc.experiment.distributed import log
-from torchbc.errors import UsageError
-from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
-from torchbc.maze import get_domain
 from torchbc.experiment.settings import TrainConfig
 from torchbc.experiment.tasks import TRAIN
+from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
+from torchbc.learners.dataset import BehaviourSet
+from torchbc.maze import get_domain
 
 CONFIG = "config.toml"
 SUMMARY = "summary.json"
@@ -45,12 +46,12 @@ SUMMARY_FORMAT = "torchbc.train"
 NOT_RESULTS = ("batch_runs", "runs", "ray")
 
 
-def result_hash(cfg: TrainConfig) -> str:
-    """Hash of the settings that determine the results (what a checkpoint must match)."""
-    return _result_hash(cfg, NOT_RESULTS)
+result_hash = partial(_result_hash, not_results=NOT_RESULTS)
+"""result_hash(cfg): the hash of the settings that determine the results (what a checkpoint must match)."""
 
 
 def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
+    """The checkpoint of the train in folder `out`."""
     return Checkpoint(os.path.join(out, CHECKPOINT), "train", result_hash(cfg))
 
 
@@ -80,9 +81,16 @@ class Progress:
     def save(self, ckpt: Checkpoint) -> None:
         data = self.behaviours()
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 4)
-        ckpt.save({"runs_done": self.done, "elapsed_s": self.elapsed},
-                  {"runs": rows, "states": data.states, "actions": data.actions, "success": data.success,
-                   "task_seed": data.task_seed})
+        ckpt.save(
+            {"runs_done": self.done, "elapsed_s": self.elapsed},
+            {
+                "runs": rows,
+                "states": data.states,
+                "actions": data.actions,
+                "success": data.success,
+                "task_seed": data.task_seed,
+            },
+        )
 
     @classmethod
     def from_outputs(cls, cfg: TrainConfig, out: str) -> "Progress":
@@ -118,8 +126,15 @@ class Progress:
         try:
             prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"]]
             prog.elapsed = float(header.get("elapsed_s", 0.0))
-            prog.parts = [BehaviourSet(cfg.source, z["states"].astype(np.int32), z["actions"].astype(np.int8),
-                                       z["success"].astype(bool), z["task_seed"].astype(np.int64))]
+            prog.parts = [
+                BehaviourSet(
+                    cfg.source,
+                    z["states"].astype(np.int32),
+                    z["actions"].astype(np.int8),
+                    z["success"].astype(bool),
+                    z["task_seed"].astype(np.int64),
+                )
+            ]
         except (UsageError, ValueError, TypeError, IndexError) as e:
             raise ckpt.damaged(type(e).__name__) from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
@@ -142,9 +157,10 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     from torchbc.experiment.distributed import Shard
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
-    shards = [Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", cfg.search, cfg.seed,
-                    cfg.dnn)
-              for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))]
+    shards = [
+        Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", cfg.search, cfg.seed, cfg.dnn)
+        for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))
+    ]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
     bar = tqdm(total=cfg.runs, initial=prog.done, unit="run", desc=f"source runs ({cfg.source})", disable=quiet)
@@ -183,7 +199,9 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     return prog
 
 
-def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool) -> dict:
+def fit_learners(
+    cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool
+) -> dict:
     """Fit every configured learner on (I, S) (SPIRIT rows `x`, `y == 1` for S) and save it under bcs/."""
     from torchbc.learners import get_learner, save_learner
 
@@ -213,7 +231,8 @@ def fit_learners(cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, ou
 
 def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1)."""
-    from torchbc.analysis.figures import against_greedy_stats, cumulative_weight, figure4, figure5
+    from torchbc.analysis.features import against_greedy_stats, cumulative_weight
+    from torchbc.analysis.figures import figure4, figure5
     from torchbc.learners import I2S, XS
     from torchbc.maze.render import save_figure
 
@@ -228,8 +247,12 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
                 continue
             curves[label] = w
             cum = cumulative_weight(w, top=500)
-            stats[label] = {"top_50": float(cum[min(49, len(cum) - 1)]), "top_200": float(cum[min(199, len(cum) - 1)]),
-                            "top_500": float(cum[-1]), "nonzero": int((w > 0).sum())}
+            stats[label] = {
+                "top_50": float(cum[min(49, len(cum) - 1)]),
+                "top_200": float(cum[min(199, len(cum) - 1)]),
+                "top_500": float(cum[-1]),
+                "nonzero": int((w > 0).sum()),
+            }
     if "i2s λ=1" not in curves:
         raise UsageError("every I2S weight is zero (initial and successful behaviours are identical); nothing to learn")
     fig = figure4(curves, top=500)
@@ -248,8 +271,9 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
     return m, se
 
 
-def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool,
-                  ran_on: str = "this process") -> dict:
+def write_results(
+    cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool, ran_on: str = "this process"
+) -> dict:
     data = prog.behaviours()
     if data.n_success == 0:
         raise UsageError(
@@ -262,8 +286,7 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
     figs = make_figures(cfg, x, y, out)
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))
-    write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER,
-              [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
+    write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER, [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
     solved = [r[1] for r in prog.rows]
     rate, rate_se = _mean_se([float(s) for s in solved])
     evals_solved = [r[2] for r in prog.rows if r[1]]
@@ -296,8 +319,16 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet
         "ran_on": ran_on,
         "peak_rss_mb": peak_rss_mb(),
         "versions": versions(),
-        "files": ["dataset.npz", *[learners[n]["file"] for n in learners], "runs.csv", "figure4.png", "figure5.png",
-                  "tb/", CONFIG, SUMMARY],
+        "files": [
+            "dataset.npz",
+            *[learners[n]["file"] for n in learners],
+            "runs.csv",
+            "figure4.png",
+            "figure5.png",
+            "tb/",
+            CONFIG,
+            SUMMARY,
+        ],
     }
     write_json(os.path.join(out, SUMMARY), summary)  # last: its presence marks a finished training
     checkpoint(cfg, out).remove()
@@ -317,7 +348,9 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
             with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
                 finished = json.load(f).get("runs")
         except (OSError, UnicodeDecodeError, ValueError, AttributeError):
-            raise UsageError(f"--resume: {out!r} has an unreadable summary.json; start again in another --out") from None
+            raise UsageError(
+                f"--resume: {out!r} has an unreadable summary.json; start again in another --out"
+            ) from None
         if finished == cfg.runs:
             print(f"{out}: training already finished (summary.json exists); nothing to do")
             return 0
@@ -327,12 +360,16 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
         write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
         prog = Progress(cfg)
     if not quiet:
-        print(f"train: {cfg.runs} source runs on {cfg.source!r} (tasks {TRAIN.name}[{cfg.first_task}:"
-              f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
-              file=sys.stderr)
+        print(
+            f"train: {cfg.runs} source runs on {cfg.source!r} (tasks {TRAIN.name}[{cfg.first_task}:"
+            f"{cfg.first_task + cfg.runs}]), {prog.done} already done; learners {', '.join(cfg.learners.names)}",
+            file=sys.stderr,
+        )
     log(executor, quiet)
     prog = collect(cfg, out, executor, quiet, prog)
     s = write_results(cfg, prog, out, device, quiet, executor.description)
-    print(f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
-          f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}")
+    print(
+        f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
+        f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}"
+    )
     return 0

@@ -135,8 +135,11 @@ class SpiritAutoencoder(TransformerMixin, BaseEstimator):
         self.loss_curve_ = [float(v) for v in fitted.get("loss_curve", [])]
 
     def fit_summary(self) -> dict:
-        return {"vocabulary": int(self.vocab_.size), "final_loss": self.loss_curve_[-1],
-                "first_loss": self.loss_curve_[0]}
+        return {
+            "vocabulary": int(self.vocab_.size),
+            "final_loss": self.loss_curve_[-1],
+            "first_loss": self.loss_curve_[0],
+        }
 
     def _hidden(self) -> tuple[int, ...]:
         h = tuple(self.hidden)
@@ -164,7 +167,9 @@ class SpiritAutoencoder(TransformerMixin, BaseEstimator):
                     m.weight.copy_(torch.rand(m.weight.shape, generator=gen) * 2 * bound - bound)
                     m.bias.copy_(torch.rand(m.bias.shape, generator=gen) * 2 * bound - bound)
         enc, dec = enc.to(dev), dec.to(dev)
-        opt = torch.optim.Adam([*enc.parameters(), *dec.parameters()], lr=float(self.lr), weight_decay=float(self.weight_decay))
+        opt = torch.optim.Adam(
+            [*enc.parameters(), *dec.parameters()], lr=float(self.lr), weight_decay=float(self.weight_decay)
+        )
         order_rng = np.random.default_rng(int(self.seed))
         n = X.shape[0]
         writer = None
@@ -268,7 +273,10 @@ class EncoderBC(BC):
         keep = (pos >= 0) & (state < ctx.n_states)
         first = self.encoder[0]
         x = torch.sparse_coo_tensor(
-            torch.stack([(rr * p + pp)[keep], pos[keep]]), dev[rr, pp, ll][keep], (r * p, self.vocab.numel()), check_invariants=False
+            torch.stack([(rr * p + pp)[keep], pos[keep]]),
+            dev[rr, pp, ll][keep],
+            (r * p, self.vocab.numel()),
+            check_invariants=False,
         )
         with torch.no_grad():
             h = torch.sparse.mm(x, first.weight.t()) + first.bias

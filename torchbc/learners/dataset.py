@@ -1,4 +1,4 @@
-"""The training data of BC learning: initial set I and success set S (SPEC §6).
+"""The training data of BC learning: initial set I and success set S (design §7).
 
 For every source run that succeeds, the behaviour of the first individual it
 evaluated joins I and that of the successful individual joins S. A behaviour is
@@ -10,19 +10,19 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 
 from torchbc.core.bcs import spirit_sparse
+from torchbc.core.search import RunResult
 from torchbc.errors import UsageError
-from torchbc.sensors import PAD_ACTION, PAD_STATE, n_spirit_features
 from torchbc.fileio import check_format, load_npz, meta_string, save_npz
 from torchbc.maze import get_domain
-from torchbc.core.search import RunResult
+from torchbc.sensors import PAD_ACTION, PAD_STATE, n_spirit_features
 
 FORMAT = "torchbc.behaviours"
 FORMAT_VERSION = 1

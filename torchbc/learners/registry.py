@@ -54,9 +54,12 @@ class LearnerEntry:
         def post_init(obj: Any) -> None:
             entry.make(**{n: getattr(obj, n) for n in entry.settings})
 
-        return dataclasses.make_dataclass(f"{self.cls.__name__}Settings", fields, frozen=True,
-                                          namespace={"__post_init__": post_init,
-                                                     "__doc__": f"Settings of the {self.name!r} learner."})
+        return dataclasses.make_dataclass(
+            f"{self.cls.__name__}Settings",
+            fields,
+            frozen=True,
+            namespace={"__post_init__": post_init, "__doc__": f"Settings of the {self.name!r} learner."},
+        )
 
     def make(self, **params: Any) -> Any:
         """A new, unfitted learner with `params`; a bad name or value is a UsageError naming it."""
@@ -64,7 +67,9 @@ class LearnerEntry:
         allowed = est.get_params()
         bad = sorted(set(params) - set(allowed))
         if bad:
-            raise UsageError(f"unknown setting {bad[0]!r} for learner {self.name!r}; allowed: {', '.join(sorted(allowed))}")
+            raise UsageError(
+                f"unknown setting {bad[0]!r} for learner {self.name!r}; allowed: {', '.join(sorted(allowed))}"
+            )
         est.set_params(**params)
         try:
             est._validate_params()
@@ -78,13 +83,22 @@ class LearnerEntry:
 LEARNERS: dict[str, LearnerEntry] = {}
 
 
-def register_learner(cls: type, *, name: str, method: str, settings: "tuple[str, ...] | None" = None,
-                     default: bool = False, replace: bool = False) -> LearnerEntry:
+def register_learner(
+    cls: type,
+    *,
+    name: str,
+    method: str,
+    settings: "tuple[str, ...] | None" = None,
+    default: bool = False,
+    replace: bool = False,
+) -> LearnerEntry:
     """Add a learner class to the registry; `settings` defaults to every non-runtime constructor parameter."""
     if name in LEARNERS and not replace:
         raise UsageError(f"learner {name!r} is already registered")
     if settings is None:
-        settings = tuple(p for p in inspect.signature(cls.__init__).parameters if p != "self" and p not in RUNTIME_PARAMS)
+        settings = tuple(
+            p for p in inspect.signature(cls.__init__).parameters if p != "self" and p not in RUNTIME_PARAMS
+        )
     entry = LearnerEntry(name=name, cls=cls, method=method, settings=tuple(settings), default=default)
     LEARNERS[name] = entry
     return entry

@@ -27,10 +27,18 @@ FORMAT_VERSION = 1
 def save_learner(est: Any, path: "str | os.PathLike", extra: "dict[str, Any] | None" = None) -> None:
     """Write a fitted learner (and `extra` JSON-able facts, e.g. the source domain) atomically."""
     name = learner_name(est)
-    params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items() if k not in RUNTIME_PARAMS}
+    params = {
+        k: (list(v) if isinstance(v, tuple) else v) for k, v in est.get_params().items() if k not in RUNTIME_PARAMS
+    }
     tensors, fitted = est.state_tensors()
-    header = {"format": FORMAT, "version": FORMAT_VERSION, "learner": name, "params": params,
-              "fitted": {"n_features_in": int(est.n_features_in_), **fitted}, "extra": extra or {}}
+    header = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "learner": name,
+        "params": params,
+        "fitted": {"n_features_in": int(est.n_features_in_), **fitted},
+        "extra": extra or {},
+    }
     blob = st_save({k: v.contiguous() for k, v in tensors.items()}, metadata={"torchbc": json.dumps(header)})
     write_atomic(path, lambda f: f.write(blob), binary=True)
 
@@ -60,14 +68,18 @@ def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
     try:
         entry = get_learner(str(header["learner"]))
         defaults = entry.cls().get_params()
-        params = {k: (tuple(v) if isinstance(v, list) and isinstance(defaults.get(k), tuple) else v)
-                  for k, v in dict(header["params"]).items()}
+        params = {
+            k: (tuple(v) if isinstance(v, list) and isinstance(defaults.get(k), tuple) else v)
+            for k, v in dict(header["params"]).items()
+        }
         est = entry.make(**params)
         est.n_features_in_ = int(header["fitted"]["n_features_in"])
         est.load_state(t, header["fitted"])
     except UsageError as e:
         raise UsageError(f"{what} {path!r}: {e}") from None
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError) as e:
-        raise UsageError(f"{what} {path!r} is damaged or foreign ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        raise UsageError(
+            f"{what} {path!r} is damaged or foreign ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from None
     est.extra_ = dict(header.get("extra") or {})
     return est

@@ -1,4 +1,4 @@
-"""I2S and XS: weight vectors over SPIRIT features learned from I and S (SPEC §6, paper §3.4).
+"""I2S and XS: weight vectors over SPIRIT features learned from I and S (design §7, paper §3.4).
 
 - `I2S` ("initial to success"): `w[k] = mean_{s ∈ S} |s[k] − mean(I)[k]|^λ`,
   large where successful behaviours differ from what a search starts with.
@@ -139,7 +139,7 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
 
 
 class I2S(_WeightLearner):
-    """`w[k] = mean over s in S of |s[k] − mean(I)[k]|^λ` (SPEC §6).
+    """`w[k] = mean over s in S of |s[k] − mean(I)[k]|^λ` (design §7).
 
     lam: the exponent λ (default 8, the paper's headline; 0 < λ ≤ 32).
     success_label: the `y` value that marks rows of S; all others are I.
@@ -149,7 +149,7 @@ class I2S(_WeightLearner):
 
 
 class XS(_WeightLearner):
-    """`w[k] = mean over s in S of |s[k] − mean(S)[k]|^λ` (SPEC §6); rows of I are not used.
+    """`w[k] = mean over s in S of |s[k] − mean(S)[k]|^λ` (design §7); rows of I are not used.
 
     lam: the exponent λ (default 8; 0 < λ ≤ 32). success_label: the `y` value of S rows.
     """

@@ -1,4 +1,4 @@
-"""The generative maze domains of SPEC §1, looked up by the names the CLI uses.
+"""The generative maze domains of design §1, looked up by the names the CLI uses.
 
 A `Domain` is a frozen description of a generative model of mazes; `Domain.task(seed)`
 draws one task from it. The seven domains of the paper are registered by name;
@@ -13,10 +13,9 @@ from torchbc.errors import UsageError, check_int_range
 from torchbc.sensors import n_sensors
 
 
-
 @dataclass(frozen=True)
 class Domain:
-    """A generative model of mazes (SPEC §1).
+    """A generative model of mazes (design §1).
 
     Attributes:
         name: the registry key, used on the command line.

@@ -1,4 +1,4 @@
-"""Maze generation by recursive division with thick walls (SPEC §1).
+"""Maze generation by recursive division with thick walls (design §1).
 
 Coordinates: x to the east, y to the north; the box is 0 <= x, y < size, closed by
 a ring of wall cells. `Maze.box` holds box and ring as a (size+2)² array indexed
@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
 from torchbc.errors import UsageError, check_int_range
+from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
 from torchbc.sensors import n_sensors
 
 if TYPE_CHECKING:
@@ -204,6 +204,7 @@ def _tree_path_length(leaves: "list[_Chamber]", walls: list, start: tuple, goal:
         ra, rb = _room_of(leaves, *a), _room_of(leaves, *b)
         adj[ra].append((rb, (dx, dy)))
         adj[rb].append((ra, (dx, dy)))
+
     def room(pt: tuple) -> int:
         for horizontal, _, _, _, door in walls:  # a door cell counts as part of a room beside it
             if pt == door:

@@ -128,17 +128,33 @@ def render_maze(maze: Maze, trace: "dict | None" = None, margin: int = MARGIN, s
     ax.plot(sx, sy, marker=_START_MARKERS[maze.heading], ms=mark, color="#e03a1e", mec="black", mew=0.5, zorder=4)
     gx, gy = maze.goal
     ax.plot(gx, gy, marker="*", ms=mark * 1.4, color="#ffc61a", mec="black", mew=0.6, zorder=4)
-    handles = [
-        Line2D([], [], ls="", marker=_START_MARKERS[maze.heading], ms=7, color="#e03a1e", mec="black", mew=0.5, label="start"),
-        Line2D([], [], ls="", marker="*", ms=9, color="#ffc61a", mec="black", mew=0.6, label="goal"),
-        Line2D([], [], ls="", marker="s", ms=7, color=_WALL, label="wall"),
-    ] + ([Line2D([], [], ls="", marker="s", ms=7, color=_TREE, label="tree")] if maze.forest else []) + handles
+    handles = (
+        [
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker=_START_MARKERS[maze.heading],
+                ms=7,
+                color="#e03a1e",
+                mec="black",
+                mew=0.5,
+                label="start",
+            ),
+            Line2D([], [], ls="", marker="*", ms=9, color="#ffc61a", mec="black", mew=0.6, label="goal"),
+            Line2D([], [], ls="", marker="s", ms=7, color=_WALL, label="wall"),
+        ]
+        + ([Line2D([], [], ls="", marker="s", ms=7, color=_TREE, label="tree")] if maze.forest else [])
+        + handles
+    )
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False, fontsize=8)
 
     title = f"{maze.domain}   seed {maze.seed}   complexity {maze.complexity}"
     if trace is not None:
         n = len(trace["steps"])
-        who = f"{trace.get('policy', 'policy')} policy" + (f" (seed {trace['policy_seed']})" if "policy_seed" in trace else "")
+        who = f"{trace.get('policy', 'policy')} policy" + (
+            f" (seed {trace['policy_seed']})" if "policy_seed" in trace else ""
+        )
         title += f"\n{who}: {n} steps, " + ("reached the goal" if trace["success"] else "did not reach the goal")
     ax.set_title(title, fontsize=10)
     return fig
