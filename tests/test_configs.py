@@ -71,3 +71,31 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     capsys.readouterr()
     assert main(["run", "--tasks", "0", "--out", str(tmp_path / "q")]) == 2
     assert "--tasks=0 is out of range" in capsys.readouterr().err
+
+
+def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
+    """[dnn] holds the controllers' settings (design §4.5): read strictly, the domain-set ones refused,
+    and what it says is what the search runs with."""
+    from torchbc.core.controllers import DNNConfig
+    from torchbc.core.run import run_search
+    from torchbc.core.search import SearchConfig
+    from torchbc.errors import UsageError
+    from torchbc.experiment.config import dump_toml, from_dict, load_toml
+
+    (tmp_path / "c.toml").write_text("[dnn]\ninit_weight = 5.0\nmax_hidden = 8\n")
+    cfg = load_config(TrainConfig, tmp_path / "c.toml")
+    assert cfg.dnn == DNNConfig(init_weight=5.0, max_hidden=8)
+    (tmp_path / "back.toml").write_text(dump_toml(cfg))
+    assert from_dict(TrainConfig, load_toml(tmp_path / "back.toml")) == cfg
+    assert "n_sensors" not in dump_toml(cfg)
+    for bad, needle in [("n_sensors = 16", "unknown key 'dnn.n_sensors'"), ("p_weight = 2.0", "p_weight"),
+                        ("init_weight = 'five'", "dnn.init_weight")]:
+        (tmp_path / "bad.toml").write_text(f"[dnn]\n{bad}\n")
+        with pytest.raises(UsageError, match=needle):
+            load_config(EvalConfig, tmp_path / "bad.toml")
+    small = SearchConfig(max_evals=800)
+    seeds = [3, 4, 5, 7]
+    one = run_search("simple", seeds, method="fitness", config=small)
+    five = run_search("simple", seeds, method="fitness", config=small, dnn=cfg.dnn)
+    assert [(r.evaluations, r.best_fitness) for r in one] != [(r.evaluations, r.best_fitness) for r in five]
+    assert max(int(r.n_hidden.max()) for r in five) <= 8

@@ -209,7 +209,7 @@ def test_bad_input(tmp_path, trace_file, case):
 
 
 def test_write_atomic_keeps_old_file_on_failure(tmp_path):
-    from torchbc.cli.maze import write_atomic
+    from torchbc.fileio import write_atomic
 
     target = tmp_path / "x.txt"
     target.write_text("old")

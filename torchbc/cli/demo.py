@@ -15,10 +15,11 @@ import time
 
 import torch
 
-from torchbc.cli.maze import run_trace, write_atomic
 from torchbc.core.run import run_search
 from torchbc.core.sim import TablePolicy, World, rollout
+from torchbc.core.trace import run_trace
 from torchbc.errors import UsageError
+from torchbc.fileio import write_atomic
 from torchbc.maze import DOMAINS, get_domain
 from torchbc.maze.render import render_maze, save_figure
 
