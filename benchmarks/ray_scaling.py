@@ -26,14 +26,18 @@ from torchbc.experiment.tasks import TEST
 
 
 def shards(n: int, per: int, max_evals: int, domain: str) -> list[Shard]:
-    cfg = SearchConfig(method="novelty", max_evals=max_evals)
+    cfg = SearchConfig(max_evals=max_evals)
     seeds = list(TEST.seeds(0, n * per))
-    return [Shard(i, domain, tuple(seeds[i * per : (i + 1) * per]), "novelty", "spirit", cfg, 0) for i in range(n)]
+    spirit = (("novelty", "novelty", "spirit"),)
+    return [
+        Shard(i, domain, tuple(("novelty", s) for s in seeds[i * per : (i + 1) * per]), spirit, cfg, 0)
+        for i in range(n)
+    ]
 
 
 def measure(executor, work: list[Shard]) -> tuple[float, dict]:
     t0 = time.perf_counter()
-    out = {s.index: [(r.task_seed, r.solved, r.evaluations) for r in runs] for s, runs in executor.map(work)}
+    out = {s.index: [(r.task_seed, r.solved, r.evaluations) for _, r in runs] for s, runs in executor.map(work)}
     dt = time.perf_counter() - t0
     evals = sum(e for rows in out.values() for _, _, e in rows)
     return evals / dt, out

@@ -233,3 +233,17 @@ def test_run_search_rejects_bad_input_before_compute(call: dict, monkeypatch) ->
     args.update(call)
     with pytest.raises(UsageError):
         run_search(args.pop("domain"), args.pop("task_seeds"), **args)
+
+
+def test_a_batch_refilled_from_a_queue_gives_the_same_runs() -> None:
+    """run_jobs with fewer slots than runs, three methods in one batch: every run equals the same run
+    searched alone in its own batch (a run's slot, its neighbours and when it starts never matter)."""
+    from torchbc.core.run import Job, run_jobs
+
+    methods = {"fit": ("fitness", None), "spirit": ("novelty", "spirit"), "xy": ("novelty", "xy")}
+    jobs = [Job((name, s), name, s) for s in SEEDS for name in methods]
+    out = run_jobs("simple", jobs, methods, slots=4, config=SMALL)
+    assert len(out) == len(jobs)
+    for name, (method, bc) in methods.items():
+        for r in cached(method, bc, tuple(SEEDS)):
+            assert_same_result(out[(name, r.task_seed)], r)

@@ -68,7 +68,7 @@ def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
     cfg = common.resolve_settings(TrainConfig, args, common.setting_overrides(args), train.NOT_RESULTS, train.CONFIG)
     common.apply_threads(args.threads)
-    need = estimate([cfg.source], cfg.search, cfg.batch_runs, cfg.runs)
+    need = estimate([cfg.source], cfg.search, cfg.batch_runs * train.SHARD_BATCHES, cfg.runs)  # a shard's mazes
     return common.run_with_executor(
         cfg.ray,
         args.device,

@@ -112,6 +112,15 @@ class Genomes:
         """int64 [G]."""
         return self.hidden.sum(1)
 
+    def put(self, rows: torch.Tensor, other: "Genomes") -> "Genomes":
+        """A copy with rows `rows` (int64 [len(other)]) replaced by `other`'s genomes."""
+        out = []
+        for f in ("weight", "mask", "hidden"):
+            t = getattr(self, f).clone()
+            t[rows] = getattr(other, f)
+            out.append(t)
+        return Genomes(*out)
+
     @staticmethod
     def cat(parts: "list[Genomes]") -> "Genomes":
         return Genomes(*(torch.cat([getattr(p, f) for p in parts]) for f in ("weight", "mask", "hidden")))

@@ -128,6 +128,13 @@ class Archive:
         out.features, out.size = self.features[idx], self.size[idx]
         return out
 
+    def extend(self, n: int) -> "Archive":
+        """A new archive with `n` more runs, empty, after the present ones."""
+        out = self.select(torch.arange(self.n_runs, device=self.features.device))
+        out.features = torch.cat([self.features, self.features.new_zeros(n, self.capacity, self.dim)])
+        out.size = torch.cat([self.size, self.size.new_zeros(n)])
+        return out
+
     def members(self, run: int) -> torch.Tensor:
         """[size[run], D]: the archive of one run."""
         return self.features[run, : int(self.size[run])]

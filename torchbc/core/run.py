@@ -1,31 +1,170 @@
-"""`run_search`: many searches, one per task, driven as one batch (the simulator and the BC meet the search here).
+"""Driving searches: many runs, one per (method, task), batched so the batch stays full.
 
     from torchbc.core.run import run_search
     results = run_search("simple", task_seeds=range(8), method="novelty", bc="xy")
     print(sum(r.solved for r in results), "of", len(results), "solved")
 
-Each generation: the search asks for genomes, the batched DNN controllers run in
-the mazes (one rollout for every run), the BC turns the episodes into features,
-and the search is told; runs that ended leave the batch at once, so they stop
-costing compute.
+`run_jobs` is the general driver: a queue of jobs (a job is one run: a method
+and a task), at most `slots` of them searched at once. Each generation every
+live run's genomes go through one batched rollout; each method's runs are
+scored by their own `Search` (its scorer, BC and archives); a run that ends
+leaves the batch at once and the next job in the queue takes its slot, of
+whichever method, so the batch stays full until the queue runs dry. Since
+every run draws only from its own random stream (design §5.4), when and next
+to whom a run is searched never changes its result. `run_search` is the case
+of one method with every run in the batch from the start.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import replace
+from collections import deque
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import torch
 
 from torchbc.core.bcs import BC, BCS, get_bc, select_context
-from torchbc.core.controllers import DNNConfig
+from torchbc.core.controllers import DNNConfig, Genomes
 from torchbc.core.policy import DNNPolicy
 from torchbc.core.scorers import get_scorer
 from torchbc.core.search import RunResult, Search, SearchConfig
-from torchbc.core.sim import World, rollout
-from torchbc.errors import UsageError
+from torchbc.core.sim import Episodes, World, rollout
+from torchbc.errors import UsageError, check_int_range
 from torchbc.maze import Domain, Maze, get_domain
 from torchbc.rng import run_seed
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run to do: `key` names its result, `group` its method (a key of run_jobs' `methods`)."""
+
+    key: Hashable
+    group: Hashable
+    task_seed: int
+
+
+def _rows(episodes: Episodes, lo: int, hi: int) -> Episodes:
+    """Episodes lo .. hi − 1 of a batch."""
+    return Episodes(**{f.name: getattr(episodes, f.name)[lo:hi] for f in fields(Episodes)})
+
+
+class _Group:
+    """The runs of one method in the batch: their Search, BC, and World tasks."""
+
+    def __init__(self, scorer: Any, bc: "BC | None", ctx_all: Any) -> None:
+        self.scorer, self.bc, self.ctx_all = scorer, bc, ctx_all
+        self.search: Search | None = None
+        self.tasks = torch.zeros(0, dtype=torch.int64)
+        self.ctx: Any = None
+
+    @property
+    def n_runs(self) -> int:
+        return self.search.n_runs if self.search is not None else 0
+
+    def set_tasks(self, tasks: torch.Tensor) -> None:
+        self.tasks = tasks
+        self.ctx = select_context(self.ctx_all, tasks) if self.bc is not None else None
+
+
+def run_jobs(
+    domain: "str | Domain",
+    jobs: Sequence[Job],
+    methods: Mapping[Hashable, tuple[str, "str | BC | None"]],
+    slots: int,
+    config: "SearchConfig | None" = None,
+    dnn: "DNNConfig | None" = None,
+    seed: int = 0,
+    device: "str | torch.device" = "cpu",
+    mazes: "Sequence[Maze] | None" = None,
+) -> dict[Hashable, RunResult]:
+    """Every job's run, at most `slots` at once, refilling the batch from the queue in job order.
+
+    methods: group → (scorer name, BC or BC name or None); jobs: in the order they
+    start; mazes: the tasks of the jobs' distinct task seeds in order of first
+    appearance, if already generated. Returns {job key: RunResult}.
+    """
+    cfg = config or SearchConfig()
+    dom = get_domain(domain)
+    dnn = replace(dnn or DNNConfig(), n_sensors=dom.n_sensors)  # the domain sets the inputs
+    check_int_range("slots", slots, 1)
+    keys = [j.key for j in jobs]
+    if len(set(keys)) != len(keys):
+        raise UsageError("every job needs its own key")
+    specs = {}
+    for name, (method, bc) in methods.items():
+        scorer = get_scorer(method)
+        if scorer.needs_bc and bc is None:
+            raise UsageError(f"method {scorer.name!r} needs a BC; known: " + ", ".join(sorted(BCS)))
+        specs[name] = (scorer, (get_bc(bc) if isinstance(bc, str) else bc) if scorer.needs_bc else None)
+    for j in jobs:
+        if j.group not in specs:
+            raise UsageError(f"job {j.key!r} names method {j.group!r}, which is not among {list(specs)}")
+    seeds = list(dict.fromkeys(int(j.task_seed) for j in jobs))
+    dev = torch.device(device)
+    if mazes is None:
+        mazes = dom.tasks(seeds, max_steps=cfg.max_steps)
+    if len(mazes) != len(seeds):
+        raise UsageError(f"{len(mazes)} mazes given for {len(seeds)} distinct task seeds")
+    world = World.from_mazes(mazes, device=dev)
+    world_task = {s: i for i, s in enumerate(seeds)}
+    all_tasks = torch.arange(len(seeds), dtype=torch.int64, device=dev)
+    groups = {
+        name: _Group(scorer, bc, bc.context(world, all_tasks) if bc else None) for name, (scorer, bc) in specs.items()
+    }
+    queue, results, p = deque(jobs), {}, cfg.pop_size
+
+    def refill() -> None:
+        start: dict[Hashable, list[Job]] = {}
+        live = sum(g.n_runs for g in groups.values())
+        while queue and live < slots:
+            job = queue.popleft()
+            start.setdefault(job.group, []).append(job)
+            live += 1
+        for name, new in start.items():
+            g = groups[name]
+            streams = [run_seed(seed, j.task_seed) for j in new]
+            task_seeds = [j.task_seed for j in new]
+            if g.search is None:
+                g.search = Search(
+                    cfg,
+                    dnn,
+                    g.scorer,
+                    streams,
+                    task_seeds,
+                    keys=[j.key for j in new],
+                    distance=g.bc.distance if g.bc else None,
+                    device=dev,
+                )
+            else:
+                g.search.add_runs(streams, task_seeds, keys=[j.key for j in new])
+            more = torch.tensor([world_task[j.task_seed] for j in new], dtype=torch.int64, device=dev)
+            g.set_tasks(torch.cat([g.tasks.to(dev), more]))
+
+    refill()
+    while any(g.n_runs for g in groups.values()):
+        active = [g for g in groups.values() if g.n_runs]
+        genomes = Genomes.cat([g.search.ask() for g in active])
+        agent_task = torch.cat([g.tasks.repeat_interleave(p) for g in active])
+        episodes = rollout(world, agent_task, DNNPolicy(dnn, genomes, world, agent_task), cfg.max_steps)
+        fitness = episodes.fitness(world)
+        lo = 0
+        for g in active:
+            n = g.n_runs
+            ep = _rows(episodes, lo, lo + n * p)
+            features = g.bc.features(ep, g.ctx, n) if g.bc is not None else None
+            ended = g.search.tell(ep, fitness[lo : lo + n * p].view(n, p), features)
+            lo += n * p
+            if ended:
+                gone = set(ended)
+                keep = [j for j in range(n) if j not in gone]
+                for j in ended:
+                    key = g.search.keys_now[j]
+                    results[key] = g.search.results[key]
+                g.search.select(keep)
+                g.set_tasks(g.tasks[torch.tensor(keep, dtype=torch.int64, device=dev)])
+        refill()
+    return results
 
 
 def run_search(
@@ -48,46 +187,13 @@ def run_search(
     experiment seed (a run's random stream comes from (seed, task seed));
     mazes: the tasks, if already generated.
     """
-    cfg = config or SearchConfig()
-    scorer = get_scorer(method)
-    dom = get_domain(domain)
-    dnn = replace(dnn or DNNConfig(), n_sensors=dom.n_sensors)  # the domain sets the inputs
     task_seeds = [int(s) for s in task_seeds]
     if not task_seeds:
         raise UsageError("task_seeds is empty; give at least one task seed")
     if len(set(task_seeds)) != len(task_seeds):
         raise UsageError("task_seeds has duplicates; each run needs its own task seed")
-    bc_obj: BC | None = None
-    if scorer.needs_bc:
-        if bc is None:
-            raise UsageError(f"method {scorer.name!r} needs a BC; known: " + ", ".join(sorted(BCS)))
-        bc_obj = get_bc(bc) if isinstance(bc, str) else bc
-    dev = torch.device(device)
-    if mazes is None:
-        mazes = dom.tasks(task_seeds, max_steps=cfg.max_steps)
-    world = World.from_mazes(mazes, device=dev)
-    search = Search(
-        cfg,
-        dnn,
-        scorer,
-        [run_seed(seed, s) for s in task_seeds],
-        task_seeds,
-        distance=bc_obj.distance if bc_obj else None,
-        device=dev,
-    )
-    tasks = torch.arange(len(task_seeds), dtype=torch.int64, device=dev)  # World task of each run in the batch
-    ctx = bc_obj.context(world, tasks) if bc_obj else None
-    p = cfg.pop_size
-    while search.n_runs:
-        genomes = search.ask()
-        agent_task = tasks.repeat_interleave(p)
-        episodes = rollout(world, agent_task, DNNPolicy(dnn, genomes, world, agent_task), cfg.max_steps)
-        features = bc_obj.features(episodes, ctx, search.n_runs) if bc_obj else None
-        ended = search.tell(episodes, episodes.fitness(world).view(search.n_runs, p), features)
-        if ended:
-            keep = [j for j in range(search.n_runs) if j not in set(ended)]
-            search.select(keep)
-            idx = torch.tensor(keep, dtype=torch.int64, device=dev)
-            tasks = tasks[idx]
-            ctx = select_context(ctx, idx)
-    return [search.results[s] for s in task_seeds]
+    get_domain(domain)
+    get_scorer(method)
+    jobs = [Job(s, method, s) for s in task_seeds]
+    out = run_jobs(domain, jobs, {method: (method, bc)}, len(jobs), config, dnn, seed, device, mazes)
+    return [out[s] for s in task_seeds]

@@ -198,9 +198,10 @@ class Search:
         self.device = torch.device(self.device)
         self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
         self._rand = RunRandom(list(self.streams), self.device)
-        self._u_scalar: "torch.Tensor | None" = None
+        self._u_scalar: "torch.Tensor | None" = None  # [R, P, N_SCALAR_DRAWS] of the last tell
+        self._pending: list[bool] = [False] * len(keys)  # told, children not yet made
         self._ended: list[int] = []
-        self.genomes = self._fresh()
+        self.genomes = self._fresh(self._rand)
 
     @property
     def n_runs(self) -> int:
@@ -211,28 +212,72 @@ class Search:
         """The keys of the runs in the state, in batch order."""
         return [r.key for r in self._runs]
 
-    def _fresh(self) -> Genomes:
+    def _fresh(self, rand: RunRandom) -> Genomes:
+        """A random initial population for each run of `rand` (draw 1 or 3b of the module docstring)."""
         p, d = self.config.pop_size, self.dnn
-        u = self._rand.rand(p, d.n_targets * d.n_sources)
-        return init_genomes(d, u.reshape(self.n_runs * p, -1))
+        u = rand.rand(p, d.n_targets * d.n_sources)
+        return init_genomes(d, u.reshape(len(rand) * p, -1))
+
+    def _rows(self, runs: torch.Tensor) -> torch.Tensor:
+        """int64 [len(runs)·P]: the genome rows of batch positions `runs`."""
+        p = self.config.pop_size
+        return (runs[:, None] * p + torch.arange(p, device=self.device)[None, :]).reshape(-1)
 
     def ask(self) -> Genomes:
-        """The genomes to evaluate next, [R·P] (run r's are rows r·P .. r·P + P − 1)."""
+        """The genomes to evaluate next, [R·P] (run r's are rows r·P .. r·P + P − 1).
+
+        Runs told since the last `ask` get their next generation; runs added since
+        (`add_runs`) are evaluated with their initial population.
+        """
         if self._ended:
             raise UsageError(f"runs at {self._ended} have ended; select() the runs that go on before ask()")
-        if self._u_scalar is None:  # not told since the last ask: the same population
+        pend = [j for j, due in enumerate(self._pending) if due]
+        if not pend:  # not told since the last ask: the same population
             return self.genomes
-        cfg, d, r, p = self.config, self.dnn, self.n_runs, self.config.pop_size
+        cfg, d, p = self.config, self.dnn, self.config.pop_size
+        idx = torch.tensor(pend, dtype=torch.int64, device=self.device)
+        rand = self._rand if len(pend) == self.n_runs else self._rand.subset(pend)
         if self.scorer.fresh_population:
-            self.genomes = self._fresh()
+            new = self._fresh(rand)
         else:
-            child_of = self.parents.repeat_interleave(cfg.children_per_parent, dim=1)  # [R, P]
-            flat = (child_of + torch.arange(r, device=self.device)[:, None] * p).reshape(-1)
+            child_of = self.parents[idx].repeat_interleave(cfg.children_per_parent, dim=1)  # [R', P]
+            flat = (child_of + idx[:, None] * p).reshape(-1)
             c = d.n_targets * d.n_sources  # fixed per run: streams stay batch-independent
-            u_w = self._rand.rand(p, 2, c)
-            self.genomes = mutate(d, self.genomes[flat], self._u_scalar.reshape(r * p, -1), u_w.reshape(r * p, 2, c))
-        self._u_scalar = None
+            u_w = rand.rand(p, 2, c)
+            u_s = self._u_scalar[idx].reshape(len(pend) * p, -1)
+            new = mutate(d, self.genomes[flat], u_s, u_w.reshape(len(pend) * p, 2, c))
+        self.genomes = new if len(pend) == self.n_runs else self.genomes.put(self._rows(idx), new)
+        self._pending = [False] * self.n_runs
         return self.genomes
+
+    def add_runs(
+        self, streams: Sequence[int], task_seeds: Sequence[int], keys: "Sequence[Hashable] | None" = None
+    ) -> None:
+        """Start new runs in the batch (after `select`, before `ask`): their initial population is drawn now.
+
+        A run's results do not depend on when it joins or whom it joins: it draws
+        only from its own stream, in the order of the module docstring.
+        """
+        keys = list(task_seeds) if keys is None else list(keys)
+        if not (len(streams) == len(task_seeds) == len(keys)):
+            raise UsageError("streams, task_seeds and keys need one entry per run")
+        known = set(self.keys_now) | set(self.results)
+        if len(set(keys)) != len(keys) or known & set(keys):
+            raise UsageError("every run needs its own key")
+        if not keys:
+            return
+        rand = RunRandom(list(streams), self.device)
+        n, p = len(keys), self.config.pop_size
+        self.genomes = Genomes.cat([self.genomes, self._fresh(rand)])
+        self._rand.generators += rand.generators
+        self._runs += [_Run(k, int(s)) for k, s in zip(keys, task_seeds)]
+        self._pending += [False] * n
+        if self.parents is not None:
+            self.parents = torch.cat([self.parents, self.parents.new_zeros(n, self.parents.shape[1])])
+        if self._u_scalar is not None:
+            self._u_scalar = torch.cat([self._u_scalar, self._u_scalar.new_zeros(n, p, N_SCALAR_DRAWS)])
+        if self.archive is not None:
+            self.archive = self.archive.extend(n)
 
     def tell(self, episodes: Episodes, fitness: torch.Tensor, features: "torch.Tensor | None" = None) -> list[int]:
         """Report the evaluation of the last `ask`; returns the batch positions of the runs that ended.
@@ -242,7 +287,7 @@ class Search:
         Evaluations past a run's budget are not counted (nor can they succeed).
         """
         cfg, r, p = self.config, self.n_runs, self.config.pop_size
-        if self._u_scalar is not None:
+        if any(self._pending):
             raise UsageError("tell() twice without ask() in between")
         if fitness.shape != (r, p):
             raise UsageError(f"fitness must be [R, P] = [{r}, {p}], got shape {tuple(fitness.shape)}")
@@ -276,6 +321,7 @@ class Search:
             self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
         self.parents = select_parents(scores, cfg.n_parents)
         self._u_scalar = self._rand.rand(p, N_SCALAR_DRAWS)
+        self._pending = [True] * r
         self._ended = ended
         return ended
 
@@ -297,10 +343,8 @@ class Search:
         keep = [int(j) for j in keep]
         if any(not 0 <= j < self.n_runs for j in keep) or len(set(keep)) != len(keep):
             raise UsageError(f"select() needs distinct batch positions in 0 to {self.n_runs - 1}, got {keep}")
-        p = self.config.pop_size
         idx = torch.tensor(keep, dtype=torch.int64, device=self.device)
-        agents = (idx[:, None] * p + torch.arange(p, device=self.device)[None, :]).reshape(-1)
-        self.genomes = self.genomes[agents]
+        self.genomes = self.genomes[self._rows(idx)]
         self._runs = [self._runs[j] for j in keep]
         self._rand = self._rand.subset(keep)
         if self.archive is not None:
@@ -309,4 +353,5 @@ class Search:
             self.parents = self.parents[idx]
         if self._u_scalar is not None:
             self._u_scalar = self._u_scalar[idx]
+        self._pending = [self._pending[j] for j in keep]
         self._ended = [keep.index(j) for j in self._ended if j in keep]

@@ -25,7 +25,7 @@ import torch
 
 from torchbc.cli.common import parse_device, pick_device
 from torchbc.core.controllers import DNNConfig
-from torchbc.core.run import run_search
+from torchbc.core.run import Job, run_jobs
 from torchbc.core.search import RunResult, SearchConfig
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
@@ -37,47 +37,41 @@ CONNECT_TIMEOUT_S = 5.0
 
 @dataclass(frozen=True)
 class Shard:
-    """One batch of runs. index: its place in the caller's list; tag: the caller's label for it."""
+    """A queue of runs on one domain, searched as one batch that stays full (torchbc.core.run.run_jobs).
+
+    index: its place in the caller's list; jobs: (method label, task seed) of
+    every run, in the order they start; methods: (label, scorer, BC) of each
+    method, the BC a registered name, a BC object or None; slots: runs searched
+    at once (0: every run from the start); tag: the caller's label for it.
+    """
 
     index: int
     domain: str
-    seeds: tuple[int, ...]
-    method: str
-    bc: Any
+    jobs: tuple[tuple[Any, int], ...]
+    methods: tuple[tuple[Any, str, Any], ...]
     config: SearchConfig
     seed: int
     dnn: DNNConfig = DNNConfig()
+    slots: int = 0
     tag: Any = None
 
-
-_mazes: dict = {}  # the last shard's mazes, so the methods of one block of tasks share them
-
-
-def run_shard(shard: Shard, device: "str | torch.device") -> list[RunResult]:
-    """The shard's runs (results in seed order), in this process."""
-    from torchbc.maze import get_domain
-
-    key = (shard.domain, shard.config.max_steps, shard.seeds)
-    if _mazes.get("key") != key:
-        _mazes.clear()
-        _mazes["mazes"] = get_domain(shard.domain).tasks(list(shard.seeds), max_steps=shard.config.max_steps)
-        _mazes["key"] = key
-    return run_search(
-        shard.domain,
-        list(shard.seeds),
-        method=shard.method,
-        bc=shard.bc,
-        config=shard.config,
-        dnn=shard.dnn,
-        seed=shard.seed,
-        device=device,
-        mazes=_mazes["mazes"],
-    )
+    @property
+    def n_runs(self) -> int:
+        return len(self.jobs)
 
 
-def _ray_shard(shard: Shard, bc: Any, device: str) -> list[RunResult]:
-    """A shard on a Ray worker (the BC travels separately, put once in the object store)."""
-    return run_shard(replace(shard, bc=bc), device)
+def run_shard(shard: Shard, device: "str | torch.device") -> list[tuple[Any, RunResult]]:
+    """(method label, RunResult) of every job of the shard, in job order, in this process."""
+    jobs = [Job(key=(label, seed), group=label, task_seed=seed) for label, seed in shard.jobs]
+    methods = {label: (scorer, bc) for label, scorer, bc in shard.methods}
+    out = run_jobs(shard.domain, jobs, methods, shard.slots or len(jobs), shard.config, shard.dnn, shard.seed, device)
+    return [(j.group, out[j.key]) for j in jobs]
+
+
+def _ray_shard(shard: Shard, device: str, *bcs: Any) -> list[tuple[Any, RunResult]]:
+    """A shard on a Ray worker (BC objects travel separately, each put once in the object store)."""
+    methods = tuple((label, scorer, bc) for (label, scorer, _), bc in zip(shard.methods, bcs))
+    return run_shard(replace(shard, methods=methods), device)
 
 
 class LocalExecutor:
@@ -88,7 +82,7 @@ class LocalExecutor:
         self.local_device = device
         self.description = f"this process ({device})"
 
-    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[RunResult]]]:
+    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
         for s in shards:
             yield s, run_shard(s, self.device)
 
@@ -266,7 +260,7 @@ class RayExecutor:
             f"up to {self.max_in_flight} shards in flight"
         )
 
-    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[RunResult]]]:
+    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
         ray = self.ray
         put: dict[int, Any] = {}
         pending: dict[Any, Shard] = {}
@@ -276,12 +270,15 @@ class RayExecutor:
             s = next(todo, None)
             if s is None:
                 return False
-            bc = s.bc
-            if bc is not None and not isinstance(bc, str):
-                if id(bc) not in put:
-                    put[id(bc)] = ray.put(bc)
-                bc = put[id(bc)]
-            pending[self._remote.remote(replace(s, bc=None), bc, self.device)] = s
+            bcs = []
+            for _, _, bc in s.methods:
+                if bc is not None and not isinstance(bc, str):
+                    if id(bc) not in put:
+                        put[id(bc)] = ray.put(bc)
+                    bc = put[id(bc)]
+                bcs.append(bc)
+            bare = replace(s, methods=tuple((label, scorer, None) for label, scorer, _ in s.methods))
+            pending[self._remote.remote(bare, self.device, *bcs)] = s
             return True
 
         while len(pending) < self.max_in_flight and submit():
@@ -296,7 +293,7 @@ class RayExecutor:
             for ref in pending:
                 ray.cancel(ref, force=True)
 
-    def _result(self, ref: Any, s: Shard) -> list[RunResult]:
+    def _result(self, ref: Any, s: Shard) -> list[tuple[Any, RunResult]]:
         ray = self.ray
         try:
             return ray.get(ref)
@@ -305,11 +302,11 @@ class RayExecutor:
             if isinstance(cause, UsageError):
                 raise cause from None
             raise UsageError(
-                f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) failed on a Ray worker: {_first_line(cause or e)}"
+                f"shard {s.index} ({s.domain}, {s.n_runs} runs) failed on a Ray worker: {_first_line(cause or e)}"
             ) from None
         except ray.exceptions.RayError as e:
             raise UsageError(
-                f"shard {s.index} ({s.domain}, {len(s.seeds)} runs) was lost after "
+                f"shard {s.index} ({s.domain}, {s.n_runs} runs) was lost after "
                 f"{self.settings.retries} retries ({_first_line(e)}); the checkpoint holds every shard "
                 "finished before it: run again with --resume"
             ) from None

@@ -208,13 +208,15 @@ class Results:
 def run_all(
     cfg: EvalConfig, plans: dict[str, list[Method]], res: Results, out: str, executor: Any, quiet: bool
 ) -> None:
-    """Every (target, method, task) not yet in `res`, as shards of `batch_runs` runs, checkpointing after each.
+    """Every (target, method, task) not yet in `res`, a shard per block of tasks, checkpointing after each.
 
-    Tasks are taken a block of `batch_runs` at a time, every method on the block
-    before the next: only one block's mazes are held in memory (forest mazes are
-    large), and an interrupted evaluation already has paired results for its
-    first blocks. Shards may finish in any order (on Ray); results are keyed by
-    (target, method, task), so the order never shows in the files.
+    Tasks are taken a block of `batch_runs` at a time: a shard holds every method
+    on the block, searched `batch_runs` runs at once, a finished run's slot going
+    to the next (method, task) so the batch stays full. Only one block's mazes are
+    held in memory (forest mazes are large), and an interrupted evaluation already
+    has paired results for its first blocks. Shards may finish in any order (on
+    Ray); results are keyed by (target, method, task), so the order never shows in
+    the files.
     """
     from tqdm.auto import tqdm
 
@@ -224,35 +226,42 @@ def run_all(
     bcs: dict[tuple[str, str], tuple[str, Any]] = {}
     shards: list[Shard] = []
     for target, methods in plans.items():
+        for m in methods:
+            if (target, m.label) not in bcs:
+                bcs[(target, m.label)] = m.search()
         for lo in range(0, len(seeds), cfg.batch_runs):
             block = seeds[lo : lo + cfg.batch_runs]
-            for m in methods:
-                todo = tuple(s for s in block if (target, m.label, s) not in res.rows)
-                if not todo:
-                    continue
-                if (target, m.label) not in bcs:
-                    bcs[(target, m.label)] = m.search()
-                kind, bc = bcs[(target, m.label)]
+            jobs = tuple((m.label, s) for m in methods for s in block if (target, m.label, s) not in res.rows)
+            if jobs:
+                specs = tuple((m.label, *bcs[(target, m.label)]) for m in methods)
                 shards.append(
-                    Shard(len(shards), target, todo, kind, bc, cfg.search, cfg.seed, cfg.dnn, tag=(target, m.label))
+                    Shard(
+                        len(shards),
+                        target,
+                        jobs,
+                        specs,
+                        cfg.search,
+                        cfg.seed,
+                        cfg.dnn,
+                        slots=cfg.batch_runs,
+                        tag=target,
+                    )
                 )
     wanted = len(seeds) * sum(len(ms) for ms in plans.values())
-    bar = tqdm(
-        total=wanted, initial=wanted - sum(len(s.seeds) for s in shards), unit="run", desc="evaluate", disable=quiet
-    )
+    bar = tqdm(total=wanted, initial=wanted - sum(s.n_runs for s in shards), unit="run", desc="evaluate", disable=quiet)
     t_last = time.perf_counter()
     try:
         for shard, runs in executor.map(shards):
-            target, label = shard.tag
-            for r in runs:
+            target = shard.tag
+            for label, r in runs:
                 res.rows[(target, label, r.task_seed)] = (r.solved, r.evaluations)
             now = time.perf_counter()
             res.elapsed += now - t_last
             t_last = now
             res.save(checkpoint(cfg, out))
-            bar.set_description(f"{target} {label}")
+            bar.set_description(target)
             bar.update(len(runs))
-            bar.set_postfix(solved=sum(res.rows.get((target, label, s), (False,))[0] for s in seeds))
+            bar.set_postfix(solved=sum(r.solved for _, r in runs))
     finally:
         bar.close()
 

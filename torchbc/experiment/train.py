@@ -39,6 +39,10 @@ RUNS_HEADER = ("task_seed", "solved", "evaluations", "best_fitness")
 SUMMARY_FORMAT = "torchbc.train"
 
 
+SHARD_BATCHES = 2
+"""A shard (and a checkpoint) holds this many batches of source runs; its batch of `batch_runs` stays
+full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
+
 # Settings a resume may change. batch_runs only schedules the work (runs are
 # batch-independent). runs may grow or shrink: source run i always uses training
 # task first_task + i, so the finished runs are a prefix of any longer training.
@@ -157,9 +161,19 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     from torchbc.experiment.distributed import Shard
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
+    per = SHARD_BATCHES * cfg.batch_runs
     shards = [
-        Shard(i, cfg.source, tuple(seeds[lo : lo + cfg.batch_runs]), "novelty", "spirit", cfg.search, cfg.seed, cfg.dnn)
-        for i, lo in enumerate(range(prog.done, cfg.runs, cfg.batch_runs))
+        Shard(
+            i,
+            cfg.source,
+            tuple(("novelty", s) for s in seeds[lo : lo + per]),
+            (("novelty", "novelty", "spirit"),),
+            cfg.search,
+            cfg.seed,
+            cfg.dnn,
+            slots=cfg.batch_runs,
+        )
+        for i, lo in enumerate(range(prog.done, cfg.runs, per))
     ]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
@@ -170,7 +184,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     t_last = time.perf_counter()
     try:
         for shard, results in executor.map(shards):
-            finished[shard.index] = results
+            finished[shard.index] = [r for _, r in results]
             bar.update(len(results))
             while taken in finished:
                 results = finished.pop(taken)
