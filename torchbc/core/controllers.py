@@ -23,10 +23,11 @@ add-node mutation does nothing.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 
-from torchbc.errors import check_float_range, check_int_range
+from torchbc.errors import check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
 
 
@@ -47,6 +48,9 @@ class DNNConfig:
         weight_step: a perturbation is uniform in [-weight_step, weight_step].
         weight_limit: weights are clipped to [-weight_limit, weight_limit].
         init_weight: initial and new-connection weights are uniform in [-init_weight, init_weight].
+        mutation_order: "weights_first" (nn2: perturb the weights, then change the
+            structure) or "structure_first" (change the structure, then perturb
+            every connection, new ones included).
     """
 
     n_sensors: int = field(default=10, metadata={"config": False})
@@ -60,6 +64,7 @@ class DNNConfig:
     weight_step: float = 1.0
     weight_limit: float = 5.0
     init_weight: float = 1.0
+    mutation_order: Literal["weights_first", "structure_first"] = "structure_first"
 
     def __post_init__(self) -> None:
         check_int_range("n_sensors", self.n_sensors, 1, 30)
@@ -70,6 +75,7 @@ class DNNConfig:
         check_float_range("weight_step", self.weight_step, 0.0, None)
         check_float_range("weight_limit", self.weight_limit, 0.0, None)
         check_float_range("init_weight", self.init_weight, 0.0, None)
+        check_choice("dnn.mutation_order", self.mutation_order, ("weights_first", "structure_first"))
 
     @property
     def n_sources(self) -> int:
@@ -167,20 +173,50 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     """Children of `parents`, one per row.
 
     u: float32 [G, N_SCALAR_DRAWS] uniforms for the structural mutations;
-    u_weight: float32 [G, 2, C] uniforms, C >= the child's connections + 2, for the
-    weight perturbations of the child's connections in storage order.
+    u_weight: float32 [G, 2, C] uniforms, C >= the connections + 2, for the
+    weight perturbations of the connections in storage order.
 
-    In order: add a connection, remove a connection, add a neuron (splitting a
-    connection; both halves keep its weight), remove a hidden neuron with its
-    links, then perturb each weight with probability p_weight, clipped.
+    With `cfg.mutation_order == "weights_first"` (nn2's `mutate()`): perturb each
+    weight with probability p_weight (clipped), then add a connection, remove a
+    connection, add a neuron (splitting a connection; both halves keep its
+    weight), remove a hidden neuron with its links. With "structure_first" the
+    structural changes come first and the child's connections, new ones
+    included, are perturbed last.
     """
     g = len(parents)
-    h, m, n = cfg.max_hidden, cfg.n_targets, cfg.n_sources
-    dev = u.device
-    rows = torch.arange(g, device=dev)
+    m, n = cfg.n_targets, cfg.n_sources
     weight = parents.weight.clone().view(g, m * n)
     mask = parents.mask.clone().view(g, m * n)
     hidden = parents.hidden.clone()
+    if cfg.mutation_order == "weights_first":
+        weight = _perturb(cfg, weight, mask, u_weight)
+        _restructure(cfg, weight, mask, hidden, u)
+    else:
+        _restructure(cfg, weight, mask, hidden, u)
+        weight = _perturb(cfg, weight, mask, u_weight)
+    weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+    return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
+
+
+def _perturb(cfg: DNNConfig, weight: torch.Tensor, mask: torch.Tensor, u_weight: torch.Tensor) -> torch.Tensor:
+    """Each connection's weight moved by U[-weight_step, weight_step] with probability p_weight, clipped.
+
+    The i-th connection (in storage order) uses u_weight[:, :, i].
+    """
+    rank = (mask.cumsum(1, dtype=torch.int64) - 1).clamp(0, u_weight.shape[2] - 1)
+    hit = mask & (torch.gather(u_weight[:, 0], 1, rank) < cfg.p_weight)
+    step = (2 * torch.gather(u_weight[:, 1], 1, rank) - 1) * cfg.weight_step
+    weight = torch.where(hit, weight + step, weight)
+    return torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+
+
+def _restructure(
+    cfg: DNNConfig, weight: torch.Tensor, mask: torch.Tensor, hidden: torch.Tensor, u: torch.Tensor
+) -> None:
+    """The structural mutations, in place: add / remove a connection, add / remove a hidden neuron."""
+    g = weight.shape[0]
+    h, m, n = cfg.max_hidden, cfg.n_targets, cfg.n_sources
+    rows = torch.arange(g, device=u.device)
 
     # Add a connection between existing neurons that are not yet connected.
     cand = _valid_pairs(cfg, hidden).view(g, m * n) & ~mask
@@ -194,38 +230,31 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     sel = ok & (u[:, _U_DEL_CONN] < cfg.p_del_conn)
     mask[rows[sel], idx[sel]] = False
     weight[rows[sel], idx[sel]] = 0.0
+    if h == 0:
+        return
 
     # Add a neuron: split a connection src → tgt into src → new → tgt.
-    if h > 0:
-        idx, ok = _pick(mask, u[:, _U_ADD_NODE_PICK])
-        free = ~hidden
-        slot = free.to(torch.int8).argmax(1)
-        sel = ok & free.any(1) & (u[:, _U_ADD_NODE] < cfg.p_add_node)
-        r, i, j = rows[sel], idx[sel], slot[sel]
-        w = weight[r, i]
-        tgt, src = i // n, i % n
-        mask[r, i] = False
-        weight[r, i] = 0.0
-        mask[r, j * n + src] = True
-        weight[r, j * n + src] = w
-        new_src = cfg.n_sensors + 1 + j
-        mask[r, tgt * n + new_src] = True
-        weight[r, tgt * n + new_src] = w
-        hidden[r, j] = True
+    idx, ok = _pick(mask, u[:, _U_ADD_NODE_PICK])
+    free = ~hidden
+    slot = free.to(torch.int8).argmax(1)
+    sel = ok & free.any(1) & (u[:, _U_ADD_NODE] < cfg.p_add_node)
+    r, i, j = rows[sel], idx[sel], slot[sel]
+    w = weight[r, i]
+    tgt, src = i // n, i % n
+    mask[r, i] = False
+    weight[r, i] = 0.0
+    mask[r, j * n + src] = True
+    weight[r, j * n + src] = w
+    new_src = cfg.n_sensors + 1 + j
+    mask[r, tgt * n + new_src] = True
+    weight[r, tgt * n + new_src] = w
+    hidden[r, j] = True
 
-        # Remove a hidden neuron and every link to or from it.
-        j, ok = _pick(hidden, u[:, _U_DEL_NODE_PICK])
-        sel = ok & (u[:, _U_DEL_NODE] < cfg.p_del_node)
-        r, j = rows[sel], j[sel]
-        hidden[r, j] = False
-        m3 = mask.view(g, m, n)
-        m3[r, j, :] = False
-        m3[r, :, cfg.n_sensors + 1 + j] = False
-
-    # Perturb weights: the i-th connection of a child uses u_weight[:, :, i].
-    rank = (mask.cumsum(1, dtype=torch.int64) - 1).clamp(0, u_weight.shape[2] - 1)
-    hit = mask & (torch.gather(u_weight[:, 0], 1, rank) < cfg.p_weight)
-    step = (2 * torch.gather(u_weight[:, 1], 1, rank) - 1) * cfg.weight_step
-    weight = torch.where(hit, weight + step, weight)
-    weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
-    return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
+    # Remove a hidden neuron and every link to or from it.
+    j, ok = _pick(hidden, u[:, _U_DEL_NODE_PICK])
+    sel = ok & (u[:, _U_DEL_NODE] < cfg.p_del_node)
+    r, j = rows[sel], j[sel]
+    hidden[r, j] = False
+    m3 = mask.view(g, m, n)
+    m3[r, j, :] = False
+    m3[r, :, cfg.n_sensors + 1 + j] = False
