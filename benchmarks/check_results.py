@@ -11,12 +11,24 @@ runs of results/train_complex with its settings: the new runs.csv rows must equa
 M committed rows exactly, and dataset.npz's states / actions / success / task_seed must equal
 the committed arrays restricted to those runs (same dtype, shape and values).
 
+CPU numerics: train.py and evaluate.py run with MKL_CBWR=AVX (Intel MKL's conditional numerical
+reproducibility mode: MKL's AVX code path on every CPU that has AVX) unless `--mkl-cbwr native`.
+MKL picks its matrix-product code by CPU (SSE/AVX, AVX2 with FMA, AVX-512) and the paths round
+differently; the searches' float64 novelty distances and float32 controller tables are MKL
+products, and a rare near-tie then sends a search elsewhere. The committed results match MKL's
+AVX path. Measured on an AVX-512 VM: MKL's native path changed 3 of the 950 default-sample rows
+(and 2 of 224 rows at tasks 100-115 of simple_open and complex_open); MKL_CBWR=COMPATIBLE and
+MKL_CBWR=AVX2 still changed some of those; MKL_CBWR=AVX reproduced all of them. On the rows
+that differed, nothing else mattered: batch size (1, 16, 64 runs), 1 or 2 torch threads, Ray,
+the methods run before in the same process, and nine committed code versions from ba986c2 to
+23fb3ae all gave the same (native) value.
+
 Only the command line is used (`python evaluate.py ...`, `python train.py ...` as
 subprocesses, run from the repository that holds this script) and plain file reading;
 nothing is imported from torchbc, so the check survives moves of its internals.
 
     python benchmarks/check_results.py [--tasks 16] [--train-runs 64] [--targets simple complex ...]
-        [--methods fitness,ns_spirit,...] [--threads 1] [--keep DIR] [--results DIR]
+        [--methods fitness,ns_spirit,...] [--threads 1] [--mkl-cbwr AVX|native] [--keep DIR] [--results DIR]
 
 Prints one table (rows compared, rows differing, seconds per part), the first differing rows
 of any part that differs, and exits 1 on any difference or failed run (0 when all equal).
@@ -48,6 +60,7 @@ DATASET_ARRAYS = ("states", "actions", "success", "task_seed")
 # settings that only size or schedule the sample (not what each run computes)
 SAMPLE_KEYS = {"tasks", "methods", "runs", "batch_runs"}
 SHOW = 5  # differing rows printed per part
+MKL_CBWR = "AVX"  # MKL numerics the committed results are reproduced with (see the module docstring)
 
 
 @dataclass
@@ -98,8 +111,11 @@ def settings_drift(committed: dict, new_summary: Path) -> list[str]:
             new = json.load(f).get("settings", {})
     except (OSError, ValueError) as e:
         return [f"new summary.json unreadable ({type(e).__name__})"]
-    return [f"setting {k}: committed {committed[k]!r}, new {new.get(k)!r}"
-            for k in committed if k not in SAMPLE_KEYS and new.get(k) != committed[k]]
+    return [
+        f"setting {k}: committed {committed[k]!r}, new {new.get(k)!r}"
+        for k in committed
+        if k not in SAMPLE_KEYS and new.get(k) != committed[k]
+    ]
 
 
 # ----------------------------------------------------------------------------- comparisons
@@ -189,26 +205,52 @@ def compare_dataset(committed: Path, new: Path, task_seeds: list[int]) -> tuple[
             diffs.append(f"{k}: committed {a.dtype}{list(a.shape)}, new {b.dtype}{list(b.shape)}")
         elif not np.array_equal(a, b):
             rows = np.flatnonzero((a != b).reshape(len(a), -1).any(axis=1))
-            diffs.append(f"{k}: {len(rows)} behaviours differ, first at row {rows[0]} "
-                         f"(task_seed {old['task_seed'][keep][rows[0]]})")
+            diffs.append(
+                f"{k}: {len(rows)} behaviours differ, first at row {rows[0]} "
+                f"(task_seed {old['task_seed'][keep][rows[0]]})"
+            )
     return int(keep.sum()), diffs
 
 
 # ----------------------------------------------------------------------------- running
 
 
-def run_cli(script: str, args: list[str], threads: int, cwd: Path) -> tuple[int, str]:
-    """`python <repo>/<script> args` in a fresh interpreter; returns (exit code, output tail)."""
+def child_env(threads: int, mkl_cbwr: str | None = MKL_CBWR) -> dict:
+    """The environment of train.py / evaluate.py: `threads` BLAS/OpenMP threads, and MKL_CBWR set
+    to `mkl_cbwr` (None or "native": removed, so MKL picks its code path by CPU)."""
     env = dict(os.environ)
     for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         env[v] = str(threads)
-    r = subprocess.run([sys.executable, str(ROOT / script), *args, "--threads", str(threads), "--quiet"],
-                       cwd=cwd, env=env, capture_output=True, text=True, check=False)
+    env.pop("MKL_CBWR", None)
+    if mkl_cbwr and mkl_cbwr.lower() != "native":
+        env["MKL_CBWR"] = mkl_cbwr
+    return env
+
+
+def run_cli(script: str, args: list[str], threads: int, cwd: Path, mkl_cbwr: str | None = MKL_CBWR) -> tuple[int, str]:
+    """`python <repo>/<script> args` in a fresh interpreter; returns (exit code, output tail)."""
+    env = child_env(threads, mkl_cbwr)
+    r = subprocess.run(
+        [sys.executable, str(ROOT / script), *args, "--threads", str(threads), "--quiet"],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     return r.returncode, (r.stdout + r.stderr)[-2000:]
 
 
-def check_target(target: str, results: Path, tasks: int, methods: list[str] | None, threads: int,
-                 out: Path, log=print) -> Part:
+def check_target(
+    target: str,
+    results: Path,
+    tasks: int,
+    methods: list[str] | None,
+    threads: int,
+    out: Path,
+    log=print,
+    mkl_cbwr: str | None = MKL_CBWR,
+) -> Part:
     """Regenerate the first `tasks` tasks of one committed evaluation and compare them."""
     part = Part(target)
     t0 = time.perf_counter()
@@ -226,12 +268,28 @@ def check_target(target: str, results: Path, tasks: int, methods: list[str] | No
         first = int(cfg.get("first_test", 0))
         sample = ["--tasks", str(tasks)] if first == 0 else ["--test-seeds", f"{first}:{first + tasks}"]
         bcs = ["--bcs", *cfg["bcs"]] if cfg.get("bcs") else []  # as committed: relative to results/..
-        args = ["--config", str((folder / "config.toml").resolve()), "--target", cfg["targets"][0], *bcs,
-                "--pairing", cfg["pairing"], "--seed", str(cfg["seed"]),
-                "--max-evals", str(cfg["search"]["max_evals"]), "--batch-runs", str(cfg["batch_runs"]),
-                "--methods", ",".join(bases), *sample, "--out", str(out)]
+        args = [
+            "--config",
+            str((folder / "config.toml").resolve()),
+            "--target",
+            cfg["targets"][0],
+            *bcs,
+            "--pairing",
+            cfg["pairing"],
+            "--seed",
+            str(cfg["seed"]),
+            "--max-evals",
+            str(cfg["search"]["max_evals"]),
+            "--batch-runs",
+            str(cfg["batch_runs"]),
+            "--methods",
+            ",".join(bases),
+            *sample,
+            "--out",
+            str(out),
+        ]
         log(f"[{target}] evaluate.py: {len(labels)} methods x {tasks} tasks ...")
-        code, tail = run_cli("evaluate.py", args, threads, cwd=results.resolve().parent)
+        code, tail = run_cli("evaluate.py", args, threads, results.resolve().parent, mkl_cbwr)
         if code != 0:
             part.error = f"evaluate.py exited {code}: {tail.strip()}"
         else:
@@ -243,7 +301,9 @@ def check_target(target: str, results: Path, tasks: int, methods: list[str] | No
     return part
 
 
-def check_train(results: Path, runs: int, threads: int, out: Path, log=print) -> list[Part]:
+def check_train(
+    results: Path, runs: int, threads: int, out: Path, log=print, mkl_cbwr: str | None = MKL_CBWR
+) -> list[Part]:
     """Regenerate the first `runs` source runs of results/train_complex and compare them."""
     name = TRAIN_FOLDER
     rparts = [Part(f"{name} runs.csv"), Part(f"{name} dataset.npz")]
@@ -251,11 +311,24 @@ def check_train(results: Path, runs: int, threads: int, out: Path, log=print) ->
     try:
         folder = results / name
         cfg = committed_settings(folder)
-        args = ["--config", str((folder / "config.toml").resolve()), "--source", cfg["source"],
-                "--runs", str(runs), "--first-task", str(cfg["first_task"]), "--seed", str(cfg["seed"]),
-                "--batch-runs", str(cfg["batch_runs"]), "--out", str(out)]
+        args = [
+            "--config",
+            str((folder / "config.toml").resolve()),
+            "--source",
+            cfg["source"],
+            "--runs",
+            str(runs),
+            "--first-task",
+            str(cfg["first_task"]),
+            "--seed",
+            str(cfg["seed"]),
+            "--batch-runs",
+            str(cfg["batch_runs"]),
+            "--out",
+            str(out),
+        ]
         log(f"[{name}] train.py: {runs} source runs ...")
-        code, tail = run_cli("train.py", args, threads, cwd=results.resolve().parent)
+        code, tail = run_cli("train.py", args, threads, results.resolve().parent, mkl_cbwr)
         if code != 0:
             rparts[0].error = rparts[1].error = f"train.py exited {code}: {tail.strip()}"
         else:
@@ -269,18 +342,42 @@ def check_train(results: Path, runs: int, threads: int, out: Path, log=print) ->
     return rparts
 
 
-def run_check(targets=PAPER_TARGETS, tasks: int = 16, train_runs: int = 64, methods: list[str] | None = None,
-              threads: int = 1, keep: str | Path | None = None, results: str | Path = ROOT / "results",
-              log=print) -> list[Part]:
+def run_check(
+    targets=PAPER_TARGETS,
+    tasks: int = 16,
+    train_runs: int = 64,
+    methods: list[str] | None = None,
+    threads: int = 1,
+    keep: str | Path | None = None,
+    results: str | Path = ROOT / "results",
+    log=print,
+    mkl_cbwr: str | None = MKL_CBWR,
+) -> list[Part]:
     """The whole check; returns one Part per compared file (targets first, then training)."""
     results = Path(results)
+    log(
+        f"CPU: {cpu_summary()}; MKL_CBWR={child_env(threads, mkl_cbwr).get('MKL_CBWR', '(unset: native)')}, "
+        f"{threads} thread(s) per run"
+    )
     with tempfile.TemporaryDirectory(prefix="check_results_") as tmp:
         work = Path(keep) if keep is not None else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        parts = [check_target(t, results, tasks, methods, threads, work / t, log) for t in targets]
+        parts = [check_target(t, results, tasks, methods, threads, work / t, log, mkl_cbwr) for t in targets]
         if train_runs > 0:
-            parts += check_train(results, train_runs, threads, work / TRAIN_FOLDER, log)
+            parts += check_train(results, train_runs, threads, work / TRAIN_FOLDER, log, mkl_cbwr)
     return parts
+
+
+def cpu_summary() -> str:
+    """The CPU model and its widest vector extension, from /proc/cpuinfo (Linux; else 'unknown')."""
+    try:
+        info = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return "unknown"
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
+    isa = next((f for f in ("avx512f", "avx2", "avx") if f in flags), "no AVX")
+    return f"{model} ({isa})"
 
 
 def report(parts: list[Part], total_s: float, log=print) -> bool:
@@ -291,8 +388,9 @@ def report(parts: list[Part], total_s: float, log=print) -> bool:
         secs = f"{p.seconds:7.1f}s" if p.seconds else "        "
         verdict = "ERROR" if p.error else ("equal" if p.ok else ("DIFFERENT" if p.diffs else "nothing compared"))
         log(f"{p.name:<{w}}  {p.compared:>13}  {len(p.diffs):>14}  {secs}  {verdict}")
-    log(f"{'total':<{w}}  {sum(p.compared for p in parts):>13}  {sum(len(p.diffs) for p in parts):>14}  "
-        f"{total_s:7.1f}s")
+    log(
+        f"{'total':<{w}}  {sum(p.compared for p in parts):>13}  {sum(len(p.diffs) for p in parts):>14}  {total_s:7.1f}s"
+    )
     for p in parts:
         if p.error:
             log(f"\n{p.name}: {p.error}")
@@ -303,23 +401,47 @@ def report(parts: list[Part], total_s: float, log=print) -> bool:
         for wline in p.warnings:
             log(f"{p.name}: warning: {wline}")
     ok = bool(parts) and all(p.ok for p in parts)
-    log("\nresult: " + ("all compared rows equal the committed results" if ok
-                      else "DIFFERENCES from the committed results (or a run that failed)"))
+    log(
+        "\nresult: "
+        + (
+            "all compared rows equal the committed results"
+            if ok
+            else "DIFFERENCES from the committed results (or a run that failed)"
+        )
+    )
     return ok
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", type=int, default=16, help="test tasks per target (default 16)")
-    p.add_argument("--train-runs", type=int, default=64,
-                   help=f"source runs of results/{TRAIN_FOLDER} to regenerate; 0 skips training (default 64)")
-    p.add_argument("--targets", nargs="+", default=list(PAPER_TARGETS), choices=list(EVAL_FOLDERS),
-                   help="committed evaluations to check (default the six of results/paper)")
+    p.add_argument(
+        "--train-runs",
+        type=int,
+        default=64,
+        help=f"source runs of results/{TRAIN_FOLDER} to regenerate; 0 skips training (default 64)",
+    )
+    p.add_argument(
+        "--targets",
+        nargs="+",
+        default=list(PAPER_TARGETS),
+        choices=list(EVAL_FOLDERS),
+        help="committed evaluations to check (default the six of results/paper)",
+    )
     p.add_argument("--methods", help="comma-separated methods to keep (default every committed method)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads per train.py / evaluate.py (default 1)")
+    p.add_argument(
+        "--mkl-cbwr",
+        default=MKL_CBWR,
+        help=f"MKL_CBWR for train.py / evaluate.py, or 'native' to let MKL pick its code path by CPU "
+        f"(default {MKL_CBWR}: what reproduces the committed results; see the module docstring)",
+    )
     p.add_argument("--keep", help="write the regenerated outputs here instead of a temporary folder")
-    p.add_argument("--results", default=str(ROOT / "results"),
-                   help="the committed results folder (default the repository's results/)")
+    p.add_argument(
+        "--results",
+        default=str(ROOT / "results"),
+        help="the committed results folder (default the repository's results/)",
+    )
     a = p.parse_args(argv)
     if a.tasks < 1 or a.train_runs < 0 or a.threads < 1:
         p.error("--tasks and --threads must be >= 1, --train-runs >= 0")
@@ -327,8 +449,17 @@ def main(argv: list[str] | None = None) -> int:
     if a.keep and Path(a.keep).exists() and any(Path(a.keep).iterdir()):
         p.error(f"--keep {a.keep!r} must be new or empty")
     t0 = time.perf_counter()
-    parts = run_check(a.targets, a.tasks, a.train_runs, methods, a.threads, a.keep, a.results,
-                      log=lambda s: print(s, flush=True))
+    parts = run_check(
+        a.targets,
+        a.tasks,
+        a.train_runs,
+        methods,
+        a.threads,
+        a.keep,
+        a.results,
+        log=lambda s: print(s, flush=True),
+        mkl_cbwr=a.mkl_cbwr,
+    )
     return 0 if report(parts, time.perf_counter() - t0, log=lambda s: print(s, flush=True)) else 1
 
 

@@ -1,12 +1,13 @@
 """The committed results (results/) are reproduced exactly by the current code.
 
-A small sample runs in CI: 2 test tasks of one closed and one forest target with fitness,
+A small sample runs in CI: 2 test tasks of one open and one forest target with fitness,
 a baseline novelty BC (ns_xy) and a learned BC (ns_spirit_i2s; one per source on the forest
 target), plus the first 4 source runs of results/train_complex. The default sample of
 benchmarks/check_results.py (16 tasks of all six targets, 64 source runs; ~15 min on one
 core) is the slow test. The comparison itself lives in benchmarks/check_results.py (used
 here through importlib), so there is one implementation; the tampering tests show it
-cannot pass vacuously.
+cannot pass vacuously. train.py / evaluate.py run with MKL_CBWR=AVX, the MKL numerics that
+reproduce the committed results on any CPU with AVX (the script's docstring says why).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ cr = importlib.util.module_from_spec(_spec)
 sys.modules.setdefault("check_results", cr)  # dataclasses look their module up there
 _spec.loader.exec_module(cr)
 
-TARGETS = ["complex_open", "simple_open_forest"]
+TARGETS = ["simple_open", "simple_open_forest"]  # cheap targets: BCs from a closed and from forest sources
 METHODS = ["fitness", "ns_xy", "ns_spirit_i2s"]
 TASKS = 2
 TRAIN_RUNS = 4
@@ -49,7 +50,7 @@ def test_small_sample_equals_committed(small):
         assert p.error is None, (p.name, p.error)
         assert p.diffs == [], (p.name, p.diffs[:5])
     # every requested row was compared, so equality is not vacuous
-    assert parts["complex_open"].compared == 3 * TASKS  # fitness, ns_xy, ns_spirit_i2s
+    assert parts["simple_open"].compared == 3 * TASKS  # fitness, ns_xy, ns_spirit_i2s
     assert parts["simple_open_forest"].compared == 4 * TASKS  # ... and ns_spirit_i2s@ each of two sources
     assert parts["train_complex runs.csv"].compared == TRAIN_RUNS
     assert parts["train_complex dataset.npz"].compared >= TRAIN_RUNS  # I and S of each successful run
@@ -72,30 +73,38 @@ def _tamper_csv(src: Path, dst: Path, edits: dict[tuple[str, str], tuple[int, st
 
 def test_per_task_comparison_detects_changed_and_missing_rows(small, tmp_path):
     keep, _ = small
-    committed = RESULTS / "paper" / "complex_open" / "per_task.csv"
-    new = keep / "complex_open" / "per_task.csv"
+    committed = RESULTS / "paper" / "simple_open" / "per_task.csv"
+    new = keep / "simple_open" / "per_task.csv"
     labels = cr.committed_labels(committed, METHODS)
     seeds = cr.task_sample(committed, TASKS)
     assert labels == METHODS and seeds == ["1000000", "1000001"]
     assert cr.compare_per_task(committed, new, labels, seeds) == (3 * TASKS, [])
 
-    old_evals = {tuple(line.split(",")[:2]): line.split(",")[3] for line in committed.read_text().splitlines()[1:]}
+    old = {tuple(line.split(",")[:2]): line.split(",") for line in committed.read_text().splitlines()[1:]}
+    flipped = "0" if old["fitness", "1000000"][2] == "1" else "1"
     tampered = tmp_path / "per_task.csv"
-    _tamper_csv(committed, tampered, {("ns_spirit_i2s", "1000001"): (3, str(int(old_evals["ns_spirit_i2s", "1000001"]) + 1)),
-                                      ("fitness", "1000000"): (2, "1")},
-                drop={("ns_xy", "1000001")})
+    _tamper_csv(
+        committed,
+        tampered,
+        {
+            ("ns_spirit_i2s", "1000001"): (3, str(int(old["ns_spirit_i2s", "1000001"][3]) + 1)),
+            ("fitness", "1000000"): (2, flipped),
+        },
+        drop={("ns_xy", "1000001")},
+    )
     n, diffs = cr.compare_per_task(tampered, new, labels, seeds)
     assert n == 3 * TASKS and len(diffs) == 3, diffs
     assert any(d.startswith("ns_spirit_i2s task 1000001: committed") for d in diffs)
-    assert any(d.startswith("fitness task 1000000: committed 'fitness,1000000,1,") for d in diffs)
+    assert any(d.startswith(f"fitness task 1000000: committed 'fitness,1000000,{flipped},") for d in diffs)
     assert any(d.startswith("ns_xy task 1000001: not in the committed file") for d in diffs)
     # a regenerated file that lacks a row or has one more is a difference too
     short = tmp_path / "short.csv"
     _tamper_csv(new, short, {}, drop={("ns_xy", "1000000")})
     assert [d.split(":")[0] for d in cr.compare_per_task(committed, short, labels, seeds)[1]] == ["ns_xy task 1000000"]
     assert cr.compare_per_task(committed, new, labels[:2], seeds)[1] == [
-        f"ns_spirit_i2s task {s}: unexpected new row {line!r}" for s, line in
-        zip(seeds, [ln for ln in new.read_text().splitlines() if ln.startswith("ns_spirit_i2s,")])]
+        f"ns_spirit_i2s task {s}: unexpected new row {line!r}"
+        for s, line in zip(seeds, [ln for ln in new.read_text().splitlines() if ln.startswith("ns_spirit_i2s,")])
+    ]
 
 
 def test_train_comparison_detects_changed_runs_and_behaviours(small, tmp_path):
@@ -126,26 +135,57 @@ def test_train_comparison_detects_changed_runs_and_behaviours(small, tmp_path):
 def test_script_exits_nonzero_and_shows_the_row_when_a_committed_row_differs(tmp_path):
     """End to end through main(): a committed results folder with one tampered row fails the check."""
     results = tmp_path / "results"
-    shutil.copytree(RESULTS / "paper" / "complex_open", results / "paper" / "complex_open",
-                    ignore=shutil.ignore_patterns("*.png", "tb"))
+    shutil.copytree(
+        RESULTS / "paper" / "simple_open",
+        results / "paper" / "simple_open",
+        ignore=shutil.ignore_patterns("*.png", "tb"),
+    )
     shutil.copytree(RESULTS / "train_complex", results / "train_complex", ignore=shutil.ignore_patterns("*.png"))
-    per_task = results / "paper" / "complex_open" / "per_task.csv"
+    per_task = results / "paper" / "simple_open" / "per_task.csv"
     row = next(ln for ln in per_task.read_text().splitlines() if ln.startswith("ns_spirit,1000000,"))
     bad = row.rsplit(",", 1)[0] + "," + str(int(row.rsplit(",", 1)[1]) + 1)
     per_task.write_text(per_task.read_text().replace(row, bad, 1))
-    r = subprocess.run([sys.executable, str(SCRIPT), "--results", str(results), "--targets", "complex_open",
-                        "--tasks", "1", "--methods", "ns_spirit", "--train-runs", "0", "--threads", "1"],
-                       capture_output=True, text=True, timeout=300, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--results",
+            str(results),
+            "--targets",
+            "simple_open",
+            "--tasks",
+            "1",
+            "--methods",
+            "ns_spirit",
+            "--train-runs",
+            "0",
+            "--threads",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert r.returncode == 1, r.stdout + r.stderr
     assert f"ns_spirit task 1000000: committed {bad!r}, new {row!r}" in r.stdout, r.stdout
     assert "DIFFERENT" in r.stdout
 
 
+def test_runs_use_reproducible_mkl_numerics_unless_native(monkeypatch):
+    """The committed results are reproduced with MKL_CBWR=AVX (see the script's docstring)."""
+    monkeypatch.setenv("MKL_CBWR", "AVX512")
+    env = cr.child_env(1)
+    assert env["MKL_CBWR"] == "AVX" and env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "1"
+    assert "MKL_CBWR" not in cr.child_env(1, "native")
+
+
 @pytest.mark.slow
 def test_default_sample_equals_committed():
     """The script's default sample: 16 tasks of every committed target, 64 source runs (~15 min, one core)."""
-    r = subprocess.run([sys.executable, str(SCRIPT), "--threads", "1"], capture_output=True, text=True,
-                       timeout=3 * 3600, check=False)
+    r = subprocess.run(
+        [sys.executable, str(SCRIPT), "--threads", "1"], capture_output=True, text=True, timeout=3 * 3600, check=False
+    )
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     for t in cr.PAPER_TARGETS:
         assert any(line.startswith(t + " ") and line.rstrip().endswith("equal") for line in r.stdout.splitlines()), t
