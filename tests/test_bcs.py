@@ -27,7 +27,8 @@ from torchbc.core.bcs import (
     spirit_sparse,
     spirit_vectors,
 )
-from torchbc.core.sim import Episodes, TablePolicy, World, rollout
+from torchbc.core.rollout import rollout
+from torchbc.core.sim import Episodes, TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
 

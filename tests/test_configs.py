@@ -88,8 +88,11 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
     (tmp_path / "back.toml").write_text(dump_toml(cfg))
     assert from_dict(TrainConfig, load_toml(tmp_path / "back.toml")) == cfg
     assert "n_sensors" not in dump_toml(cfg)
-    for bad, needle in [("n_sensors = 16", "unknown key 'dnn.n_sensors'"), ("p_weight = 2.0", "p_weight"),
-                        ("init_weight = 'five'", "dnn.init_weight")]:
+    for bad, needle in [
+        ("n_sensors = 16", "unknown key 'dnn.n_sensors'"),
+        ("p_weight = 2.0", "p_weight"),
+        ("init_weight = 'five'", "dnn.init_weight"),
+    ]:
         (tmp_path / "bad.toml").write_text(f"[dnn]\n{bad}\n")
         with pytest.raises(UsageError, match=needle):
             load_config(EvalConfig, tmp_path / "bad.toml")

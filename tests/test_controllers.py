@@ -14,7 +14,8 @@ from reference_controllers import reference_action
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.policy import DNNPolicy
-from torchbc.core.sim import World, rollout
+from torchbc.core.rollout import rollout
+from torchbc.core.sim import World
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
 

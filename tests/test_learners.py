@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from torchbc.core.bcs import spirit_vectors
+from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
-from torchbc.core.sim import TablePolicy, World, rollout
+from torchbc.core.sim import TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, XS, EncoderBC, SpiritAutoencoder, load_learner, make_learner, save_learner
 from torchbc.learners.dataset import BehaviourSet

@@ -19,8 +19,9 @@ import torch
 from torchbc.core.bcs import get_bc, select_context
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
 from torchbc.core.policy import DNNPolicy
+from torchbc.core.rollout import rollout
 from torchbc.core.search import Search, SearchConfig
-from torchbc.core.sim import World, rollout
+from torchbc.core.sim import World
 from torchbc.maze import get_domain
 from torchbc.rng import run_seed
 

@@ -1,4 +1,4 @@
-"""The batched simulator (torchbc.core.sim.rollout) against the per-agent reference oracle.
+"""The batched simulator (torchbc.core.rollout.rollout) against the per-agent reference oracle.
 
 Every test compares, agent by agent and step by step, what `rollout` recorded with
 what tests/reference_sim.py (written from design §2, reading mazes only through
@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import reference_sim as ref  # noqa: E402
 
-from torchbc.core.sim import Episodes, TablePolicy, World, rollout, sense_table  # noqa: E402
+from torchbc.core.rollout import rollout  # noqa: E402
+from torchbc.core.sim import Episodes, TablePolicy, World, sense_table  # noqa: E402
 from torchbc.errors import UsageError  # noqa: E402
 from torchbc.maze import DOMAINS, get_domain  # noqa: E402
 
@@ -590,3 +591,156 @@ def test_property_rollout_matches_oracle(
         al = acts.tolist()
         refs = [ref.run_episode(m, (lambda i: lambda t, s: al[i][t])(i), max_steps, cells) for i in range(n_agents)]
     assert_agrees(eps, refs, task, max_steps)
+
+
+# --------------------------------------------------------------------------- table fast path
+
+
+import torchbc.core.rollout as sim_module  # noqa: E402
+
+
+def _generic(policy: TablePolicy):
+    """The same policy as a plain callable, which rollout steps on its generic path."""
+    return lambda states, agents: policy(states, agents)
+
+
+def _path_tables(world: World, task: torch.Tensor, seed: int) -> torch.Tensor:
+    """int64 [B, n_states]: random tables, some of which walk a BFS path to the goal.
+
+    Where the states along a maze's BFS path never ask for two different actions,
+    writing the path's actions into a table makes a policy that reaches the goal
+    at the path's end (every third agent of such a task); with one of those
+    entries changed it strays (the next agent); the rest are random walkers. So
+    agents finish at many different steps, and are padded, checked for and
+    compacted away.
+    """
+    table = random_table(task.numel(), world.n_states, seed, p_forward=0.6)
+    rng = np.random.default_rng(seed)
+    paths = {}
+    for ti in sorted(set(task.tolist())):
+        m = world.mazes[ti]
+        plan = bfs_actions(m)
+        r = ref.run_episode(m, lambda t, s: plan[t] if t < len(plan) else ref.FORWARD, max_steps=m.max_steps)
+        want: dict[int, int] = {}
+        if r.success and all(want.setdefault(state, a) == a for state, a in zip(r.states, r.actions)):
+            paths[ti] = want
+    assert paths, "no maze with a table-followable path"
+    for i, ti in enumerate(task.tolist()):
+        if ti in paths and i % 3 < 2:
+            for state, a in paths[ti].items():
+                table[i, state] = a
+            if i % 3 == 1:
+                state = list(paths[ti])[int(rng.integers(len(paths[ti])))]
+                table[i, state] = (table[i, state] + 1 + int(rng.integers(2))) % 3
+    return table
+
+
+@pytest.mark.parametrize("domain", ["simple", "complex", "simple_forest", "complex_open_forest"])
+def test_table_fast_path_equals_generic_path(domain):
+    """A TablePolicy is read by rollout's fast path; its episodes equal the generic path's, bit for bit."""
+    world = make_world(domain, range(8), 200)
+    task = tasks_for(8, 9)
+    table = _path_tables(world, task, seed=ALL_DOMAINS.index(domain))
+    successes = set()
+    for dtype in (torch.int64, torch.int8):
+        pol = TablePolicy(table.to(dtype))
+        assert sim_module._table_fast_path(pol, world, task.numel()) is not None
+        for max_steps in (200, 61, 1):  # 61: no two steps share a record word
+            want = rollout(world, task, _generic(pol), max_steps=max_steps, compact_below=0.0)
+            successes.add(int(want.success.sum()))
+            for cb in (0.0, 0.5, 1.0):
+                assert_same_episodes(rollout(world, task, pol, max_steps=max_steps, compact_below=cb), want)
+    assert max(successes) > 0 and min(successes) < task.numel()
+
+
+def test_table_fast_path_matches_oracle_with_successes():
+    world = make_world("simple_forest", range(8), 200)
+    task = tasks_for(8, 4)
+    table = _path_tables(world, task, seed=3)
+    eps = rollout(world, task, TablePolicy(table), max_steps=200, compact_below=1.0)
+    assert bool(eps.success.any()) and not bool(eps.success.all())
+    tl = table.tolist()
+    refs = oracle(world, task, lambda i: lambda t, s: tl[i][s], 200)
+    assert_agrees(eps, refs, task, 200)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_table_fast_path_chunks_and_worker_threads(monkeypatch, threads):
+    """Chunked (and threaded) stepping of the table fast path changes nothing, in inference mode too."""
+    world = make_world("complex", range(6), 120)
+    task = torch.arange(6).repeat(11)[:64]
+    table = _path_tables(world, task, seed=11)
+    pol = TablePolicy(table.to(torch.int8))
+    want = rollout(world, task, _generic(pol), max_steps=120)
+    assert bool(want.success.any())
+    monkeypatch.setattr(sim_module, "_CHUNK", 9)
+    monkeypatch.setattr(sim_module, "_GRAIN", 100)  # the agent-major copies go in blocks of 1 and 6 agents
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        bounds, workers = sim_module._chunks(task.numel(), world.device)
+        assert workers == threads and len(bounds) - 1 == 8
+        for cb in (0.0, 0.5, 1.0):
+            assert_same_episodes(rollout(world, task, pol, max_steps=120, compact_below=cb), want)
+        with torch.inference_mode():
+            assert_same_episodes(rollout(world, task, pol, max_steps=120), want)
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_policies_other_than_plain_tables_take_the_generic_path():
+    world = make_world("simple", [0, 1], 60)
+    task = tasks_for(2, 4)
+    table = random_table(8, world.n_states, seed=5, p_forward=0.7)
+
+    class Shifted(TablePolicy):
+        def __call__(self, states, agents):
+            return (super().__call__(states, agents) + 1) % 3
+
+    seen = []
+
+    def spy(states, agents):
+        seen.append((states.dtype, agents.dtype, states.is_contiguous(), states.shape == agents.shape))
+        return TablePolicy(table)(states, agents)
+
+    assert sim_module._table_fast_path(Shifted(table), world, 8) is None
+    assert sim_module._table_fast_path(TablePolicy(table[:, :100]), world, 8) is None  # too few columns
+    assert sim_module._table_fast_path(TablePolicy(table[:4]), world, 8) is None  # too few rows
+    shifted = rollout(world, task, Shifted(table), max_steps=60)
+    direct = rollout(world, task, lambda s, a: (TablePolicy(table)(s, a) + 1) % 3, max_steps=60)
+    assert_same_episodes(shifted, direct)
+    assert_same_episodes(
+        rollout(world, task, spy, max_steps=60), rollout(world, task, TablePolicy(table), max_steps=60)
+    )
+    assert seen and all(x == (torch.int32, torch.int64, True, True) for x in seen)
+
+
+@pytest.mark.parametrize("domain", ["complex", "simple_forest"])
+def test_table_fast_path_when_every_agent_finishes(domain):
+    """Only path walkers: the run stops early (compacted or not), padding the steps it never ran."""
+    world = make_world(domain, range(8), 200)
+    task = tasks_for(8, 3)
+    table = _path_tables(world, task, seed=5)
+    first = (torch.arange(task.numel()) % 3 == 0) & torch.isin(task, task[_generic_success(world, task, table)])
+    task, table = task[first], table[first]
+    assert task.numel() >= 2
+    pol = TablePolicy(table)
+    want = rollout(world, task, _generic(pol), max_steps=200, compact_below=0.0)
+    assert bool(want.success.all()) and int(want.length.max()) < 200
+    for cb in (0.0, 0.5, 1.0):
+        assert_same_episodes(rollout(world, task, pol, max_steps=200, compact_below=cb), want)
+    tl = table.tolist()
+    assert_agrees(want, oracle(world, task, lambda i: lambda t, s: tl[i][s], 200), task, 200)
+
+
+def _generic_success(world: World, task: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    return rollout(world, task, _generic(TablePolicy(table)), max_steps=200).success
+
+
+def test_generic_path_takes_actions_of_any_integer_or_float_dtype():
+    world = make_world("simple_forest", [0, 1], 60)
+    task = tasks_for(2, 4)
+    acts = random_actions(8, 60, seed=2, p_forward=0.7)
+    want = rollout(world, task, MatrixPolicy(acts), max_steps=60)
+    for dtype in (torch.int8, torch.uint8, torch.int16, torch.int32, torch.float32):
+        assert_same_episodes(rollout(world, task, MatrixPolicy(acts.to(dtype)), max_steps=60), want)

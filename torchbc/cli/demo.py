@@ -15,8 +15,9 @@ import time
 
 import torch
 
+from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
-from torchbc.core.sim import TablePolicy, World, rollout
+from torchbc.core.sim import TablePolicy, World
 from torchbc.core.trace import run_trace
 from torchbc.errors import UsageError
 from torchbc.fileio import write_atomic

@@ -5,7 +5,7 @@ Subcommands:
 - `export`: the tasks of a domain for a half-open seed range, one JSON object a
   line (the keys of `Maze.to_json`).
 - `trace`: one episode of a seeded policy in one task, run through
-  `torchbc.core.sim.rollout`, with the pose before every action.
+  `torchbc.core.rollout.rollout`, with the pose before every action.
 - `render`: a picture of one task (walls, trees, start, goal), optionally with
   a trace's trajectory drawn on it.
 
@@ -209,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=fmt,
         epilog=_domain_help() + f"\n\npolicies: {', '.join(POLICIES)}",
         help="record one episode of a seeded policy",
-        description="Run one episode of a policy in the task (--domain, --seed) through torchbc.core.sim.rollout\n"
+        description="Run one episode of a policy in the task (--domain, --seed) through torchbc.core.rollout.rollout\n"
         "and write {maze, policy, policy_seed, max_steps, steps, final, success} as JSON. Each step is\n"
         "{x, y, heading, state, action}: the pose at which the sensor state was read, before the\n"
         "action (0 left, 1 right, 2 forward). 'random' draws each action uniformly from {0, 1, 2}\n"

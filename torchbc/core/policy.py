@@ -2,77 +2,404 @@
 
 See `torchbc.core.controllers` (design §4) for the network semantics this
 implements; `tests/reference_controllers.py` is its neuron-by-neuron oracle.
+
+Exactness. Search results must not depend on how a step is computed, so this
+module reproduces, bit for bit, the arithmetic of the first (dense) version of
+the policy, kept as `torchbc.core.dense_policy.DenseDNNPolicy` (the fallback, and the oracle
+of `tests/test_policy.py`). Per agent, with `hmax` the batch's highest live
+hidden slot + 1, that version computes
+
+    pre[t] = T[state, t] + sum_j(w[t, j] * h[j])    (the sum: torch's reduction over hmax slots)
+    h'     = flush(tanh(pre[:hmax]));  action = first argmax of pre[hmax:]
+
+where `T` is the input part, tabulated once by a matrix product over the
+sensor bits. The fast version changes what is computed, never how a value
+that matters is rounded:
+
+- Hidden neurons without a path to an output cannot change an action: they
+  are dropped (their weights into the targets that remain are all 0). An agent
+  left without hidden neurons costs a table read and its outputs' comparisons.
+- A target with at most two incoming recurrent connections gets its sum from
+  those two products, `a + b`: a sum of one or two nonzero terms and any zeros
+  is the same float in every association order (zeros are exact, `a + b` is
+  commutative), so torch's reduction order does not matter for it.
+- A target with three or more is summed exactly as before: a row of `hmax`
+  slot-ordered products reduced by `torch.sum`, so the same reduction code on
+  the same values in the same positions.
+- `T` is computed by one matrix product per task over only the (agent,
+  target) columns needed, instead of one per agent over all of them. Its
+  entries are sums of weights picked by 0/1 bits (exact products), so only the
+  order of the sum over the inputs could differ: BLAS sums each entry over the
+  inputs in order, whatever the shapes (MKL here; checked against an in-order
+  sum), and `tests/test_policy.py` checks every entry equals the dense
+  version's, bit for bit.
+- tanh is elementwise and does not depend on where a value sits in a tensor
+  (checked for every float32 in [-10, 10]); the flush `where(|a| < 1e-20, 0, a)`
+  becomes one `hardshrink` at the next float below 1e-20 (the same values,
+  signed zeros included); the argmax over outputs becomes a chain of
+  comparisons, first on ties, as `argmax`.
+
+Only the signs of zeros can differ, and no action depends on them (a flushed
+or tanh'd zero is +0; outputs compare -0 == +0). The fast path needs finite
+pre-activations (NaN would break the comparison chain) and is used on the CPU
+only; other batches, and other devices, run `DenseDNNPolicy`.
 """
 
 from __future__ import annotations
 
+import threading
+import weakref
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
+import torch.nn.functional as F
 
 from torchbc.core.controllers import DNNConfig, Genomes
+from torchbc.core.dense_policy import DenseDNNPolicy
 
 if TYPE_CHECKING:
     from torchbc.core.sim import World
+
+# |a| < 1e-20 (as float32) ⇔ |a| <= _SHRINK: hardshrink(a, _SHRINK) is the dense version's flush.
+_SHRINK = float(torch.nextafter(torch.tensor(1e-20, dtype=torch.float32), torch.tensor(0.0)))
+# Above this bound on |pre| the fast path is not used (it relies on pre-activations being finite).
+_SAFE_BOUND = 1e30
+_I32_MAX = 2**31 - 1
+
+
+def _bounded(w_in: torch.Tensor, w_rec: torch.Tensor, n_sources: int) -> bool:
+    """Whether every |pre-activation| the fast path computes is surely below _SAFE_BOUND (so
+    finite), from the weights it reads: inputs and activations are at most 1 in size, so
+    |pre| <= max |w| * n_sources. False on NaN."""
+    top = 0.0
+    for x in (w_in, w_rec):
+        if x.numel():
+            lo, hi = torch.aminmax(x)
+            top = torch.maximum(torch.maximum(-lo, hi), torch.as_tensor(top))
+    return bool(torch.as_tensor(top) * n_sources < _SAFE_BOUND)
+
+
+def _first_argmax(out: torch.Tensor, into: "torch.Tensor | None" = None) -> torch.Tensor:
+    """int64 [...]: the index of the largest of out[0], out[1], ... (first on ties), for finite values.
+
+    Equal to `out.argmax(0)` without NaN; a few elementwise ops instead of a reduction
+    over a tiny dimension, which torch runs row by row. `into`: write the result there.
+    """
+    idx = torch.gt(out[1], out[0], out=into) if into is not None else out[1] > out[0]
+    if out.shape[0] == 2:
+        return into if into is not None else idx.to(torch.int64)
+    best = torch.maximum(out[0], out[1])
+    for k in range(2, out.shape[0]):
+        if into is not None:
+            into.masked_fill_(out[k] > best, k)
+        else:
+            idx = torch.where(out[k] > best, k, idx)  # int64 from the first where on
+        if k + 1 < out.shape[0]:
+            best = torch.maximum(best, out[k])
+    return into if into is not None else idx
+
+
+class _TaskTables:
+    """Per task of a World: the lookup of local state indices and the sensor bits of its states.
+
+    lut: int32 [U * (n_states + 1)], entry u·(n_states + 1) + 1 + s is the local index
+    of state s in task u, and entry u·(n_states + 1) is that of state 0 (what the
+    dense version uses for the goal's state -1). bits: float32 [U, S, ni], the
+    sensor bits of each task's states and a bias 1; count: the real states per task.
+    """
+
+    def __init__(self, states: torch.Tensor, lut: torch.Tensor, n_sensors: int) -> None:
+        lut2 = torch.cat([lut[:, :1], lut], 1)
+        self.stride = lut2.shape[1]
+        self.lut = lut2.to(torch.int32).reshape(-1)
+        shifts = torch.arange(n_sensors, device=states.device)
+        bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
+        self.bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)
+        self.count = (states >= 0).sum(1).clamp(min=1).tolist()
+
+
+_tables_cache: "list[tuple[weakref.ref, int, _TaskTables]]" = []  # one entry: the last World.task_states answer
+
+
+def _task_tables(states: torch.Tensor, lut: torch.Tensor, n_sensors: int) -> _TaskTables:
+    """The `_TaskTables` of a `World.task_states` answer, reused while the World returns the same one."""
+    if _tables_cache:
+        ref, ns, tables = _tables_cache[0]
+        if ref() is lut and ns == n_sensors:
+            return tables
+    tables = _TaskTables(states, lut, n_sensors)
+    _tables_cache[:] = [(weakref.ref(lut), n_sensors, tables)]
+    return tables
+
+
+_free_tables: "list[torch.Tensor]" = []  # float32 buffers of dead policies, for the next ones
+_free_lock = threading.Lock()
+
+
+def _table_buffer(owner: object, n: int, device: torch.device) -> torch.Tensor:
+    """A float32 [n] buffer for `owner`'s tables, handed back for reuse when `owner` dies.
+
+    A search builds a policy per generation; reusing the last one's memory spares the
+    page faults of tens of MB of fresh memory (as costly as computing the tables).
+    """
+    with _free_lock:
+        fits = [i for i, t in enumerate(_free_tables) if t.numel() >= n and t.device == device]
+        base = _free_tables.pop(min(fits, key=lambda i: _free_tables[i].numel())) if fits else None
+    if base is None:
+        base = torch.empty(n + n // 4, device=device)  # headroom: tables grow over a search
+    weakref.finalize(owner, _release_table, base)
+    return base[:n]
+
+
+def _release_table(base: torch.Tensor) -> None:
+    with _free_lock:
+        _free_tables.append(base)
+        if len(_free_tables) > 2:  # keep the two largest
+            _free_tables.sort(key=lambda t: t.numel())
+            del _free_tables[0]
+
+
+@dataclass(eq=False)
+class _View:
+    """The work of one `agents` list (n agents): indices into the policy's tables, and the hidden state.
+
+    The pre-activations of a step are laid out as `nh` hidden rows (the present
+    agents' hidden neurons that reach an output, in neuron order: the state `h`),
+    then `[n_actions, n]`: output k of the agent at each position of `agents`.
+    The recurrent rows (the hidden rows and the recurrent agents' outputs) get
+    their recurrent sums, added at `radd`.
+    """
+
+    key: torch.Tensor  # a copy of the agents list
+    agents: torch.Tensor  # the object last seen, and its version
+    version: int
+    off: torch.Tensor  # [n] lut offset of each agent (task row, +1 for state -1)
+    row_pos: torch.Tensor  # [NR] position in agents of each row's agent
+    row_cols: torch.Tensor  # [NR] the columns of its task's table: the stride of a state
+    tbase: torch.Tensor  # [NR] offset of each row's column in its task's table
+    nh: int = 0  # hidden rows
+    nrr: int = 0  # recurrent rows
+    radd: "torch.Tensor | None" = None  # int64 [nrr] where each recurrent row's sum is added
+    src: "torch.Tensor | None" = None  # [2 nrr] its <= 2 sources (local neuron ids), source-major
+    w2: "torch.Tensor | None" = None  # float32 [2, nrr] their weights (0 for padding)
+    n3: int = 0  # recurrent rows with >= 3 inputs, summed densely
+    rows3: "torch.Tensor | None" = None  # int64 [n3] (recurrent row indices)
+    src3: "torch.Tensor | None" = None  # [n3 · hmax] the local neuron id of each slot (0 where unused)
+    w3: "torch.Tensor | None" = None  # float32 [n3, hmax] slot-ordered weights
+    hid: "torch.Tensor | None" = None  # int64 [nh] global ids of the hidden neurons
+    h: "torch.Tensor | None" = None  # float32 [nh] their activations
 
 
 class DNNPolicy:
     """The batched controllers of `genomes` as a simulator policy (see module docstring).
 
-    Agent b of the rollout is genome b, running in World task `task[b]`. The
-    contribution of the inputs depends only on the sensor state, so it is
-    tabulated once per agent over the states that occur in its task; a step then
-    adds the recurrent part (only for hidden slots up to the highest live one in
-    the batch), or, when no genome has hidden neurons, is a pure table lookup.
-    Hidden activations persist across steps.
+    Agent b of the rollout is genome b, running in World task `task[b]`; `agents`
+    in a call are distinct indices into that batch. Gives exactly the actions
+    of `DenseDNNPolicy`, step by step, for every `agents` subsequence a rollout
+    uses (hidden activations persist across steps and across subsets).
+
+    Built once per batch (cheap next to a rollout): the input part of every
+    target that matters (the outputs, and the hidden neurons that reach one)
+    tabulated over each task's states, state-major so that a step reads one
+    short run per agent; and for the recurrent agents (those with such hidden
+    neurons), each target's recurrent inputs, as <= 2 (source, weight) pairs or,
+    for targets with more, a dense slot-ordered row. A step is then ~17 small
+    tensor ops whose size is the number of live targets, not
+    batch × (hmax + outputs) × hmax; an agent without reaching hidden neurons
+    costs one table read and its outputs' comparisons.
     """
 
     def __init__(self, cfg: DNNConfig, genomes: Genomes, world: "World", task: torch.Tensor) -> None:
-        dev = genomes.weight.device
+        w = genomes.weight
+        dev = w.device
         b = len(genomes)
+        h, ni, na = cfg.max_hidden, cfg.n_sensors + 1, cfg.n_actions
         live = genomes.hidden.any(0).nonzero()
         hmax = int(live.max()) + 1 if live.numel() else 0
-        h, ni = cfg.max_hidden, cfg.n_sensors + 1
-        w = genomes.weight
-        rows = torch.cat([w[:, :hmax], w[:, h:]], 1)  # [B, hmax + n_actions, n_sources]
+        self._dense: "DenseDNNPolicy | None" = None
+        if dev.type != "cpu" or b == 0:
+            self._dense = DenseDNNPolicy(cfg, genomes, world, task)
+            return
+        self.hmax, self.n_actions, self.n_agents = hmax, na, b
         utask, inverse = torch.unique(task, return_inverse=True)
-        states, lut = world.task_states(utask)  # [U, S] (-1 padded), [U, n_states]
-        s_max = states.shape[1]
-        shifts = torch.arange(cfg.n_sensors, device=dev)
-        bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
-        bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)  # [U, S, ni]
-        w_in = rows[:, :, :ni]
-        table = torch.empty(b, s_max, rows.shape[1], device=dev)
-        for lo in range(0, b, 1024):  # bound the memory of the expanded inputs
-            hi = min(b, lo + 1024)
-            table[lo:hi] = torch.bmm(bits[inverse[lo:hi]], w_in[lo:hi].transpose(1, 2))
-        self.hmax = hmax
-        self.s_max = s_max
-        self.n_states = world.n_states
-        self.lut = lut.reshape(-1)
-        self.lut_offset = (inverse * world.n_states).to(torch.int64)
-        if hmax == 0:
-            self.actions = table.argmax(2).reshape(-1)
-        else:
-            self.table = table.reshape(b * s_max, -1)
-            self.w_rec = rows[:, :, ni : ni + hmax].contiguous()
-            self.state = torch.zeros(b, hmax, device=dev)
+        states, lut = world.task_states(utask)
+        tt = _task_tables(states, lut, cfg.n_sensors)
+        self._lut = tt.lut
+        self._lut_off = inverse * tt.stride + 1
+        if tt.lut.numel() <= _I32_MAX:
+            self._lut_off = self._lut_off.to(torch.int32)
+        # What the dense version reads: targets 0..hmax-1 (rows of w) and the outputs (rows h..),
+        # from the inputs (sources :ni) and hidden slots 0..hmax-1 (sources ni..).
+        hm, m = max(hmax, 1), w.shape[1]
+        ks = torch.arange(na, device=dev)
+
+        # The recurrent connections (agent, target row of w, source slot), sorted, and their weights.
+        edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
+        edges[1][:, 1] += h
+        e_agent, e_row, e_slot = torch.cat(edges).unbind(1)
+        e_w = w[e_agent, e_row, ni + e_slot]
+        e_src = e_agent * hm + e_slot  # the source neuron, as agent * hm + slot
+
+        # Hidden neurons that reach an output, through any chain of hidden neurons.
+        reach = torch.zeros(b * hm, dtype=torch.bool, device=dev)
+        to_out = e_row >= h
+        reach[e_src[to_out]] = True
+        hid_tgt, hid_src = (e_agent * hm + e_row)[~to_out], e_src[~to_out]
+        for _ in range(hmax):
+            new = reach[hid_tgt] & ~reach[hid_src]
+            if not bool(new.any()):
+                break
+            reach[hid_src[new]] = True
+        rec_agents = reach.view(b, hm).any(1).nonzero().squeeze(1)  # agents with a recurrent step
+        n1 = rec_agents.numel()
+        neuron = reach.nonzero().squeeze(1)  # (agent, slot) flat, in that order
+        nh = neuron.numel()
+        nid = torch.zeros(b * hm, dtype=torch.int64, device=dev)
+        nid[neuron] = torch.arange(nh, device=dev)  # neuron id of agent * hm + slot; 0 if none
+        self._rec_agents, self._nh_all = rec_agents, nh
+        self._neuron_agent, self._neuron_slot = neuron // hm, neuron % hm
+
+        # Rows: the hidden neurons, then output k of agent a at nh + k * B + a. Recurrent rows: the
+        # hidden ones, then output k of the i-th recurrent agent at nh + k * n1 + i.
+        rr_row = torch.cat([torch.arange(nh, device=dev), (nh + ks[:, None] * b + rec_agents).reshape(-1)])
+        nrr = rr_row.numel()
+        if n1:
+            rr_of = torch.full((b * m,), -1, dtype=torch.int64, device=dev)
+            rr_agent = torch.cat([self._neuron_agent, rec_agents.repeat(na)])
+            rr_w = torch.cat([self._neuron_slot, (h + ks).repeat_interleave(n1)])  # its row of w
+            rr_of[rr_agent * m + rr_w] = torch.arange(nrr, device=dev)
+            e_r = rr_of[e_agent * m + e_row]  # the recurrent row each connection feeds (-1: none)
+            keep = e_r >= 0
+            e_r, e_slot, e_w, e_src = e_r[keep], e_slot[keep], e_w[keep], nid[e_src[keep]]
+            terms = torch.bincount(e_r, minlength=nrr)
+            # A row's connections are adjacent and in slot order: the k-th is at its start + k.
+            start = torch.ones(e_r.numel(), dtype=torch.bool, device=dev)
+            start[1:] = e_r[1:] != e_r[:-1]
+            pos = torch.arange(e_r.numel(), device=dev)
+            k = pos - torch.where(start, pos, 0).cummax(0).values
+            sparse = terms[e_r] <= 2
+            self._src = torch.zeros(2 * nrr, dtype=torch.int64, device=dev)  # source-major
+            self._w2 = torch.zeros(2, nrr, device=dev)
+            at = k[sparse] * nrr + e_r[sparse]
+            self._src[at] = e_src[sparse]
+            self._w2.view(-1)[at] = e_w[sparse]
+            rows3 = (terms > 2).nonzero().squeeze(1)
+            at3 = torch.full((nrr,), -1, dtype=torch.int64, device=dev)
+            at3[rows3] = torch.arange(rows3.numel(), device=dev)
+            self._rows3 = rows3
+            self._w3 = torch.zeros(rows3.numel(), hmax, device=dev)  # dense, slot-ordered
+            self._w3[at3[e_r[~sparse]], e_slot[~sparse]] = e_w[~sparse]
+            self._src3 = nid.view(b, hm)[rr_agent[rows3]].reshape(-1)
+
+        # Input-part tables: per task, one product [S_u, ni] @ [ni, C_u] over the columns of the
+        # task's rows, state-major, an agent's columns adjacent (hidden rows, then its outputs).
+        all_agents = torch.arange(b, device=dev)
+        col_agent = torch.cat([self._neuron_agent, all_agents.repeat(na)])
+        col_w = torch.cat([self._neuron_slot, (h + ks).repeat_interleave(b)])
+        col_task = inverse[col_agent]
+        perm = torch.sort(col_task * b + col_agent, stable=True).indices
+        w_in = w[col_agent[perm], col_w[perm], :ni]  # [C, ni], in table order
+        if not _bounded(w_in, e_w, ni + hmax):
+            self._dense = DenseDNNPolicy(cfg, genomes, world, task)
+            return
+        per_task = torch.bincount(col_task, minlength=len(utask))  # C_u
+        s_task = torch.tensor(tt.count, dtype=torch.int64, device=dev)  # S_u
+        sizes = per_task * s_task
+        task_off = sizes.cumsum(0) - sizes  # where each task's table starts
+        task_first = per_task.cumsum(0) - per_task  # its first column in table order
+        sorted_task = col_task[perm]
+        col_base = torch.empty(col_agent.numel(), dtype=torch.int64, device=dev)
+        col_base[perm] = task_off[sorted_task] + torch.arange(perm.numel(), device=dev) - task_first[sorted_task]
+        self._tab = _table_buffer(self, int(sizes.sum()), dev)
+        lo = off = 0
+        for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
+            if c:
+                torch.mm(tt.bits[u, :s_u], w_in[lo : lo + c].t(), out=self._tab[off : off + s_u * c].view(s_u, c))
+            lo += c
+            off += s_u * c
+        index = torch.int32 if self._tab.numel() <= _I32_MAX else torch.int64
+        self._cols = per_task[inverse].to(index)  # C_u of each agent's task: the stride of a state
+        self._tbase = col_base.to(index)  # of each row
+        self._h_all = torch.zeros(nh, device=dev)
+        self._view: "_View | None" = None
+
+    # ------------------------------------------------------------------ views
+
+    def _view_for(self, agents: torch.Tensor) -> _View:
+        """The view of `agents`: the current one if unchanged, else a new one (state carried over)."""
+        v = self._view
+        if v is not None:
+            if agents is v.agents and agents._version == v.version:
+                return v
+            if agents.shape == v.key.shape and agents.dtype == v.key.dtype and torch.equal(agents, v.key):
+                v.agents, v.version = agents, agents._version
+                return v
+            if v.nh:
+                self._h_all.index_copy_(0, v.hid, v.h)
+        v = self._make_view(agents)
+        self._view = v
+        return v
+
+    def _make_view(self, agents: torch.Tensor) -> _View:
+        dev = agents.device
+        ag = agents.to(torch.int64)
+        n, b, na, nh_all = ag.numel(), self.n_agents, self.n_actions, self._nh_all
+        ks = torch.arange(na, device=dev)
+        pos = torch.full((b,), -1, dtype=torch.int64, device=dev)
+        pos[ag] = torch.arange(n, device=dev)
+        hid = (pos[self._neuron_agent] >= 0).nonzero().squeeze(1)  # the present agents' neurons
+        nh = hid.numel()
+        rows = torch.cat([hid, (nh_all + ks[:, None] * b + ag).reshape(-1)])
+        v = _View(
+            key=agents.clone(),
+            agents=agents,
+            version=agents._version,
+            off=self._lut_off[ag],
+            row_pos=torch.cat([pos[self._neuron_agent[hid]], torch.arange(n, device=dev).repeat(na)]),
+            tbase=self._tbase[rows],
+            row_cols=self._cols[torch.cat([self._neuron_agent[hid], ag.repeat(na)])],
+            nh=nh,
+        )
+        rec_pos = pos[self._rec_agents]
+        present = (rec_pos >= 0).nonzero().squeeze(1)  # the present recurrent agents (local ids)
+        n1_all = self._rec_agents.numel()
+        if not present.numel():
+            return v
+        # Their recurrent rows: hidden ones, then outputs; and where their sums go.
+        rr = torch.cat([hid, (nh_all + ks[:, None] * n1_all + present).reshape(-1)])
+        v.nrr = rr.numel()
+        v.radd = torch.cat([torch.arange(nh, device=dev), (nh + ks[:, None] * n + rec_pos[present]).reshape(-1)])
+        v.hid = hid
+        local = torch.zeros(nh_all, dtype=torch.int64, device=dev)
+        local[hid] = torch.arange(nh, device=dev)  # other neurons (weight-0 padding only) -> 0
+        nrr_all = self._w2.shape[1]
+        v.src = local[self._src.view(2, nrr_all)[:, rr]].reshape(-1)
+        v.w2 = self._w2[:, rr]
+        rr_local = torch.full((nrr_all,), -1, dtype=torch.int64, device=dev)
+        rr_local[rr] = torch.arange(rr.numel(), device=dev)
+        keep3 = rr_local[self._rows3] >= 0
+        v.rows3 = rr_local[self._rows3[keep3]]
+        v.n3 = v.rows3.numel()
+        v.src3 = local[self._src3.view(-1, max(self.hmax, 1))[keep3]].reshape(-1)
+        v.w3 = self._w3[keep3]
+        v.h = self._h_all.index_select(0, hid)
+        return v
+
+    # ------------------------------------------------------------------ step
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-        local = self.lut[self.lut_offset[agents] + states.clamp(min=0).to(torch.int64)]
-        row = agents * self.s_max + local
-        if self.hmax == 0:
-            return self.actions[row]
-        full = agents.shape[0] == self.state.shape[0]
-        prev = self.state if full else self.state[agents]
-        w = self.w_rec if full else self.w_rec[agents]
-        pre = self.table[row] + (w * prev[:, None, :]).sum(2)
-        act = torch.tanh(pre[:, : self.hmax])
-        # Flush tiny activations (|a| < 1e-20) to zero: a decaying recurrent loop would
-        # otherwise make subnormal floats, which are ~100x slower on common CPUs.
-        act = torch.where(act.abs() < 1e-20, 0.0, act)
-        if full:
-            self.state = act
-        else:
-            self.state[agents] = act
-        return pre[:, self.hmax :].argmax(1)
+        if self._dense is not None:
+            return self._dense(states, agents)
+        v = self._view_for(agents)
+        loc = self._lut.index_select(0, v.off + states)
+        pre = self._tab.index_select(0, torch.addcmul(v.tbase, loc.index_select(0, v.row_pos), v.row_cols))
+        if v.nrr:
+            g = v.h.index_select(0, v.src).view(2, -1) * v.w2
+            r = g[0] + g[1]
+            if v.n3:
+                prev = v.h.index_select(0, v.src3).view(v.n3, -1)
+                r.index_copy_(0, v.rows3, (v.w3 * prev).sum(1))
+            pre.index_add_(0, v.radd, r)  # input part + recurrent sum, one addition each
+            v.h = F.hardshrink(torch.tanh(pre[: v.nh]), _SHRINK)
+        return _first_argmax(pre[v.nh :].view(self.n_actions, -1))

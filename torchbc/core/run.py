@@ -27,9 +27,10 @@ import torch
 from torchbc.core.bcs import BC, BCS, get_bc, select_context
 from torchbc.core.controllers import DNNConfig, Genomes
 from torchbc.core.policy import DNNPolicy
+from torchbc.core.rollout import rollout
 from torchbc.core.scorers import get_scorer
 from torchbc.core.search import RunResult, Search, SearchConfig
-from torchbc.core.sim import Episodes, World, rollout
+from torchbc.core.sim import Episodes, World
 from torchbc.errors import UsageError, check_int_range
 from torchbc.maze import Domain, Maze, get_domain
 from torchbc.rng import run_seed

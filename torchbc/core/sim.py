@@ -11,7 +11,7 @@ The sensor bits, actions and headings are those of `torchbc.sensors`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -27,7 +27,6 @@ from torchbc.sensors import (
     GOAL_BIT0,
     HEADING_VECTORS,
     N_ACTIONS,
-    PAD_ACTION,
     PAD_STATE,
     TREE_BIT0,
     WALL_BIT0,
@@ -272,76 +271,3 @@ class Episodes:
         goals = torch.tensor([m.goal for m in world.mazes], dtype=torch.float32, device=self.final_xy.device)
         d = (self.final_xy.to(torch.float32) - goals[self.task]).norm(dim=1)
         return torch.where(self.success, torch.zeros_like(d), -d)
-
-
-_CHECK_EVERY = 8  # steps between checks for finished agents (each check syncs)
-
-
-def rollout(
-    world: World,
-    task: torch.Tensor,
-    policy: "Policy | Callable[[torch.Tensor, torch.Tensor], torch.Tensor]",
-    max_steps: int = 200,
-    compact_below: float = 0.5,
-) -> Episodes:
-    """Run one episode per entry of `task` (int64 [B], indices into the World's tasks).
-
-    Each episode starts at its maze's start pose and lasts at most `max_steps`
-    steps, ending as soon as the agent stands on the goal. Every step is two
-    table lookups and the policy: the state of each agent's pose, then the pose
-    its action leads to. An agent on the goal senses -1 and never moves again, so
-    its actions are ignored; every few steps, once fewer than `compact_below` of
-    the batch are still running, finished agents are dropped from the work.
-    """
-    dev = world.device
-    task = task.to(device=dev, dtype=torch.int64)
-    b = task.shape[0]
-    built_for = min(m.max_steps for m in world.mazes)
-    if not 1 <= max_steps <= built_for:
-        raise UsageError(f"max_steps={max_steps} is out of range; allowed: 1 to {built_for} (the mazes' extent)")
-    ppt = world.poses_per_task
-    sense, nxt = world.sense, world.step
-    states = torch.full((max_steps, b), PAD_STATE, dtype=torch.int32, device=dev)
-    actions = torch.full((max_steps, b), PAD_ACTION, dtype=torch.int8, device=dev)
-
-    agents = torch.arange(b, device=dev)  # batch indices of the agents still stepped
-    gpose = (task * ppt + world.start_pose[task]).to(torch.int32)
-    final_pose = gpose.clone()
-    compacted = False
-    for t in range(max_steps):
-        s = sense[gpose]
-        a = policy(s, agents).to(torch.int32)
-        gpose = nxt[gpose * 3 + a]
-        if compacted:
-            states[t, agents] = s
-            actions[t, agents] = a.to(torch.int8)
-        else:
-            states[t] = s
-            actions[t] = a
-        if (t + 1) % _CHECK_EVERY == 0 and t + 1 < max_steps:
-            running = sense[gpose] >= 0
-            n_run = int(running.sum())
-            if n_run == 0:
-                break
-            if n_run < compact_below * running.shape[0]:
-                done = ~running
-                final_pose[agents[done]] = gpose[done]
-                agents, gpose = agents[running], gpose[running]
-                compacted = True
-    final_pose[agents] = gpose
-    ended = states < 0  # the goal was reached before this step, or the step was never run
-    states.masked_fill_(ended, PAD_STATE)
-    actions.masked_fill_(ended, PAD_ACTION)
-    length = (~ended).sum(dim=0).to(torch.int64)
-    success = sense[final_pose] < 0
-    x, y, hd = world.pose_xy(final_pose.to(torch.int64) - task * ppt)
-    return Episodes(
-        states=states.t().contiguous(),
-        actions=actions.t().contiguous(),
-        length=length,
-        final_xy=torch.stack([x, y], dim=1),
-        final_heading=hd,
-        success=success,
-        success_step=torch.where(success, length, -1),
-        task=task,
-    )

@@ -83,14 +83,15 @@ def replay(maze: Maze, states: list[int], actions: list[int]) -> list[tuple[int,
 
 
 def run_trace(maze: Maze, policy: str = "random", policy_seed: int = 0, max_steps: int = 200) -> dict:
-    """One episode of `policy` in `maze`, through `torchbc.core.sim.rollout`, as the trace object.
+    """One episode of `policy` in `maze`, through `torchbc.core.rollout.rollout`, as the trace object.
 
     The steps' poses are rebuilt from the recorded (state, action) pairs by
     `replay` and checked against the simulator's final cell and success.
     """
     import torch
 
-    from torchbc.core.sim import World, rollout
+    from torchbc.core.rollout import rollout
+    from torchbc.core.sim import World
 
     check_choice("policy", policy, list(POLICIES))
     world = World.from_mazes([maze])
