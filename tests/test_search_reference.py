@@ -25,7 +25,7 @@ from torchbc.core.sim import World
 from torchbc.maze import get_domain
 from torchbc.rng import run_seed
 
-CFG = SearchConfig(max_evals=1300)
+CFG = SearchConfig(max_evals=1000)
 SEEDS = [0, 2, 6, 8, 9, 17]  # some end in generation 0, some later, some never (within this budget)
 
 
