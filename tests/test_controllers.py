@@ -314,3 +314,62 @@ def test_spec_default_rates_are_the_defaults() -> None:
 def test_dnn_config_rejects_bad_values(bad: dict) -> None:
     with pytest.raises(UsageError):
         DNNConfig(**bad)
+
+
+def _dense_perturb(cfg: DNNConfig, weight: torch.Tensor, mask: torch.Tensor, u_weight: torch.Tensor) -> torch.Tensor:
+    """The weight perturbation written over the whole matrix: the reference for the sparse one."""
+    rank = (mask.cumsum(1, dtype=torch.int64) - 1).clamp(0, u_weight.shape[2] - 1)
+    hit = mask & (torch.gather(u_weight[:, 0], 1, rank) < cfg.p_weight)
+    step = (2 * torch.gather(u_weight[:, 1], 1, rank) - 1) * cfg.weight_step
+    weight = torch.where(hit, weight + step, weight)
+    return torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+
+
+@PROPS
+@given(seed=st.integers(0, 2**31 - 1), h=st.integers(0, 6), rounds=st.integers(0, 12))
+def test_sparse_weight_perturbation_equals_the_dense_one(seed: int, h: int, rounds: int) -> None:
+    from torchbc.core.controllers import _perturb
+
+    gen = torch.Generator().manual_seed(seed)
+    cfg = DNNConfig(max_hidden=h, **WILD)
+    genomes = fresh(cfg, 24, gen)
+    for _ in range(rounds):
+        genomes = mutate_once(cfg, genomes, gen)
+    g, c = len(genomes), cfg.n_targets * cfg.n_sources
+    weight, mask = genomes.weight.reshape(g, -1), genomes.mask.reshape(g, -1)
+    u_weight = draws(gen, g, 2, c)
+    want = _dense_perturb(cfg, weight, mask, u_weight)
+    got = _perturb(cfg, weight, mask, u_weight)
+    assert torch.equal(got, want) and torch.equal(torch.signbit(got), torch.signbit(want))
+
+
+@pytest.mark.parametrize("order", ["weights_first", "structure_first"])
+def test_mutation_orders(order: str) -> None:
+    """weights_first (nn2) never perturbs a connection added in the same mutation; without weight
+    perturbations both orders give the same children."""
+    gen = torch.Generator().manual_seed(5)
+    base = DNNConfig(
+        max_hidden=4,
+        p_add_conn=1.0,
+        p_del_conn=0.0,
+        p_add_node=0.0,
+        p_del_node=0.0,
+        p_weight=1.0,
+        weight_step=0.5,
+        mutation_order=order,
+    )
+    parents = evolve(DNNConfig(max_hidden=4, **WILD), 64, 6, 5)  # with hidden neurons: room for new links
+    u, uw = draws(gen, 64, N_SCALAR_DRAWS), draws(gen, 64, 2, base.n_targets * base.n_sources)
+    child = mutate(base, parents, u, uw)
+    added = child.mask & ~parents.mask
+    assert added.any()
+    new_w = child.weight[added]
+    init = ((2 * u[:, 2] - 1) * base.init_weight)[added.flatten(1).any(1)]
+    if order == "weights_first":
+        assert torch.equal(new_w, init)  # as drawn, not perturbed
+    else:
+        assert not torch.equal(new_w, init)
+    still = {**{f: getattr(base, f) for f in base.__dataclass_fields__}, "p_weight": 0.0}
+    a = mutate(DNNConfig(**{**still, "mutation_order": "weights_first"}), parents, u, uw)
+    b = mutate(DNNConfig(**{**still, "mutation_order": "structure_first"}), parents, u, uw)
+    assert torch.equal(a.weight, b.weight) and torch.equal(a.mask, b.mask)

@@ -191,10 +191,10 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     if cfg.mutation_order == "weights_first":
         weight = _perturb(cfg, weight, mask, u_weight)
         _restructure(cfg, weight, mask, hidden, u)
-    else:
+        weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+    else:  # _perturb leaves every weight clipped and 0 off the connections
         _restructure(cfg, weight, mask, hidden, u)
         weight = _perturb(cfg, weight, mask, u_weight)
-    weight = torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
     return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
 
 
@@ -203,11 +203,18 @@ def _perturb(cfg: DNNConfig, weight: torch.Tensor, mask: torch.Tensor, u_weight:
 
     The i-th connection (in storage order) uses u_weight[:, :, i].
     """
-    rank = (mask.cumsum(1, dtype=torch.int64) - 1).clamp(0, u_weight.shape[2] - 1)
-    hit = mask & (torch.gather(u_weight[:, 0], 1, rank) < cfg.p_weight)
-    step = (2 * torch.gather(u_weight[:, 1], 1, rank) - 1) * cfg.weight_step
-    weight = torch.where(hit, weight + step, weight)
-    return torch.where(mask, weight.clamp(-cfg.weight_limit, cfg.weight_limit), 0.0)
+    # Only the existing connections (a few dozen of the matrix's slots) are touched: the same
+    # float operations on the same values as over the whole matrix, so the same results.
+    rows, cols = mask.nonzero(as_tuple=True)  # row-major: each genome's connections in storage order
+    counts = mask.sum(1)
+    first = counts.cumsum(0) - counts
+    rank = (torch.arange(rows.numel(), device=mask.device) - first[rows]).clamp_(0, u_weight.shape[2] - 1)
+    w = weight[rows, cols]
+    hit = u_weight[rows, 0, rank] < cfg.p_weight
+    step = (2 * u_weight[rows, 1, rank] - 1) * cfg.weight_step
+    out = torch.zeros_like(weight)
+    out[rows, cols] = torch.where(hit, w + step, w).clamp(-cfg.weight_limit, cfg.weight_limit)
+    return out
 
 
 def _restructure(
