@@ -53,10 +53,10 @@ def _rows(episodes: Episodes, lo: int, hi: int) -> Episodes:
 class _Group:
     """The runs of one method in the batch: their Search, BC, and World tasks."""
 
-    def __init__(self, scorer: Any, bc: "BC | None", ctx_all: Any) -> None:
+    def __init__(self, scorer: Any, bc: "BC | None", ctx_all: Any, device: torch.device) -> None:
         self.scorer, self.bc, self.ctx_all = scorer, bc, ctx_all
         self.search: Search | None = None
-        self.tasks = torch.zeros(0, dtype=torch.int64)
+        self.tasks = torch.zeros(0, dtype=torch.int64, device=device)
         self.ctx: Any = None
 
     @property
@@ -111,7 +111,8 @@ def run_jobs(
     world_task = {s: i for i, s in enumerate(seeds)}
     all_tasks = torch.arange(len(seeds), dtype=torch.int64, device=dev)
     groups = {
-        name: _Group(scorer, bc, bc.context(world, all_tasks) if bc else None) for name, (scorer, bc) in specs.items()
+        name: _Group(scorer, bc, bc.context(world, all_tasks) if bc else None, dev)
+        for name, (scorer, bc) in specs.items()
     }
     queue, results, p = deque(jobs), {}, cfg.pop_size
 
@@ -140,7 +141,7 @@ def run_jobs(
             else:
                 g.search.add_runs(streams, task_seeds, keys=[j.key for j in new])
             more = torch.tensor([world_task[j.task_seed] for j in new], dtype=torch.int64, device=dev)
-            g.set_tasks(torch.cat([g.tasks.to(dev), more]))
+            g.set_tasks(torch.cat([g.tasks, more]))
 
     refill()
     while any(g.n_runs for g in groups.values()):
@@ -193,8 +194,6 @@ def run_search(
         raise UsageError("task_seeds is empty; give at least one task seed")
     if len(set(task_seeds)) != len(task_seeds):
         raise UsageError("task_seeds has duplicates; each run needs its own task seed")
-    get_domain(domain)
-    get_scorer(method)
     jobs = [Job(s, method, s) for s in task_seeds]
     out = run_jobs(domain, jobs, {method: (method, bc)}, len(jobs), config, dnn, seed, device, mazes)
     return [out[s] for s in task_seeds]

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, get_type_hints
 
@@ -41,7 +41,6 @@ class LearnerEntry:
     method: str
     settings: tuple[str, ...]
     default: bool = True
-    _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @cached_property
     def settings_class(self) -> type:
