@@ -61,6 +61,9 @@ DATASET_ARRAYS = ("states", "actions", "success", "task_seed")
 SAMPLE_KEYS = {"tasks", "methods", "runs", "batch_runs"}
 SHOW = 5  # differing rows printed per part
 MKL_CBWR = "AVX"  # MKL numerics the committed results are reproduced with (see the module docstring)
+# Results committed before the [dnn] config section existed were made with the DNN defaults of that time;
+# a committed config without [dnn] is regenerated with these (train.py / evaluate.py flags).
+LEGACY_DNN = ["--init-weight", "1.0", "--mutation-order", "structure_first"]
 
 
 @dataclass
@@ -102,6 +105,11 @@ def committed_settings(folder: Path) -> dict:
         keys = sorted(k for k in set(cfg) | set(settings) if cfg.get(k) != settings.get(k))
         raise ValueError(f"{folder}: config.toml and summary.json settings disagree on {', '.join(keys)}")
     return cfg
+
+
+def dnn_flags(cfg: dict) -> list[str]:
+    """The DNN flags that make the committed runs: none when the config has [dnn], else the legacy defaults."""
+    return [] if "dnn" in cfg else LEGACY_DNN
 
 
 def settings_drift(committed: dict, new_summary: Path) -> list[str]:
@@ -287,6 +295,7 @@ def check_target(
             *sample,
             "--out",
             str(out),
+            *dnn_flags(cfg),
         ]
         log(f"[{target}] evaluate.py: {len(labels)} methods x {tasks} tasks ...")
         code, tail = run_cli("evaluate.py", args, threads, results.resolve().parent, mkl_cbwr)
@@ -326,6 +335,7 @@ def check_train(
             str(cfg["batch_runs"]),
             "--out",
             str(out),
+            *dnn_flags(cfg),
         ]
         log(f"[{name}] train.py: {runs} source runs ...")
         code, tail = run_cli("train.py", args, threads, results.resolve().parent, mkl_cbwr)

@@ -100,11 +100,13 @@ def goal_slice(x: int, y: int, h: int, goal: tuple[int, int]) -> int | None:
     return 2
 
 
-def sensor_bits(cells: Callable[[int, int], int], forest: bool, goal, x: int, y: int, h: int) -> list[int]:
+def sensor_bits(
+    cells: Callable[[int, int], int], forest: bool, goal, x: int, y: int, h: int, compass: bool = False
+) -> list[int]:
     """The sensor readings as a list of bits, bit 0 first (10 or 16 entries)."""
     kinds = [cells(cx, cy) for cx, cy in neighbour_cells(x, y, h)]
     bits = [1 if k == WALL else 0 for k in kinds]
-    sl = goal_slice(x, y, h, goal)
+    sl = goal_slice(x, y, 0 if compass else h, goal)  # compass slices are a north-facing agent's
     bits += [1 if sl == i else 0 for i in range(4)]
     if forest:
         bits += [1 if k == TREE else 0 for k in kinds]
@@ -118,7 +120,8 @@ def state_of(bits: list[int]) -> int:
 def sense(maze, x: int, y: int, h: int, cells: Callable[[int, int], int] | None = None) -> int:
     """The sensor state integer of pose (x, y, h) in `maze`."""
     cells = cells or CellCache(maze)
-    return state_of(sensor_bits(cells, bool(maze.forest), tuple(maze.goal), x, y, h))
+    compass = getattr(maze, "goal_frame", "egocentric") == "compass"
+    return state_of(sensor_bits(cells, bool(maze.forest), tuple(maze.goal), x, y, h, compass))
 
 
 @dataclass

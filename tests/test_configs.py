@@ -82,9 +82,9 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
     from torchbc.errors import UsageError
     from torchbc.experiment.config import dump_toml, from_dict, load_toml
 
-    (tmp_path / "c.toml").write_text("[dnn]\ninit_weight = 5.0\nmax_hidden = 8\n")
+    (tmp_path / "c.toml").write_text("[dnn]\ninit_weight = 1.0\nmax_hidden = 8\n")
     cfg = load_config(TrainConfig, tmp_path / "c.toml")
-    assert cfg.dnn == DNNConfig(init_weight=5.0, max_hidden=8)
+    assert cfg.dnn == DNNConfig(init_weight=1.0, max_hidden=8)
     (tmp_path / "back.toml").write_text(dump_toml(cfg))
     assert from_dict(TrainConfig, load_toml(tmp_path / "back.toml")) == cfg
     assert "n_sensors" not in dump_toml(cfg)
@@ -102,3 +102,29 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
     five = run_search("simple", seeds, method="fitness", config=small, dnn=cfg.dnn)
     assert [(r.evaluations, r.best_fitness) for r in one] != [(r.evaluations, r.best_fitness) for r in five]
     assert max(int(r.n_hidden.max()) for r in five) <= 8
+
+
+def test_dnn_defaults_are_the_papers_appendix() -> None:
+    """Paper appendix: weights in [-5, 5], mutation rate 0.1, change range U[-1, 1]; nn2 perturbs first."""
+    from torchbc.core.controllers import DNNConfig
+
+    d = DNNConfig()
+    assert (d.init_weight, d.weight_limit, d.p_weight, d.weight_step) == (5.0, 5.0, 0.1, 1.0)
+    assert (d.p_add_conn, d.p_del_conn, d.p_add_node, d.p_del_node) == (0.15, 0.05, 0.05, 0.05)
+    assert d.mutation_order == "weights_first"
+
+
+def test_goal_frame_setting_changes_the_sensors_not_the_mazes(tmp_path: Path) -> None:
+    """goal_frame is a run setting: read strictly, part of the result hash, and it reaches the domain."""
+    from torchbc.errors import UsageError
+    from torchbc.experiment.evaluate import result_hash
+
+    (tmp_path / "c.toml").write_text('goal_frame = "compass"\n')
+    cfg = load_config(EvalConfig, tmp_path / "c.toml")
+    assert cfg.goal_frame == "compass" and cfg.domain("complex").goal_frame == "compass"
+    assert result_hash(cfg) != result_hash(EvalConfig())
+    ego, comp = EvalConfig().domain("complex").task(5), cfg.domain("complex").task(5)
+    assert (ego.box == comp.box).all() and ego.goal == comp.goal and comp.goal_frame == "compass"
+    (tmp_path / "bad.toml").write_text('goal_frame = "polar"\n')
+    with pytest.raises(UsageError, match="'goal_frame' must be one of 'egocentric', 'compass', got 'polar'"):
+        load_config(EvalConfig, tmp_path / "bad.toml")

@@ -31,6 +31,12 @@ max_evals = 1500
 epochs = 3
 hidden = [8]
 code_size = 2
+
+# The pre-0.2 DNN (design §4.5): its tiny searches solve Simple tasks within 1,500
+# evaluations, which these tests of files and resumes need; the paper's does not.
+[dnn]
+init_weight = 1.0
+mutation_order = "structure_first"
 """
 
 
@@ -346,6 +352,12 @@ def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Pat
     blob = (cut / "bcs" / "i2s.safetensors").read_bytes()
     (cut / "bcs" / "i2s.safetensors").write_bytes(blob[: len(blob) // 3])
     check(cut, "i2s.safetensors", "not a readable safetensors file")
+    compass = tmp_path / "compass"  # BCs learned in the other goal frame weight other sensor states
+    shutil.copytree(bcs["simple"], compass)
+    summary = json.loads((compass / "summary.json").read_text())
+    summary["settings"]["goal_frame"] = "compass"
+    (compass / "summary.json").write_text(json.dumps(summary))
+    check(compass, "learned with goal_frame 'compass'", "--goal-frame egocentric")
     missing = tmp_path / "missing"
     shutil.copytree(bcs["simple"], missing)
     (missing / "bcs" / "xs.safetensors").unlink()

@@ -17,15 +17,18 @@ from torchbc.errors import UsageError
 from torchbc.maze import get_domain
 
 SMALL = SearchConfig(max_evals=1500)
-# A mix of runs that succeed early (8: within generation 0), later, or never (measured).
-SEEDS = [0, 2, 6, 8, 9, 17]
+# With the paper's DNN (design §4.5) few Simple tasks are solved within 1,500 evaluations;
+# Simple Forest's random goals give a mix of runs that succeed within generation 0 (4, 14),
+# later (8, 12) or never (0, 5) for each method (measured).
+DOMAIN = "simple_forest"
+SEEDS = [0, 4, 8, 12, 14, 5]
 COMBOS = [("novelty", "spirit"), ("novelty", "xy"), ("fitness", None)]
 
 
 @cache
 def cached(method: str, bc: "str | None", seeds: tuple, max_evals: int = 1500, seed: int = 0) -> tuple:
     return tuple(
-        run_search("simple", list(seeds), method=method, bc=bc, config=SearchConfig(max_evals=max_evals), seed=seed)
+        run_search(DOMAIN, list(seeds), method=method, bc=bc, config=SearchConfig(max_evals=max_evals), seed=seed)
     )
 
 
@@ -74,11 +77,11 @@ def test_novelty_beats_random_search_full_budget(request) -> None:
 
 
 def test_novelty_beats_random_search_quick() -> None:
-    """10 Simple tasks, 3,000 evaluations (measured: xy 5, spirit 5, random 1 of 10)."""
-    n = solved_counts(10, 3000)
-    assert n["xy"] > n["random"], n
-    assert n["spirit"] > n["random"], n
-    assert n["xy"] >= 3 and n["spirit"] >= 3, n
+    """10 Simple tasks at the paper's budget (measured with the paper's DNN: xy 6, spirit 5,
+    random 1 of 10; at 3,000 evaluations only 2, 2 and 1)."""
+    n = solved_counts(10, 10_000)
+    assert n["xy"] >= n["random"] + 3, n
+    assert n["spirit"] >= n["random"] + 3, n
 
 
 # --------------------------------------------------------------------------- determinism
@@ -87,7 +90,7 @@ def test_novelty_beats_random_search_quick() -> None:
 @pytest.mark.parametrize("method,bc", COMBOS)
 def test_same_seed_same_results(method: str, bc: "str | None") -> None:
     a = cached(method, bc, tuple(SEEDS))
-    b = run_search("simple", SEEDS, method=method, bc=bc, config=SMALL, seed=0)
+    b = run_search(DOMAIN, SEEDS, method=method, bc=bc, config=SMALL, seed=0)
     for x, y in zip(a, b):
         assert_same_result(x, y)
 
@@ -100,10 +103,10 @@ def test_results_do_not_depend_on_the_batch(method: str, bc: "str | None") -> No
     evals = {r.evaluations for r in together}
     assert len(evals) > 2, [r.evaluations for r in together]
     for s in SEEDS:
-        (alone,) = run_search("simple", [s], method=method, bc=bc, config=SMALL)
+        (alone,) = run_search(DOMAIN, [s], method=method, bc=bc, config=SMALL)
         assert_same_result(alone, by_seed[s])
-    subset = [17, 8, 2]
-    for r in run_search("simple", subset, method=method, bc=bc, config=SMALL):
+    subset = [5, 12, 4]
+    for r in run_search(DOMAIN, subset, method=method, bc=bc, config=SMALL):
         assert_same_result(r, by_seed[r.task_seed])
     assert [r.task_seed for r in together] == SEEDS
 
@@ -146,7 +149,7 @@ def check_episode(states: np.ndarray, actions: np.ndarray, max_steps: int) -> in
 def test_result_contract(method: str, bc: "str | None") -> None:
     max_evals = 1500
     results = cached(method, bc, tuple(SEEDS))
-    mazes = get_domain("simple").tasks(SEEDS)
+    mazes = get_domain(DOMAIN).tasks(SEEDS)
     for r, maze in zip(results, mazes):
         assert 1 <= r.evaluations <= max_evals
         assert r.solved == (r.success is not None and r.success.success)
@@ -169,7 +172,7 @@ def test_first_behaviour_is_individual_zero_of_generation_zero() -> None:
     """Runs with a budget of one evaluation see exactly individual 0 of generation 0."""
     small = cached("novelty", "spirit", tuple(SEEDS))
     for method, bc in [("novelty", "spirit"), ("fitness", None)]:
-        one = run_search("simple", SEEDS, method=method, bc=bc, config=SearchConfig(max_evals=1))
+        one = run_search(DOMAIN, SEEDS, method=method, bc=bc, config=SearchConfig(max_evals=1))
         for r, big in zip(one, small):
             assert r.evaluations == 1
             assert behaviour_equal(r.first, big.first)
@@ -185,9 +188,9 @@ def test_evaluations_count_up_to_the_successful_individual() -> None:
     assert solved, "no solved run to check"
     r = min(solved, key=lambda r: r.evaluations)
     e = r.evaluations
-    (exact,) = run_search("simple", [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e))
+    (exact,) = run_search(DOMAIN, [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e))
     assert exact.solved and exact.evaluations == e and behaviour_equal(exact.success, r.success)
-    (short,) = run_search("simple", [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e - 1))
+    (short,) = run_search(DOMAIN, [r.task_seed], method="novelty", bc="xy", config=SearchConfig(max_evals=e - 1))
     assert not short.solved and short.evaluations == e - 1 and short.best_fitness < 0
 
 
@@ -242,7 +245,7 @@ def test_a_batch_refilled_from_a_queue_gives_the_same_runs() -> None:
 
     methods = {"fit": ("fitness", None), "spirit": ("novelty", "spirit"), "xy": ("novelty", "xy")}
     jobs = [Job((name, s), name, s) for s in SEEDS for name in methods]
-    out = run_jobs("simple", jobs, methods, slots=4, config=SMALL)
+    out = run_jobs(DOMAIN, jobs, methods, slots=4, config=SMALL)
     assert len(out) == len(jobs)
     for name, (method, bc) in methods.items():
         for r in cached(method, bc, tuple(SEEDS)):

@@ -230,6 +230,30 @@ def test_sense_table_matches_oracle(domain):
                     assert got == want, (domain, seed, x, y, h, got, want)
 
 
+@pytest.mark.parametrize("domain", ["complex", "complex_open_forest"])
+def test_compass_goal_frame(domain):
+    """The compass frame: same maze, goal slices N/E/S/W whatever the heading, walls unchanged."""
+    base = get_domain(domain)
+    compass = base.with_goal_frame("compass")
+    goal_mask = sum(1 << bit for bit in range(6, 10))
+    for seed in (3, 11):
+        m, mc = base.task(seed, max_steps=30), compass.task(seed, max_steps=30)
+        assert (m.box == mc.box).all() and m.goal == mc.goal and m.tree_key == mc.tree_key
+        t, tc = sense_table(m), sense_table(mc)
+        assert ((t & ~goal_mask) == (tc & ~goal_mask)).all()  # walls and trees do not depend on the frame
+        assert (tc[:, :, :1] == t[:, :, :1]).all()  # facing north, the two frames agree
+        assert ((tc & goal_mask) == (tc[:, :, :1] & goal_mask)).all()  # compass goal bits ignore the heading
+        assert not ((t & goal_mask) == (t[:, :, :1] & goal_mask)).all()
+        xmin, ymin = mc.extent[:2]
+        cells = cells_of(domain, seed, 30)
+        for y in range(0, 6):
+            for x in range(0, 6):
+                for h in range(4):
+                    assert int(tc[y - ymin, x - xmin, h]) == ref.sense(mc, x, y, h, cells)
+    with pytest.raises(UsageError, match="goal_frame 'polar'; known: egocentric, compass"):
+        base.with_goal_frame("polar")
+
+
 # --------------------------------------------------------------------------- rollout vs oracle
 
 

@@ -34,6 +34,12 @@ max_evals = 1500
 epochs = 5
 hidden = [16]
 code_size = 3
+
+# The pre-0.2 DNN (design §4.5): its tiny searches solve Simple tasks within 1,500
+# evaluations, which these tests of files and resumes need; the paper's does not.
+[dnn]
+init_weight = 1.0
+mutation_order = "structure_first"
 """
 
 

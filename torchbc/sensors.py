@@ -6,7 +6,9 @@ the BCs, the learners, the figures and the maze CLI all read it from here.
 A sensor state is an integer whose bits are (bit 0 first):
 
 - 0-5, walls: left, front-left, front, front-right, right, back (egocentric);
-- 6-9, goal: the goal lies in the front, right, back or left 90° slice;
+- 6-9, goal: the goal lies in the front, right, back or left 90° slice
+  (egocentric frame, the default), or in the north, east, south or west slice
+  (compass frame, a domain option: ``GOAL_FRAMES``);
 - 10-15, trees (forest domains only): the same six cells as the walls.
 
 Headings are N=0, E=1, S=2, W=3 (``HEADING_VECTORS`` gives each as (dx, dy)),
@@ -25,7 +27,11 @@ LOCAL_NAMES = ("left", "front-left", "front", "front-right", "right", "back")
 """The six cells a wall (and tree) sensor looks at, in bit order."""
 FRONT = LOCAL_NAMES.index("front")
 GOAL_NAMES = ("front", "right", "back", "left")
-"""The goal slices, in bit order (bit GOAL_BIT0 + i)."""
+"""The goal slices, in bit order (bit GOAL_BIT0 + i), in the egocentric frame."""
+GOAL_FRAMES = ("egocentric", "compass")
+"""How the goal slices are centred: on the heading (front/right/back/left) or on north (N/E/S/W)."""
+COMPASS_GOAL_NAMES = ("north", "east", "south", "west")
+"""The goal slices in bit order in the compass frame."""
 
 N_ACTIONS = 3
 ACTION_LEFT, ACTION_RIGHT, ACTION_FORWARD = 0, 1, 2

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from torchbc.errors import UsageError
+from torchbc.sensors import GOAL_FRAMES
 
 
 class Parser(argparse.ArgumentParser):
@@ -225,6 +226,33 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) ->
         "--resume", action="store_true", help=f"continue the interrupted {what} in --out with its saved settings"
     )
     add_ray_flag(p, cls)
+    add_setting(
+        p,
+        "--goal-frame",
+        cls,
+        "goal_frame",
+        choices=GOAL_FRAMES,
+        help="goal sensors centred on the heading (egocentric: front/right/back/left, the default) or on "
+        "north (compass: N/E/S/W); the mazes are the same. Learned BCs must come from the same frame",
+    )
+    add_setting(
+        p,
+        "--init-weight",
+        cls,
+        "dnn.init_weight",
+        metavar="W",
+        help="initial and new-connection weights are uniform in [-W, W] (default 5, the paper's weight range; "
+        "1 was torchbc's choice before 0.2)",
+    )
+    add_setting(
+        p,
+        "--mutation-order",
+        cls,
+        "dnn.mutation_order",
+        choices=("weights_first", "structure_first"),
+        help="perturb the weights before changing the structure (weights_first: nn2's order, the default) or "
+        "after (structure_first: torchbc's order before 0.2)",
+    )
     add_threads_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

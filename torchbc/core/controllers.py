@@ -63,8 +63,8 @@ class DNNConfig:
     p_weight: float = 0.1
     weight_step: float = 1.0
     weight_limit: float = 5.0
-    init_weight: float = 1.0
-    mutation_order: Literal["weights_first", "structure_first"] = "structure_first"
+    init_weight: float = 5.0
+    mutation_order: Literal["weights_first", "structure_first"] = "weights_first"
 
     def __post_init__(self) -> None:
         check_int_range("n_sensors", self.n_sensors, 1, 30)

@@ -47,7 +47,11 @@ def goal_slice(f: np.ndarray, l: np.ndarray) -> np.ndarray:
 
 
 def sense_table(maze: Maze) -> np.ndarray:
-    """int32 [H, W, 4]: the sensor state at every cell of the extent for each heading."""
+    """int32 [H, W, 4]: the sensor state at every cell of the extent for each heading.
+
+    The goal slices follow `maze.goal_frame`: centred on the heading
+    (egocentric) or on north whatever the heading (compass).
+    """
     g = maze.grid
     h, w = g.shape
     pad = np.zeros((h + 2, w + 2), dtype=np.uint8)
@@ -56,6 +60,7 @@ def sense_table(maze: Maze) -> np.ndarray:
     ys, xs = np.mgrid[ymin : ymin + h, xmin : xmin + w]
     gx, gy = maze.goal
     out = np.zeros((h, w, 4), dtype=np.int32)
+    compass = maze.goal_frame == "compass"
     for hd, (dx, dy) in enumerate(HEADING_VECTORS):
         lx, ly = -dy, dx
         offsets = ((lx, ly), (dx + lx, dy + ly), (dx, dy), (dx - lx, dy - ly), (-lx, -ly), (-dx, -dy))
@@ -65,8 +70,9 @@ def sense_table(maze: Maze) -> np.ndarray:
             state |= (nb == WALL).astype(np.int32) << (WALL_BIT0 + i)
             state |= (nb == TREE).astype(np.int32) << (TREE_BIT0 + i)
         vx, vy = gx - xs, gy - ys
-        f = vx * dx + vy * dy
-        l = vx * lx + vy * ly
+        fx, fy = HEADING_VECTORS[0] if compass else (dx, dy)  # compass: the slices of a north-facing agent
+        f = vx * fx + vy * fy
+        l = vx * -fy + vy * fx
         sl = goal_slice(f, l)
         state |= np.where(sl >= 0, 1 << (GOAL_BIT0 + np.maximum(sl, 0)), 0).astype(np.int32)
         out[:, :, hd] = state

@@ -19,7 +19,7 @@ import socket
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -29,6 +29,9 @@ from torchbc.core.run import Job, run_jobs
 from torchbc.core.search import RunResult, SearchConfig
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
+
+if TYPE_CHECKING:
+    from torchbc.maze import Domain
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0
@@ -46,7 +49,7 @@ class Shard:
     """
 
     index: int
-    domain: str
+    domain: "str | Domain"
     jobs: tuple[tuple[Any, int], ...]
     methods: tuple[tuple[Any, str, Any], ...]
     config: SearchConfig
@@ -58,6 +61,10 @@ class Shard:
     @property
     def n_runs(self) -> int:
         return len(self.jobs)
+
+    @property
+    def domain_name(self) -> str:
+        return self.domain if isinstance(self.domain, str) else self.domain.name
 
 
 def run_shard(shard: Shard, device: "str | torch.device") -> list[tuple[Any, RunResult]]:
@@ -302,11 +309,11 @@ class RayExecutor:
             if isinstance(cause, UsageError):
                 raise cause from None
             raise UsageError(
-                f"shard {s.index} ({s.domain}, {s.n_runs} runs) failed on a Ray worker: {_first_line(cause or e)}"
+                f"shard {s.index} ({s.domain_name}, {s.n_runs} runs) failed on a Ray worker: {_first_line(cause or e)}"
             ) from None
         except ray.exceptions.RayError as e:
             raise UsageError(
-                f"shard {s.index} ({s.domain}, {s.n_runs} runs) was lost after "
+                f"shard {s.index} ({s.domain_name}, {s.n_runs} runs) was lost after "
                 f"{self.settings.retries} retries ({_first_line(e)}); the checkpoint holds every shard "
                 "finished before it: run again with --resume"
             ) from None

@@ -32,7 +32,7 @@ from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic
 from torchbc.learners import LEARNERS
 from torchbc.maze import DOMAINS, get_domain
-from torchbc.sensors import n_spirit_features
+from torchbc.sensors import GOAL_FRAMES, n_spirit_features
 
 CONFIG = "config.toml"
 # Settings a resume may change: batch_runs only schedules the work (runs are
@@ -53,6 +53,7 @@ class BCFolder:
     source: str
     n_states: int
     learners: dict[str, Any]  # learner name -> fitted learner
+    goal_frame: str = "egocentric"  # the goal sensors the BCs were learned with
 
 
 def load_bc_folder(path: str) -> BCFolder:
@@ -90,7 +91,11 @@ def load_bc_folder(path: str) -> BCFolder:
             learners[name] = est
     if not learners:
         raise UsageError(f"--bcs {path!r} holds no learned BC (bcs/*.safetensors)")
-    return BCFolder(path=path, source=source, n_states=n_states, learners=learners)
+    settings = summary.get("settings")
+    frame = settings.get("goal_frame", "egocentric") if isinstance(settings, dict) else "egocentric"
+    if frame not in GOAL_FRAMES:
+        raise UsageError(f"--bcs {path!r}: summary.json names an unknown goal_frame {frame!r}")
+    return BCFolder(path=path, source=source, n_states=n_states, learners=learners, goal_frame=frame)
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,12 @@ class Method:
 def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[Method]:
     """The methods run on `target`: the requested ones (or all the BCs allow), labelled by source when several."""
     n_states = get_domain(target).n_states
+    for f in folders:  # a learned BC weights sensor states: it only means something in the frame it was learned in
+        if f.goal_frame != cfg.goal_frame:
+            raise UsageError(
+                f"--bcs {f.path!r} was learned with goal_frame {f.goal_frame!r}, but this evaluation uses "
+                f"{cfg.goal_frame!r}; allowed: BC folders trained with --goal-frame {cfg.goal_frame}"
+            )
     usable = [f for f in folders if f.n_states == n_states]
     if cfg.pairing == "paper" and target in PAPER_SOURCES:
         usable = [f for f in usable if f.source in PAPER_SOURCES[target]]
@@ -237,7 +248,7 @@ def run_all(
                 shards.append(
                     Shard(
                         len(shards),
-                        target,
+                        cfg.domain(target),
                         jobs,
                         specs,
                         cfg.search,

@@ -21,7 +21,8 @@ from torchbc.experiment.methods import method_names
 from torchbc.experiment.tasks import TEST, TRAIN
 from torchbc.learners import LEARNERS
 from torchbc.learners.registry import default_learners
-from torchbc.maze import DOMAINS
+from torchbc.maze import DOMAINS, Domain, get_domain
+from torchbc.sensors import GOAL_FRAMES
 
 
 @dataclass(frozen=True)
@@ -120,12 +121,16 @@ class RunSettings:
 
     seed: the experiment seed (each run's random stream is (seed, task seed)).
     batch_runs: runs searched together as one batch; a checkpoint follows each.
+    goal_frame: the goal sensors of every domain the command runs (design §2):
+        "egocentric" (front/right/back/left) or "compass" (N/E/S/W); the mazes
+        are the same in both.
     search, dnn: the search's and the controllers' settings ([search], [dnn]).
     ray: where the batches run (see RaySettings).
     """
 
     seed: int = 0
     batch_runs: int = 64
+    goal_frame: Literal["egocentric", "compass"] = "egocentric"
     search: SearchConfig = field(default_factory=SearchConfig)
     dnn: DNNConfig = field(default_factory=DNNConfig)
     ray: RaySettings = field(default_factory=RaySettings)
@@ -133,6 +138,11 @@ class RunSettings:
     def __post_init__(self) -> None:
         check_int_range("seed", self.seed, 0, 2**63 - 1)
         check_int_range("batch_runs", self.batch_runs, 1, 100_000)
+        check_choice("goal_frame", self.goal_frame, GOAL_FRAMES)
+
+    def domain(self, name: str) -> Domain:
+        """The registered domain `name`, sensed in this run's goal frame."""
+        return get_domain(name).with_goal_frame(self.goal_frame)
 
 
 @dataclass(frozen=True)

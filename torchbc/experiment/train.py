@@ -165,7 +165,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     shards = [
         Shard(
             i,
-            cfg.source,
+            cfg.domain(cfg.source),
             tuple(("novelty", s) for s in seeds[lo : lo + per]),
             (("novelty", "novelty", "spirit"),),
             cfg.search,

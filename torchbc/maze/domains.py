@@ -7,10 +7,10 @@ users add their own with `register_domain`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
-from torchbc.errors import UsageError, check_int_range
-from torchbc.sensors import n_sensors
+from torchbc.errors import UsageError, check_choice, check_int_range
+from torchbc.sensors import GOAL_FRAMES, n_sensors
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,11 @@ class Domain:
         size: side of the square maze box, in cells.
         n_walls: internal walls made by recursive division.
         max_attempts: how many rejected mazes before giving up on a seed.
+        goal_frame: how the four goal sensors are centred (design §2):
+            "egocentric" (front, right, back, left of the agent's heading; the
+            default) or "compass" (north, east, south, west, whatever the
+            heading). A sensor option only: the mazes are keyed by `name`, so
+            `with_goal_frame` gives the same mazes sensed differently.
     """
 
     name: str
@@ -39,13 +44,19 @@ class Domain:
     size: int = 20
     n_walls: int = 5
     max_attempts: int = 100_000
+    goal_frame: str = "egocentric"
 
     def __post_init__(self) -> None:
+        check_choice(f"domain {self.name!r} goal_frame", self.goal_frame, GOAL_FRAMES)
         check_int_range(f"domain {self.name!r} size", self.size, 3, 200)
         check_int_range(f"domain {self.name!r} n_walls", self.n_walls, 0, 64)
         check_int_range(f"domain {self.name!r} min_complexity", self.min_complexity, 0, None)
         if not 0.0 <= self.p_tree <= 1.0:
             raise UsageError(f"domain {self.name!r} p_tree={self.p_tree} is out of range; allowed: 0 to 1")
+
+    def with_goal_frame(self, goal_frame: str) -> "Domain":
+        """This domain with its goal sensors in `goal_frame` (same name, so the same mazes)."""
+        return self if goal_frame == self.goal_frame else replace(self, goal_frame=goal_frame)
 
     @property
     def n_sensors(self) -> int:

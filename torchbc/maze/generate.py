@@ -44,6 +44,8 @@ class Maze:
             episode of `max_steps` steps.
         start_chamber: (x0, y0, x1, y1) of the leaf chamber holding the start.
         attempt: index of the accepted draw in the rejection sampler.
+        goal_frame: "egocentric" or "compass" goal sensors (the domain's; it
+            changes what the agent senses, never the maze).
     """
 
     domain: str
@@ -62,6 +64,7 @@ class Maze:
     start: tuple[int, int] = START
     heading: int = START_HEADING
     internal_walls: tuple = field(default=(), repr=False)
+    goal_frame: str = "egocentric"
 
     @property
     def n_sensors(self) -> int:
@@ -326,6 +329,7 @@ def generate_maze(domain: "Domain", seed: int, max_steps: int = 200) -> Maze:
             start_chamber=(start_chamber.x0, start_chamber.y0, start_chamber.x1, start_chamber.y1),
             attempt=attempt,
             internal_walls=tuple(walls),
+            goal_frame=domain.goal_frame,
         )
     raise UsageError(
         f"domain {domain.name!r}: no maze with complexity >= {domain.min_complexity} "

@@ -1,0 +1,193 @@
+"""The DNN-and-sensor sensitivity study of docs/replication.md, in one resumable command:
+
+    python -m torchbc.cli.sensitivity run --out runs/sensitivity [--cells w1_egocentric w5_compass ...]
+
+For every cell (initial weight range W × goal frame F, named `wW_F`) it learns BCs on
+Complex (`train.py --init-weight W --goal-frame F`) and evaluates fitness, SPIRIT and
+SPIRIT+I2S on Complex and Complex Open with those BCs and the same setting, on the
+same test tasks in every cell. Every step is a train/evaluate folder under --out
+(`wW_F/train_complex`, `wW_F/<target>`), so running the command again continues.
+Cells can run in separate processes (`--cells`), which is how two cores are used.
+
+    python -m torchbc.cli.sensitivity report --out runs/sensitivity [--legacy results/paper]
+
+writes `sensitivity.md` and `sensitivity.json`: per cell, target and method the solved
+fraction with its standard error, and McNemar's exact paired test (same tasks) for
+each factor with the other held fixed, and for I2S against SPIRIT within each cell.
+`--legacy DIR` adds a reference cell from an evaluation made with the pre-0.2 DNN
+(`init_weight` 1, structure first), so the mutation order is compared too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import numpy as np
+
+from torchbc.cli.common import Parser, run_main
+from torchbc.errors import UsageError, check_int_range
+from torchbc.fileio import write_atomic
+from torchbc.sensors import GOAL_FRAMES
+
+TARGETS = ("complex", "complex_open")
+METHODS = ("fitness", "ns_spirit", "ns_spirit_i2s")
+INIT_WEIGHTS = (1, 5)
+CELLS = tuple(f"w{w}_{f}" for w in INIT_WEIGHTS for f in GOAL_FRAMES)
+LEGACY = "legacy_w1_structure_first"
+
+
+def parse_cell(name: str) -> tuple[float, str]:
+    """(init_weight, goal_frame) of a cell name `wW_F`."""
+    w, _, frame = name.partition("_")
+    try:
+        weight = float(w[1:]) if w.startswith("w") else float("nan")
+    except ValueError:
+        weight = float("nan")
+    if not weight > 0 or frame not in GOAL_FRAMES:
+        raise UsageError(f"cell {name!r} is not valid; allowed: wW_F with W > 0 and F in {', '.join(GOAL_FRAMES)}")
+    return weight, frame
+
+
+def run(args) -> int:
+    from torchbc.cli.evaluate import main as evaluate_main
+    from torchbc.cli.paper import _step
+    from torchbc.cli.train import main as train_main
+
+    cells = args.cells or list(CELLS)
+    for c in cells:
+        parse_cell(c)
+    for c in cells:
+        w, frame = parse_cell(c)
+        setting = ["--init-weight", str(w), "--goal-frame", frame, "--device", args.device]
+        bcs = os.path.join(args.out, c, "train_complex")
+        _step(train_main, bcs, ["--source", "complex", "--runs", str(args.train_runs), *setting], args)
+        for t in TARGETS:
+            fresh = ["--target", t, "--bcs", bcs, "--methods", *METHODS, "--tasks", str(args.tasks), *setting]
+            _step(evaluate_main, os.path.join(args.out, c, t), fresh, args)
+    return report(args.out, None)
+
+
+def _solved(folder: str) -> dict[str, dict[int, bool]]:
+    from torchbc.fileio import read_csv
+
+    out: dict[str, dict[int, bool]] = {}
+    cols = ("method", "task_seed", "solved", "evaluations")
+    for r in read_csv(os.path.join(folder, "per_task.csv"), cols, "per_task"):
+        out.setdefault(r["method"].split("@")[0], {})[int(r["task_seed"])] = r["solved"] == "1"
+    return out
+
+
+def _test(a: dict[int, bool], b: dict[int, bool]) -> dict:
+    from torchbc.analysis.curves import mcnemar
+
+    seeds = sorted(set(a) & set(b))
+    t = mcnemar(np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds]))
+    return {"tasks": len(seeds), **t}
+
+
+def report(out: str, legacy: "str | None") -> int:
+    """Write sensitivity.md / .json from the finished cells under `out` (and a legacy reference)."""
+    cells = {c: os.path.join(out, c) for c in CELLS if os.path.isdir(os.path.join(out, c))}
+    if legacy:
+        cells[LEGACY] = legacy
+    data: dict[str, dict] = {}
+    for c, folder in cells.items():
+        for t in TARGETS:
+            if os.path.isfile(os.path.join(folder, t, "summary.json")):
+                data.setdefault(c, {})[t] = _solved(os.path.join(folder, t))
+    if not data:
+        raise UsageError(f"no finished cell under {out!r}; run: python -m torchbc.cli.sensitivity run --out {out}")
+    rows, tests = [], []
+    for t in TARGETS:
+        for m in METHODS:
+            row = {"target": t, "method": m}
+            for c in data:
+                v = data[c].get(t, {}).get(m)
+                if v:
+                    x = np.array(list(v.values()), float)
+                    row[c] = {
+                        "tasks": x.size,
+                        "solved": float(x.mean()),
+                        "stderr": float(x.std(ddof=1) / np.sqrt(x.size)),
+                    }
+            rows.append(row)
+            pairs = [(f"w5_{f}", f"w1_{f}", f"init 5 vs 1 ({f})") for f in GOAL_FRAMES]
+            pairs += [(f"w{w}_compass", f"w{w}_egocentric", f"compass vs egocentric (init {w})") for w in INIT_WEIGHTS]
+            pairs += [("w1_egocentric", LEGACY, "weights first vs structure first (init 1, egocentric)")]
+            for a, b, what in pairs:
+                va, vb = data.get(a, {}).get(t, {}).get(m), data.get(b, {}).get(t, {}).get(m)
+                if va and vb:
+                    tests.append({"target": t, "method": m, "comparison": what, "a": a, "b": b, **_test(va, vb)})
+        for c in data:
+            s, i = data[c].get(t, {}).get("ns_spirit"), data[c].get(t, {}).get("ns_spirit_i2s")
+            if s and i:
+                tests.append(
+                    {
+                        "target": t,
+                        "method": "ns_spirit_i2s vs ns_spirit",
+                        "comparison": f"I2S vs SPIRIT ({c})",
+                        "a": c,
+                        "b": c,
+                        **_test(i, s),
+                    }
+                )
+    lines = ["# Sensitivity study: initial weight range × goal frame", ""]
+    names = list(data)
+    lines += ["| target | method | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for r in rows:
+        cells_md = [
+            f"{100 * r[c]['solved']:.1f} ± {100 * r[c]['stderr']:.1f} ({r[c]['tasks']})" if c in r else "–"
+            for c in names
+        ]
+        lines.append(f"| {r['target']} | {r['method']} | " + " | ".join(cells_md) + " |")
+    lines += ["", "Solved % ± standard error (tasks). Paired tests (McNemar's exact test, same test tasks):", ""]
+    lines += ["| target | method | comparison | difference (pts) | discordant a/b | p |", "|---|---|---|---|---|---|"]
+    for x in tests:
+        lines.append(
+            f"| {x['target']} | {x['method']} | {x['comparison']} | {100 * x['difference']:+.1f} ± "
+            f"{100 * x['difference_stderr']:.1f} | {x['only_a']}/{x['only_b']} | {x['p_value']:.2g} |"
+        )
+    write_atomic(os.path.join(out, "sensitivity.md"), lambda f: f.write("\n".join(lines) + "\n"))
+    write_atomic(
+        os.path.join(out, "sensitivity.json"),
+        lambda f: json.dump({"cells": {c: cells[c] for c in data}, "rows": rows, "tests": tests}, f, indent=1),
+    )
+    print("\n".join(lines))
+    return 0
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="python -m torchbc.cli.sensitivity", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
+    r = sub.add_parser("run", help="train and evaluate the cells (resumable: run again to continue)")
+    r.add_argument("--cells", nargs="+", help=f"cells wW_F to run (default all: {' '.join(CELLS)})")
+    r.add_argument("--train-runs", type=int, default=1000, help="Complex source runs per cell (default 1000)")
+    r.add_argument("--tasks", type=int, default=200, help="test tasks per target (default 200)")
+    r.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
+    r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
+    r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see train.py --help)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+    c = sub.add_parser("report", help="tables and paired tests from the finished cells")
+    c.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
+    c.add_argument("--legacy", help="an evaluation folder holding complex/ and complex_open/ made with the pre-0.2 DNN")
+    return p
+
+
+def _main(argv: "list[str] | None") -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "run":
+        check_int_range("--tasks", args.tasks, 1, None)
+        check_int_range("--train-runs", args.train_runs, 1, None)
+        return run(args)
+    return report(args.out, args.legacy)
+
+
+def main(argv: "list[str] | None" = None) -> int:
+    return run_main(lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
