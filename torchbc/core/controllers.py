@@ -30,6 +30,9 @@ import torch
 from torchbc.errors import check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
 
+LEGACY_DNN = {"init_weight": 1.0, "mutation_order": "structure_first"}
+"""torchbc 0.1's DNN defaults: a run folder whose saved config has no [dnn] section was made with them."""
+
 
 @dataclass(frozen=True)
 class DNNConfig:

@@ -198,13 +198,18 @@ def _merge(old: Any, new: Any) -> Any:
     return new
 
 
-def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: Mapping[str, Any] | None = None) -> T:
-    """Build `cls` from its defaults, then the TOML file at `path`, then `overrides`.
+def load_config(
+    cls: type[T],
+    path: str | os.PathLike | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    base: Mapping[str, Any] | None = None,
+) -> T:
+    """Build `cls` from its defaults, then the TOML file at `path` (or the table `base`), then `overrides`.
 
     `overrides` maps dotted keys ("search.max_evals") to values; None values are
     skipped, so argparse options left at a default of None do not override.
     """
-    data = load_toml(path) if path is not None else {}
+    data = load_toml(path) if path is not None else dict(base or {})
     for dotted, value in (overrides or {}).items():
         if value is None:
             continue

@@ -1,7 +1,11 @@
 """Learned BCs on disk as safetensors: tensors plus a JSON header, never pickle.
 
 A file holds one fitted learner: its registry name, its parameters, the fitted
-arrays, and (for the autoencoder) the network's weights. Loading rebuilds the
+arrays, and (for the autoencoder) the network's weights; a learner built by
+`partial_fit` also writes its stream (running statistics, replay buffer,
+optimizer state: design §7.5) as more tensors, so a stream can be saved after
+any chunk and continued after loading exactly as if it had never been saved.
+Files without a stream (from `fit`, or older) load as before. Loading rebuilds the
 learner from its class and checks every shape, so a truncated, foreign or edited
 file fails with a `UsageError` that names it, and cannot run code.
 """
@@ -62,7 +66,7 @@ def _open(path: str, what: str) -> tuple[dict, dict[str, torch.Tensor]]:
 
 
 def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
-    """The fitted learner stored at `path`; `.extra_` holds the facts saved with it."""
+    """The fitted learner stored at `path`; `.extra_` holds the facts saved with it, `.source_file_` the path."""
     path = os.fspath(path)
     header, t = _open(path, what)
     try:
@@ -82,4 +86,5 @@ def load_learner(path: "str | os.PathLike", what: str = "learned BC") -> Any:
             f"{what} {path!r} is damaged or foreign ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
         ) from None
     est.extra_ = dict(header.get("extra") or {})
+    est.source_file_ = path  # named by errors such as partial_fit on a learner without a stream
     return est
