@@ -84,3 +84,48 @@ def signal_at_checkpoint(
 ) -> subprocess.Popen:
     """Start `python args...`, send `sig` as soon as `checkpoint` appears (or the run ends); the caller waits."""
     return signal_when(args, cwd, checkpoint.exists, sig, env)
+
+
+def run_on_terminal(name: str, *args: str, cwd: Path, env: "dict | None" = None) -> subprocess.CompletedProcess:
+    """`python <repo>/<name> args...` with its stderr on a pseudo-terminal (200 columns), as in a shell:
+    progress bars are drawn there. Returns stdout and everything written to the terminal (as stderr)."""
+    import fcntl
+    import pty
+    import struct
+    import termios
+    import threading
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 200, 0, 0))
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / name), *args], cwd=cwd, stdout=subprocess.PIPE, stderr=slave, env=env
+    )
+    os.close(slave)
+    chunks: list[bytes] = []
+
+    def pump() -> None:  # keep reading, so the child never blocks on a full terminal
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: every writer has closed the terminal
+                return
+            if not data:
+                return
+            chunks.append(data)
+
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
+    try:
+        out, _ = proc.communicate(timeout=600)
+    finally:
+        reader.join(timeout=10)
+        os.close(master)
+    text = b"".join(chunks).decode("utf-8", "replace")
+    return subprocess.CompletedProcess(args, proc.returncode, out.decode("utf-8", "replace"), text)
+
+
+def bar_states(terminal: str) -> list[str]:
+    """Every rendering of a progress bar (the text between carriage returns and newlines)."""
+    import re
+
+    return [s.strip() for s in re.split(r"[\r\n]+", terminal) if "%|" in s]

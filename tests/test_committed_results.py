@@ -189,3 +189,36 @@ def test_default_sample_equals_committed():
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     for t in cr.PAPER_TARGETS:
         assert any(line.startswith(t + " ") and line.rstrip().endswith("equal") for line in r.stdout.splitlines()), t
+
+
+def test_resuming_a_pre_dnn_folder_keeps_its_dnn(tmp_path):
+    """A folder made before the paper's DNN defaults (config.toml without [dnn]) is resumed with the DNN it
+    was made with: drop the last task's rows of a committed evaluation, resume it, and the recomputed rows
+    equal the committed ones (with today's defaults they would not: design §4.5)."""
+    import csv
+    import os
+
+    folder = tmp_path / "simple"
+    shutil.copytree(RESULTS / "paper" / "simple", folder)
+    assert "[dnn]" not in (folder / "config.toml").read_text()
+    committed = (folder / "per_task.csv").read_text().splitlines()
+    last = max(int(line.split(",")[1]) for line in committed[1:])
+    kept = [line for line in committed if not line.endswith(",") and f",{last}," not in line]
+    (folder / "per_task.csv").write_text("\n".join(kept) + "\n")
+    env = {**os.environ, "MKL_CBWR": cr.MKL_CBWR}
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "evaluate.py"), "--out", str(folder), "--resume", "--quiet", "--threads", "1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
+    assert r.returncode == 0, r.stderr
+    with open(folder / "per_task.csv", newline="") as f:
+        now = {(row["method"], row["task_seed"]): row for row in csv.DictReader(f)}
+    want = {tuple(line.split(",")[:2]): line for line in committed[1:] if f",{last}," in line}
+    assert len(want) == 7  # every method's run on that task was recomputed
+    for key, line in want.items():
+        row = now[key]
+        assert ",".join([row["method"], row["task_seed"], row["solved"], row["evaluations"]]) == line

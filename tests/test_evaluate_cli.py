@@ -17,7 +17,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cli_helpers import one_line_error, run_here, run_with_kills, signal_at_checkpoint, signal_when
+from cli_helpers import (
+    bar_states,
+    one_line_error,
+    run_here,
+    run_on_terminal,
+    run_with_kills,
+    signal_at_checkpoint,
+    signal_when,
+)
 
 from torchbc.experiment.tasks import TEST, TRAIN
 
@@ -195,6 +203,128 @@ max_evals = 500
     assert r.returncode == 2 and "'ns_spirit_i2s' on target 'simple_open'" in r.stderr
 
 
+def test_tensorboard_shows_figure6_and_the_settings_with_each_methods_result(single: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from test_train_cli import hparams, metric_tags
+
+    acc = EventAccumulator(str(single / "tb" / "summary"))
+    acc.Reload()
+    assert acc.Tags()["images"] == ["figure6/simple"]
+    (img,) = acc.Images("figure6/simple")
+    assert img.encoded_image_string[:8] == PNG_MAGIC and img.width > 300
+    hp = hparams(acc)
+    assert hp["command"] == "evaluate" and hp["target"] == "simple" and hp["tasks"] == 5
+    s = json.loads((single / "summary.json").read_text())
+    assert hp["search.max_evals"] == 800 and hp["bcs"] == s["settings"]["bcs"][0]
+    assert set(metric_tags(acc)) == {f"solved/{m}" for m in s["methods"]}
+    for m, stats in s["methods"].items():
+        assert acc.Scalars(f"solved/{m}")[0].value == pytest.approx(stats["solved_fraction"])
+
+
+def test_several_targets_also_put_the_combined_figure_in_tensorboard(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    r = script(
+        "evaluate.py",
+        "--target",
+        "simple",
+        "complex",
+        "--methods",
+        "fitness",
+        "--tasks",
+        "1",
+        "--max-evals",
+        "100",
+        "--quiet",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "runs" / "evaluate"  # the default for several targets
+    acc = EventAccumulator(str(out / "tb" / "summary"))
+    acc.Reload()
+    assert acc.Tags()["images"] == ["figure6/all_targets"]
+    for t in ("simple", "complex"):
+        acc = EventAccumulator(str(out / t / "tb" / "summary"))
+        acc.Reload()
+        assert acc.Tags()["images"] == [f"figure6/{t}"]
+
+
+def test_without_bcs_and_no_training_only_the_baselines_run_and_it_says_how_to_add_more(tmp_path: Path) -> None:
+    """No --bcs and no runs/train_complex: one line names the train.py command, then the baselines run.
+    Off a terminal no bar is drawn, but one summary line of the search is printed."""
+    r = script("evaluate.py", "--target", "simple", "--tasks", "1", "--max-evals", "100", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert lines[0] == (
+        "no learned BCs found, so only the baselines run; python train.py --source complex "
+        "(the paper's source for simple) would add ns_spirit_i2s, ns_spirit_xs, ns_autoencoder; or give --bcs DIR"
+    )
+    assert "%|" not in r.stderr and any(x.startswith("evaluate simple: 4 runs searched, ") for x in lines)
+    out = tmp_path / "runs" / "evaluate_simple"  # the default --out of one target
+    assert [m["method"] for m in rows(out / "per_task.csv")] == ["fitness", "ns_xy", "ns_action_history", "ns_spirit"]
+    assert json.loads((out / "summary.json").read_text())["settings"]["bcs"] == []
+
+
+def test_without_bcs_the_default_training_folders_are_used_and_a_resume_keeps_its_own(tmp_path: Path, bcs) -> None:
+    """`python train.py --source simple_forest && python evaluate.py --target simple_open_forest` chain: the
+    evaluation finds runs/train_simple_forest (the paper's source), says so first, and records it, so a
+    resume keeps those BCs even when another default folder appears meanwhile."""
+    shutil.copytree(bcs["simple_forest"], tmp_path / "runs" / "train_simple_forest")
+    args = ["--target", "simple_open_forest", "--methods", "ns_spirit_i2s", "--max-evals", "100"]
+    r = script("evaluate.py", *args, "--tasks", "1", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines()[0] == (
+        "using learned BCs from runs/train_simple_forest (the paper's source for simple_open_forest); "
+        "python train.py --source simple_open_forest would add those from simple_open_forest; give --bcs to choose"
+    )
+    out = tmp_path / "runs" / "evaluate_simple_open_forest"
+    assert json.loads((out / "summary.json").read_text())["settings"]["bcs"] == ["runs/train_simple_forest"]
+    assert {m["method"] for m in rows(out / "per_task.csv")} == {"ns_spirit_i2s"}
+    # the other source appears (here: the same BCs relabelled)
+    other = tmp_path / "runs" / "train_simple_open_forest"
+    shutil.copytree(bcs["simple_forest"], other)
+    summary = json.loads((other / "summary.json").read_text())
+    summary["source"] = "simple_open_forest"
+    (other / "summary.json").write_text(json.dumps(summary))
+    r = script("evaluate.py", "--target", "simple_open_forest", "--resume", "--tasks", "2", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "learned BCs" not in r.stderr
+    assert [m["method"] for m in rows(out / "per_task.csv")] == ["ns_spirit_i2s"] * 2
+    # a new evaluation takes both, labelled by source
+    r = script("evaluate.py", *args, "--tasks", "1", "--out", "both", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines()[0].startswith(
+        "using learned BCs from runs/train_simple_forest (the paper's source for simple_open_forest) and "
+        "runs/train_simple_open_forest (the paper's source for simple_open_forest); give --bcs to choose"
+    )
+    assert [m["method"] for m in rows(tmp_path / "both" / "per_task.csv")] == [
+        "ns_spirit_i2s@simple_forest",
+        "ns_spirit_i2s@simple_open_forest",
+    ]
+
+
+def test_an_unfinished_default_training_is_not_used_and_the_line_says_how_to_finish_it(tmp_path: Path) -> None:
+    (tmp_path / "runs" / "train_complex").mkdir(parents=True)
+    (tmp_path / "runs" / "train_complex" / "config.toml").write_text("")
+    r = script("evaluate.py", "--target", "complex", "--methods", "fitness,ns_spirit_xs", cwd=tmp_path)
+    one_line_error(r, "'ns_spirit_xs' needs learned BCs", "python train.py --source complex")
+    r = script("evaluate.py", "--target", "complex", "--tasks", "1", "--max-evals", "50", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "python train.py --source complex --resume (the paper's source for complex)" in r.stderr.splitlines()[0]
+
+
+def test_the_bar_on_a_terminal_never_changes_a_result(tmp_path: Path, single: Path, bcs) -> None:
+    """The same evaluation as the `single` fixture (run with --quiet: no progress callback), on a terminal."""
+    methods = ("ns_spirit", "ns_spirit_i2s")
+    args = ["--target", "simple", "--bcs", str(bcs["simple"]), "--tasks", "5", "--max-evals", "800"]
+    r = run_on_terminal("evaluate.py", *args, "--methods", ",".join(methods), "--out", "out", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    want = [m for m in rows(single / "per_task.csv") if m["method"] in methods]
+    assert rows(tmp_path / "out" / "per_task.csv") == want
+    states = [s for s in bar_states(r.stderr) if s.startswith("evaluate simple")]
+    assert "/8.00k" in states[0] and "100%|" in states[-1] and "runs 10/10" in states[-1]
+
+
 KILL_METHODS = ("fitness", "ns_spirit", "ns_autoencoder")  # a baseline, a hand-made and a learned BC
 KILL_POINTS = {  # see test_train_cli.KILL_POINTS
     "early": lambda out: (out / "config.toml").exists(),
@@ -317,7 +447,7 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
     [
         (["--target", "moon"], ["unknown target domain 'moon'", "simple_open"]),
         (["--methods", "ns_xy,ns_magic"], ["unknown method 'ns_magic'", "ns_autoencoder"]),
-        (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs"]),
+        (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs", "python train.py --source complex"]),
         (["--tasks", "0"], ["tasks=0 is out of range"]),
         (["--max-evals", "0"], ["max_evals=0 is out of range"]),
         (["--tasks", "3", "--test-seeds", "0:3"], ["not both"]),

@@ -317,3 +317,51 @@ def test_a_port_that_is_not_ray_gives_up_after_the_connect_timeout(tmp_path):
             c.close()
     one_line_error(r, "did not accept this process within 3 s")
     assert time.time() - t0 < 60 and not (tmp_path / "o").exists()
+
+
+PROGRESS_SCRIPT = """
+import json, sys
+import torch
+from torchbc.core.run import Step
+from torchbc.core.search import SearchConfig
+from torchbc.experiment.distributed import LocalExecutor, RayExecutor, Shard, shard_step
+from torchbc.experiment.settings import RaySettings
+
+cfg = SearchConfig(max_evals=20000)
+methods = (("fit", "fitness", None), ("spirit", "novelty", "spirit"))
+shards = [  # Simple Forest 14 is solved at once, 8 later, 0 and 5 not within 1,500 (tests/test_search.py):
+    # the first shard's ~500 generations (10-15 s) outlast the progress actor's start (~5 s here)
+    Shard(i, "simple_forest", tuple((m, s) for m in ("fit", "spirit") for s in seeds), methods, cfg, 0, slots=2)
+    for i, seeds in enumerate([(0, 5), (8, 14)])
+]
+key = lambda res: [(label, r.task_seed, r.solved, r.evaluations, r.best_fitness) for label, r in res]
+local = {s.index: key(res) for s, res in LocalExecutor(torch.device("cpu")).map(shards)}
+ex = RayExecutor(RaySettings(address=sys.argv[1]), "cpu")
+steps, exact = {}, True
+try:
+    got = {}
+    for s, res in ex.map(shards, progress=lambda s, st: steps.setdefault(s.index, []).append(st)):
+        got[s.index] = key(res)
+        exact &= sum(steps[s.index], Step()) == shard_step(s, res)
+finally:
+    ex.close()
+print(json.dumps({"same": got == local, "exact": exact, "steps": [len(steps[s.index]) for s in shards]}))
+"""
+
+
+def test_progress_comes_back_from_ray_workers_during_a_shard_and_adds_up_exactly(cluster, tmp_path):
+    """With a progress callback, each shard's worker reports its generations through the driver's
+    progress actor while it runs; the driver's correcting step at the shard's end makes the steps add
+    up exactly to its results; and the results equal a single-process run's."""
+    r = subprocess.run(
+        [sys.executable, "-c", PROGRESS_SCRIPT, cluster.address],
+        cwd=tmp_path,
+        env=cluster.env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["same"] and got["exact"], got
+    assert sum(got["steps"]) > len(got["steps"]), got  # news arrived before the shards ended, not only at the end

@@ -14,7 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cli_helpers import one_line_error, run_here, run_script, run_with_kills, signal_at_checkpoint, signal_when
+from cli_helpers import (
+    bar_states,
+    one_line_error,
+    run_here,
+    run_on_terminal,
+    run_script,
+    run_with_kills,
+    signal_at_checkpoint,
+    signal_when,
+)
 
 from torchbc.learners import load_learner
 from torchbc.learners.dataset import BehaviourSet
@@ -65,10 +74,15 @@ def scalars(folder: Path, tag: str) -> list[tuple[int, float]]:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
+    """The tiny training as a user runs it in a shell: no --out (so runs/train_simple), stderr on a
+    terminal (so the progress bar is drawn, fed once per generation; what the terminal showed is
+    kept in terminal.txt). The resume tests below, run with --quiet and so without any progress
+    callback, must end with the same files: progress never changes a result."""
     tmp = tmp_path_factory.mktemp("train")
-    r = train("--config", str(tiny_config(tmp)), "--out", "out", "--quiet", cwd=tmp)
+    r = run_on_terminal("train.py", "--config", str(tiny_config(tmp)), cwd=tmp)
     assert r.returncode == 0, r.stderr
-    return tmp / "out"
+    (tmp / "terminal.txt").write_text(r.stderr)
+    return tmp / "runs" / "train_simple"
 
 
 def test_train_writes_every_output(trained: Path) -> None:
@@ -102,6 +116,69 @@ def test_train_writes_every_output(trained: Path) -> None:
     assert sorted(set(data.task_seed.tolist())) == [int(r["task_seed"]) for r in rows if r["solved"] == "1"]
     i2s = load_learner(trained / "bcs/i2s.safetensors")
     assert i2s.weights_.shape == (3 * 1024,) and i2s.extra_["source"] == "simple"
+
+
+def test_the_default_output_folder_is_runs_train_source(trained: Path) -> None:
+    """train.py --source S writes runs/train_S (where evaluate.py looks for learned BCs); --resume finds it too."""
+    assert trained.relative_to(trained.parents[1]) == Path("runs/train_simple") and (trained / "summary.json").is_file()
+    assert sorted(p.name for p in (trained.parent).iterdir()) == ["train_simple"]
+    r = train("--source", "simple", "--resume", cwd=trained.parents[1])
+    assert r.returncode == 0 and "runs/train_simple: training already finished" in r.stdout, r.stderr
+    assert "runs/train_<source>" in train("--help", cwd=trained.parents[1]).stdout
+
+
+def test_the_progress_bar_moves_per_generation_and_ends_at_exactly_100_percent(trained: Path) -> None:
+    """On a terminal the bar counts evaluations out of the budget still to do: 6 runs x 1,500 at the
+    start, less what each solved run left unspent, so it ends at 100 % with the exact total."""
+    terminal = (trained.parents[1] / "terminal.txt").read_text()
+    states = [s for s in bar_states(terminal) if s.startswith("source runs (simple)")]
+    rows = list(csv.DictReader(open(trained / "runs.csv")))
+    total = sum(int(r["evaluations"]) for r in rows)
+    solved = sum(r["solved"] == "1" for r in rows)
+    assert "0%|" in states[0] and "/9.00k" in states[0] and "runs 0/6, 0 solved" in states[0]
+    assert "100%|" in states[-1] and f"runs 6/6, {solved} solved" in states[-1] and "evals/s" in states[-1]
+    # the whole search is one shard (2 batches of 3 runs): a bar fed per shard would show 0 % and 100 % only
+    assert len({s.split("%|")[0] for s in states}) >= 5
+    summary = [line for line in terminal.splitlines() if line.startswith("source runs (simple): 6 runs searched")]
+    assert summary and f"{solved} solved, {total:,} evaluations in " in summary[0]
+
+
+def test_train_logs_figures_and_settings_to_tensorboard(trained: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(trained / "tb" / "summary"))
+    acc.Reload()
+    assert set(acc.Tags()["images"]) == {"figures/figure4", "figures/figure5"}
+    for tag in acc.Tags()["images"]:
+        (img,) = acc.Images(tag)
+        assert img.encoded_image_string[:8] == PNG_MAGIC and img.width > 300 and img.height > 200
+    hp = hparams(acc)
+    s = json.loads((trained / "summary.json").read_text())
+    assert hp["command"] == "train" and hp["source"] == "simple" and hp["runs"] == 6
+    assert hp["search.max_evals"] == 1500 and hp["dnn.mutation_order"] == "structure_first"
+    assert hp["learners.names"] == "i2s, xs, autoencoder" and hp["learners.i2s.lam"] == 8.0
+    metrics = {t: acc.Scalars(t)[0].value for t in acc.Tags()["scalars"]}
+    assert metrics["result/success_rate"] == pytest.approx(s["success_rate"])
+    assert metrics["result/successful_runs"] == s["successful_runs"]
+    assert set(metric_tags(acc)) == set(metrics)
+
+
+def hparams(acc) -> dict:
+    """The hparams session a TensorBoard folder holds: {name: value}."""
+    from google.protobuf.json_format import MessageToDict
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    content = acc.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+    return {k: MessageToDict(v) for k, v in start.session_start_info.hparams.items()}
+
+
+def metric_tags(acc) -> list[str]:
+    """The metrics the hparams experiment declares (what the HParams dashboard shows per session)."""
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    exp = plugin_data_pb2.HParamsPluginData.FromString(acc.PluginTagToContent("hparams")["_hparams_/experiment"])
+    return [m.name.tag for m in exp.experiment.metric_infos]
 
 
 def test_train_logs_collection_and_autoencoder_loss_to_tensorboard(trained: Path) -> None:

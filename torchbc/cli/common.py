@@ -179,16 +179,33 @@ def versions() -> dict:
     }
 
 
+def saved_settings(path: str) -> dict:
+    """The settings table a run folder was made with: its config.toml, read as the version that wrote it.
+
+    A config without [dnn] was written by torchbc 0.1, before the paper's DNN defaults:
+    it means the DNN of then (`LEGACY_DNN`), not today's defaults, so a resume or an
+    extension of an old folder never mixes two DNNs in one result.
+    """
+    from torchbc.core.controllers import LEGACY_DNN
+    from torchbc.experiment.config import load_toml
+
+    data = load_toml(path)
+    if "dnn" not in data:
+        data["dnn"] = dict(LEGACY_DNN)
+    return data
+
+
 def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
     """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
     and only the `not_results` keys may change."""
     from torchbc.experiment.checkpoint import result_settings
-    from torchbc.experiment.config import from_dict, load_config, load_toml
+    from torchbc.experiment.config import from_dict, load_config
 
     saved = os.path.join(args.out, saved_name)
     if args.resume and os.path.isfile(saved):
-        old = from_dict(cls, load_toml(saved))
-        cfg = load_config(cls, args.config or saved, overrides)
+        data = saved_settings(saved)
+        old = from_dict(cls, data)
+        cfg = load_config(cls, args.config, overrides) if args.config else load_config(cls, None, overrides, data)
         a, b = result_settings(old, not_results), result_settings(cfg, not_results)
         diff = [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
         if diff:
@@ -215,9 +232,10 @@ def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any
 def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) -> None:
     """The flags every run command has: --out, --config, --device, --resume, --ray, --threads, --quiet.
 
-    out: the default --out folder; what: what --resume continues ("training", "evaluation").
+    out: how the command picks --out when none is given (for --help; the command fills it in:
+    `args.out` is None then); what: what --resume continues ("training", "evaluation").
     """
-    p.add_argument("--out", default=out, help=f"output folder; must be new or empty unless --resume (default {out})")
+    p.add_argument("--out", default=None, help=f"output folder; must be new or empty unless --resume (default {out})")
     p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
     p.add_argument(
         "--device", default="cpu", help="torch device for the search (and the autoencoder): cpu, cuda, cuda:N"
@@ -254,7 +272,9 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) ->
         "after (structure_first: torchbc's order before 0.2)",
     )
     add_threads_flag(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--quiet", action="store_true", help="no progress bars or progress lines (bars are drawn only on a terminal)"
+    )
 
 
 def add_threads_flag(p: argparse.ArgumentParser) -> None:

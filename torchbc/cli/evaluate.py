@@ -35,7 +35,15 @@ def build_parser() -> common.Parser:
     common.add_setting(
         p, "--target", EvalConfig, "targets", "target domain(s) (default: the config's targets, else simple_open)"
     )
-    common.add_setting(p, "--bcs", EvalConfig, "bcs", "train.py output folder(s) holding learned BCs", metavar="DIR")
+    common.add_setting(
+        p,
+        "--bcs",
+        EvalConfig,
+        "bcs",
+        "train.py output folder(s) holding learned BCs (default: the finished ones among runs/train_<source> "
+        "for the paper's sources of each target, the folders train.py --source writes by default)",
+        metavar="DIR",
+    )
     common.add_setting(
         p,
         "--methods",
@@ -72,7 +80,9 @@ def build_parser() -> common.Parser:
         "batch_runs",
         "runs searched together; a checkpoint follows each batch (default 64)",
     )
-    common.add_run_flags(p, EvalConfig, out="runs/evaluate", what="evaluation")
+    common.add_run_flags(
+        p, EvalConfig, out="runs/evaluate_<target>; runs/evaluate for several targets", what="evaluation"
+    )
     return p
 
 
@@ -91,23 +101,34 @@ def task_overrides(args: Any) -> dict:
 
 
 def _main(argv: "list[str] | None") -> int:
+    from dataclasses import replace
+
+    from torchbc.experiment.config import load_config
+    from torchbc.experiment.methods import get_method
+
     args = build_parser().parse_args(argv)
-    cfg = common.resolve_settings(
-        EvalConfig,
-        args,
-        {**common.setting_overrides(args), **task_overrides(args)},
-        evaluate.NOT_RESULTS,
-        evaluate.CONFIG,
-    )
+    overrides = {**common.setting_overrides(args), **task_overrides(args)}
+    if args.out is None:  # runs/evaluate_<target> of the targets the flags and config give
+        args.out = evaluate.default_out(load_config(EvalConfig, args.config, overrides).targets)
+    cfg = common.resolve_settings(EvalConfig, args, overrides, evaluate.NOT_RESULTS, evaluate.CONFIG)
     common.apply_threads(args.threads)
-    folders = [evaluate.load_bc_folder(p) for p in cfg.bcs]
+    notice = ""
+    if not cfg.bcs and not args.resume and (not cfg.methods or any(get_method(m).learner for m in cfg.methods)):
+        # no --bcs: the train.py folders of the paper's sources, where they exist (saved in the
+        # config, so a resume keeps them)
+        folders, notice = evaluate.find_trained_bcs(cfg)
+        cfg = replace(cfg, bcs=tuple(f.path for f in folders))
+    else:
+        folders = [evaluate.load_bc_folder(p) for p in cfg.bcs]
     plans = {t: evaluate.plan_methods(cfg, t, folders) for t in cfg.targets}
     need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
     return common.run_with_executor(
         cfg.ray,
         args.device,
         need,
-        lambda executor: evaluate.run_evaluation(cfg, plans, args.out, executor, resume=args.resume, quiet=args.quiet),
+        lambda executor: evaluate.run_evaluation(
+            cfg, plans, args.out, executor, resume=args.resume, quiet=args.quiet, notice=notice
+        ),
     )
 
 

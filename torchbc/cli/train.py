@@ -60,13 +60,20 @@ def build_parser() -> common.Parser:
         "batch_runs",
         "source runs searched together; a checkpoint follows each batch (default 64)",
     )
-    common.add_run_flags(p, TrainConfig, out="runs/train", what="training")
+    common.add_run_flags(
+        p, TrainConfig, out="runs/train_<source>, where evaluate.py looks for learned BCs", what="training"
+    )
     return p
 
 
 def _main(argv: "list[str] | None") -> int:
+    from torchbc.experiment.config import load_config
+
     args = build_parser().parse_args(argv)
-    cfg = common.resolve_settings(TrainConfig, args, common.setting_overrides(args), train.NOT_RESULTS, train.CONFIG)
+    overrides = common.setting_overrides(args)
+    if args.out is None:  # runs/train_<source> of the source the flags and config give
+        args.out = train.default_out(load_config(TrainConfig, args.config, overrides).source)
+    cfg = common.resolve_settings(TrainConfig, args, overrides, train.NOT_RESULTS, train.CONFIG)
     common.apply_threads(args.threads)
     need = estimate([cfg.source], cfg.search, cfg.batch_runs * train.SHARD_BATCHES, cfg.runs)  # a shard's mazes
     return common.run_with_executor(

@@ -13,13 +13,17 @@ whichever method, so the batch stays full until the queue runs dry. Since
 every run draws only from its own random stream (design §5.4), when and next
 to whom a run is searched never changes its result. `run_search` is the case
 of one method with every run in the batch from the start.
+
+`run_jobs(..., progress=f)` calls `f(Step(...))` once per generation with what
+that generation did (evaluations, runs ended and solved, budget left unspent);
+it only reads counters, so results are the same with and without it.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass, fields, replace
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import astuple, dataclass, fields, replace
 from typing import Any
 
 import torch
@@ -43,6 +47,39 @@ class Job:
     key: Hashable
     group: Hashable
     task_seed: int
+
+
+@dataclass(frozen=True)
+class Step:
+    """What some generations of searching did, for progress displays (never read back by a search).
+
+    evaluations: evaluations counted (within each run's budget); ended: runs that
+    ended; solved: how many of those solved their task; unused: the budget the
+    ended runs left unspent (Σ max_evals − evaluations, > 0 only for solved runs).
+    Over a whole queue of runs the steps add up to Σ evaluations of the results,
+    so `runs × max_evals − Σ unused` is exactly the evaluations the queue does.
+    """
+
+    evaluations: int = 0
+    ended: int = 0
+    solved: int = 0
+    unused: int = 0
+
+    def __add__(self, other: "Step") -> "Step":
+        return Step(*(a + b for a, b in zip(astuple(self), astuple(other))))
+
+    def __sub__(self, other: "Step") -> "Step":
+        return Step(*(a - b for a, b in zip(astuple(self), astuple(other))))
+
+    @classmethod
+    def of_results(cls, results: "Sequence[RunResult]", max_evals: int) -> "Step":
+        """The step of finished runs as a whole (what their generations add up to)."""
+        return cls(
+            evaluations=sum(r.evaluations for r in results),
+            ended=len(results),
+            solved=sum(bool(r.solved) for r in results),
+            unused=sum(max_evals - r.evaluations for r in results),
+        )
 
 
 def _rows(episodes: Episodes, lo: int, hi: int) -> Episodes:
@@ -78,12 +115,15 @@ def run_jobs(
     seed: int = 0,
     device: "str | torch.device" = "cpu",
     mazes: "Sequence[Maze] | None" = None,
+    progress: "Callable[[Step], None] | None" = None,
 ) -> dict[Hashable, RunResult]:
     """Every job's run, at most `slots` at once, refilling the batch from the queue in job order.
 
     methods: group → (scorer name, BC or BC name or None); jobs: in the order they
     start; mazes: the tasks of the jobs' distinct task seeds in order of first
-    appearance, if already generated. Returns {job key: RunResult}.
+    appearance, if already generated; progress: called once per generation with
+    its `Step` (it sees counters only, so it never changes a result). Returns
+    {job key: RunResult}.
     """
     cfg = config or SearchConfig()
     dom = get_domain(domain)
@@ -151,6 +191,8 @@ def run_jobs(
         episodes = rollout(world, agent_task, DNNPolicy(dnn, genomes, world, agent_task), cfg.max_steps)
         fitness = episodes.fitness(world)
         lo = 0
+        evals_before = sum(g.search.evaluations for g in active)
+        finished: list[RunResult] = []
         for g in active:
             n = g.n_runs
             ep = _rows(episodes, lo, lo + n * p)
@@ -163,8 +205,12 @@ def run_jobs(
                 for j in ended:
                     key = g.search.keys_now[j]
                     results[key] = g.search.results[key]
+                    finished.append(results[key])
                 g.search.select(keep)
                 g.set_tasks(g.tasks[torch.tensor(keep, dtype=torch.int64, device=dev)])
+        if progress is not None:
+            done = Step.of_results(finished, cfg.max_evals)
+            progress(replace(done, evaluations=sum(g.search.evaluations for g in active) - evals_before))
         refill()
     return results
 

@@ -171,6 +171,8 @@ class Search:
         parents: int64 [R, n_parents], the indices selected in the last `tell`;
             child c of run r (in the next `ask`) is a mutant of parents[r, c // children_per_parent].
         results: {key: RunResult} of every run that has ended.
+        evaluations: the evaluations counted by every `tell` so far, over all runs
+            (within each run's budget; for progress displays, never read by the search).
     """
 
     config: SearchConfig
@@ -185,6 +187,7 @@ class Search:
     archive: "Archive | None" = field(init=False, default=None)
     parents: "torch.Tensor | None" = field(init=False, default=None)
     results: dict = field(init=False, default_factory=dict)
+    evaluations: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         self.scorer = get_scorer(self.scorer)
@@ -300,6 +303,7 @@ class Search:
         any_succ = succ.any(1).tolist()
         first_succ = succ.to(torch.int8).argmax(1).tolist()
         ended = []
+        before = sum(run.evals for run in self._runs)
         for j, run in enumerate(self._runs):
             if run.evals == 0:
                 run.first = behaviour_of(episodes, j * p)
@@ -313,6 +317,7 @@ class Search:
             if run.done or run.evals >= cfg.max_evals:
                 ended.append(j)
                 self.results[run.key] = self._result(run, j)
+        self.evaluations += sum(run.evals for run in self._runs) - before
         u_add, u_slot = self._rand.rand(p), self._rand.rand(p)
         if self.scorer.needs_bc and self.archive is None:
             self.archive = Archive(r, features.shape[2], max_size=cfg.archive_max, device=self.device)

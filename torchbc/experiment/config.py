@@ -240,7 +240,16 @@ def load_config(
             table[part] = dict(inner or {})
             section, table = sub, table[part]
         table[parts[-1]] = _merge(table.get(parts[-1]), value)
-    return from_dict(cls, data)
+    try:
+        return from_dict(cls, data)
+    except UsageError as e:
+        if path is None or "config" in str(e):  # key and type errors already say where they are
+            raise
+        try:  # is the file wrong on its own? then say which file
+            from_dict(cls, load_toml(path))
+        except UsageError:
+            raise UsageError(f"config {os.fspath(path)!r}: {e}") from None
+        raise
 
 
 def _toml_key(key: str) -> str:

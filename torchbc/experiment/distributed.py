@@ -10,6 +10,16 @@ files as a single-process one.
 Ray is optional (`pip install 'torchbc[ray]'`). A shard whose worker dies is
 re-run by Ray (`RaySettings.retries` times); a shard reaches the caller exactly
 once, so nothing is lost or counted twice.
+
+Progress: `executor.map(shards, progress=f)` calls `f(shard, step)` as the
+shard's generations go by (`torchbc.core.run.Step`). In this process that is once
+per generation. On Ray each shard's worker sends its steps, gathered over at
+most `PROGRESS_EVERY_S`, to a small actor that the driver polls as it waits; when
+a shard's results arrive the driver sends one correcting step, so each shard's
+steps add up exactly to its results (a re-run shard counts twice only while it
+runs again; steps that arrive later are dropped). If the actor cannot be used,
+progress falls back to one step per finished shard. Progress only reads
+counters: results are the same with and without it.
 """
 
 from __future__ import annotations
@@ -17,15 +27,16 @@ from __future__ import annotations
 import os
 import socket
 import sys
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import astuple, dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from torchbc.cli.common import parse_device, pick_device
 from torchbc.core.controllers import DNNConfig
-from torchbc.core.run import Job, run_jobs
+from torchbc.core.run import Job, Step, run_jobs
 from torchbc.core.search import RunResult, SearchConfig
 from torchbc.errors import UsageError
 from torchbc.experiment.resources import available_mb, check_fits
@@ -36,6 +47,11 @@ if TYPE_CHECKING:
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0
 CONNECT_TIMEOUT_S = 5.0
+PROGRESS_EVERY_S = 0.5
+"""A Ray shard sends its progress at most this often; the driver polls for it as often."""
+
+Progress = Callable[["Shard", Step], None]
+"""progress(shard, step): what some generations of `shard` did (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -67,18 +83,76 @@ class Shard:
         return self.domain if isinstance(self.domain, str) else self.domain.name
 
 
-def run_shard(shard: Shard, device: "str | torch.device") -> list[tuple[Any, RunResult]]:
-    """(method label, RunResult) of every job of the shard, in job order, in this process."""
+def run_shard(
+    shard: Shard, device: "str | torch.device", progress: "Callable[[Step], None] | None" = None
+) -> list[tuple[Any, RunResult]]:
+    """(method label, RunResult) of every job of the shard, in job order, in this process.
+
+    progress: called once per generation (`torchbc.core.run.run_jobs`); never changes a result.
+    """
     jobs = [Job(key=(label, seed), group=label, task_seed=seed) for label, seed in shard.jobs]
     methods = {label: (scorer, bc) for label, scorer, bc in shard.methods}
-    out = run_jobs(shard.domain, jobs, methods, shard.slots or len(jobs), shard.config, shard.dnn, shard.seed, device)
+    out = run_jobs(
+        shard.domain,
+        jobs,
+        methods,
+        shard.slots or len(jobs),
+        shard.config,
+        shard.dnn,
+        shard.seed,
+        device,
+        progress=progress,
+    )
     return [(j.group, out[j.key]) for j in jobs]
 
 
-def _ray_shard(shard: Shard, device: str, *bcs: Any) -> list[tuple[Any, RunResult]]:
-    """A shard on a Ray worker (BC objects travel separately, each put once in the object store)."""
+def shard_step(shard: Shard, results: Sequence[tuple[Any, RunResult]]) -> Step:
+    """The step a finished shard's generations add up to, from its results."""
+    return Step.of_results([r for _, r in results], shard.config.max_evals)
+
+
+class _ProgressSink:
+    """The Ray actor that collects shards' progress for the driver (`put` from workers, `take` by the driver)."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[int, tuple[int, int, int, int]]] = []
+
+    def put(self, index: int, step: tuple[int, int, int, int]) -> None:
+        self.items.append((index, step))
+
+    def take(self) -> list[tuple[int, tuple[int, int, int, int]]]:
+        items, self.items = self.items, []
+        return items
+
+
+class _Relay:
+    """A worker's side of the progress of one shard: steps gathered and sent at most every PROGRESS_EVERY_S."""
+
+    def __init__(self, sink: Any, index: int) -> None:
+        self.sink, self.index = sink, index
+        self.pending = Step()
+        self.last = time.monotonic()
+
+    def __call__(self, step: Step) -> None:
+        self.pending += step
+        now = time.monotonic()
+        if self.sink is not None and now - self.last >= PROGRESS_EVERY_S:
+            self.last = now
+            try:
+                self.sink.put.remote(self.index, astuple(self.pending))
+            except Exception:  # progress is a display: never let it stop a shard
+                self.sink = None
+            self.pending = Step()
+
+
+def _ray_shard(shard: Shard, device: str, sink: Any, *bcs: Any) -> list[tuple[Any, RunResult]]:
+    """A shard on a Ray worker (BC objects travel separately, each put once in the object store).
+
+    sink: the driver's progress actor, or None.
+    """
     methods = tuple((label, scorer, bc) for (label, scorer, _), bc in zip(shard.methods, bcs))
-    return run_shard(replace(shard, methods=methods), device)
+    relay = _Relay(sink, shard.index) if sink is not None else None
+    return run_shard(replace(shard, methods=methods), device, progress=relay)
 
 
 class LocalExecutor:
@@ -89,9 +163,13 @@ class LocalExecutor:
         self.local_device = device
         self.description = f"this process ({device})"
 
-    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
+    def map(
+        self, shards: Sequence[Shard], progress: "Progress | None" = None
+    ) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
+        """(shard, results) of each shard in turn; progress(shard, step) after each of its generations."""
         for s in shards:
-            yield s, run_shard(s, self.device)
+            tick = None if progress is None else (lambda step, s=s: progress(s, step))
+            yield s, run_shard(s, self.device, tick)
 
     def close(self) -> None:
         pass
@@ -267,11 +345,40 @@ class RayExecutor:
             f"up to {self.max_in_flight} shards in flight"
         )
 
-    def map(self, shards: Sequence[Shard]) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
+    def map(
+        self, shards: Sequence[Shard], progress: "Progress | None" = None
+    ) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
+        """(shard, results) as shards complete; progress(shard, step) as their workers report (module docstring)."""
         ray = self.ray
         put: dict[int, Any] = {}
         pending: dict[Any, Shard] = {}
         todo = iter(shards)
+        sink = self._progress_sink() if progress is not None else None
+        by_index = {s.index: s for s in shards}
+        seen: dict[int, Step] = {}  # steps passed on per shard still running
+        finished: set[int] = set()
+        asked: list = []  # the sink's answer still to come, if any (never waited for)
+
+        def drain() -> None:
+            nonlocal sink
+            if sink is None:
+                return
+            try:
+                if not asked:
+                    asked.append(sink.take.remote())
+                if not ray.wait(asked, timeout=0)[0]:
+                    return
+                items = ray.get(asked.pop())
+                asked.append(sink.take.remote())  # the next answer, ready by the next poll
+            except Exception:  # the actor is gone: per-shard progress from here on
+                sink = None
+                return
+            for index, fields_ in items:
+                if index in finished or index not in by_index:
+                    continue  # late news of a shard already counted exactly
+                step = Step(*fields_)
+                seen[index] = seen.get(index, Step()) + step
+                progress(by_index[index], step)
 
         def submit() -> bool:
             s = next(todo, None)
@@ -285,20 +392,42 @@ class RayExecutor:
                     bc = put[id(bc)]
                 bcs.append(bc)
             bare = replace(s, methods=tuple((label, scorer, None) for label, scorer, _ in s.methods))
-            pending[self._remote.remote(bare, self.device, *bcs)] = s
+            pending[self._remote.remote(bare, self.device, sink, *bcs)] = s
             return True
 
         while len(pending) < self.max_in_flight and submit():
             pass
         try:
             while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S if sink is not None else None)
+                drain()
+                if not done:
+                    continue
                 s = pending.pop(done[0])
-                yield s, self._result(done[0], s)
+                results = self._result(done[0], s)
+                if progress is not None:  # make the shard's steps add up to its results
+                    finished.add(s.index)
+                    progress(s, shard_step(s, results) - seen.pop(s.index, Step()))
+                yield s, results
                 submit()
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
+            if sink is not None:
+                try:
+                    ray.kill(sink)
+                except Exception:
+                    pass
+
+    def _progress_sink(self) -> Any:
+        """The progress actor (no CPU of its own), or None if Ray cannot start one."""
+        try:
+            sink = self.ray.remote(_ProgressSink).options(num_cpus=0, max_restarts=0).remote()
+            # wait until it runs, so the first shards' workers can already report to it
+            self.ray.get(sink.take.remote(), timeout=60)
+            return sink
+        except Exception:
+            return None
 
     def _result(self, ref: Any, s: Shard) -> list[tuple[Any, RunResult]]:
         ray = self.ray

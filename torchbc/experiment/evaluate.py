@@ -136,7 +136,11 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
         have = [f for f in usable if learner in f.learners]
         if not have and cfg.methods:
             if not folders:
-                raise UsageError(f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py)")
+                src = PAPER_SOURCES.get(target, ("complex",))[0]
+                raise UsageError(
+                    f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py), "
+                    f"or train them first: python train.py --source {src}"
+                )
             why = ", ".join(
                 f"{f.path!r} (source {f.source}, {n_spirit_features(f.n_states)} features)" for f in folders
             )
@@ -149,6 +153,65 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
             tag = f.source if sources.count(f.source) == 1 else os.path.basename(os.path.normpath(f.path))
             out.append(Method(m if len(have) == 1 else f"{m}@{tag}", m, f))
     return out
+
+
+def default_out(targets: "tuple[str, ...] | list[str]") -> str:
+    """Where evaluate.py writes without --out: runs/evaluate_<target>, or runs/evaluate for several targets."""
+    return os.path.join("runs", f"evaluate_{targets[0]}" if len(targets) == 1 else "evaluate")
+
+
+def find_trained_bcs(cfg: EvalConfig) -> tuple[list[BCFolder], str]:
+    """The learned BCs evaluate.py uses when given no --bcs, and the one line that says so.
+
+    It looks for the default train.py folders (`runs/train_<source>`) of the paper's
+    sources of each target (`PAPER_SOURCES`) and takes those that hold a finished
+    training (summary.json) in this evaluation's goal frame. The line names the
+    folders used, or the `train.py` commands that would add the learned methods.
+    """
+    from torchbc.experiment.methods import methods
+    from torchbc.experiment.train import default_out as train_out
+
+    serves: dict[str, list[str]] = {}  # source -> the targets it serves
+    for t in cfg.targets:
+        for src in PAPER_SOURCES.get(t, ()):
+            serves.setdefault(src, []).append(t)
+    if not serves:
+        return [], ""
+    found: list[BCFolder] = []
+    used: list[str] = []
+    commands: list[tuple[str, str, str]] = []  # (source, the train.py command that would add it, why)
+    notes: list[str] = []
+    for src, targets in serves.items():
+        path = train_out(src)
+        why = f"the paper's source for {', '.join(targets)}"
+        if not os.path.isfile(os.path.join(path, "summary.json")):
+            resume = " --resume" if os.path.isfile(os.path.join(path, CONFIG)) else ""  # started, not finished
+            commands.append((src, f"python train.py --source {src}{resume}", why))
+            continue
+        try:
+            folder = load_bc_folder(path)
+        except UsageError as e:
+            notes.append(f"{path} not used: {str(e).removeprefix(f'--bcs {path!r}').lstrip(': ')}")
+            continue
+        if folder.source != src:
+            notes.append(f"{path} not used: it holds a training on {folder.source}")
+            continue
+        if folder.goal_frame != cfg.goal_frame:
+            notes.append(f"{path} not used: learned with --goal-frame {folder.goal_frame}")
+            continue
+        found.append(folder)
+        used.append(f"{path} ({why})")
+    learned = [m for m, e in methods().items() if e.learner is not None and (not cfg.methods or m in cfg.methods)]
+    if found:
+        parts = [f"using learned BCs from {' and '.join(used)}"]
+        parts += [f"{cmd} would add those from {src}" for src, cmd, _ in commands] + notes + ["give --bcs to choose"]
+    else:
+        parts = ["no learned BCs found, so only the baselines run"]
+        if commands:
+            cmds = " and ".join(f"{cmd} ({why})" for _, cmd, why in commands)
+            parts.append(f"{cmds} would add {', '.join(learned)}")
+        parts += notes + ["or give --bcs DIR"]
+    return found, "; ".join(parts)
 
 
 result_hash = partial(_result_hash, not_results=NOT_RESULTS)
@@ -229,9 +292,8 @@ def run_all(
     Ray); results are keyed by (target, method, task), so the order never shows in
     the files.
     """
-    from tqdm.auto import tqdm
-
     from torchbc.experiment.distributed import Shard
+    from torchbc.experiment.progress import SearchProgress
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
     bcs: dict[tuple[str, str], tuple[str, Any]] = {}
@@ -258,11 +320,20 @@ def run_all(
                         tag=target,
                     )
                 )
-    wanted = len(seeds) * sum(len(ms) for ms in plans.values())
-    bar = tqdm(total=wanted, initial=wanted - sum(s.n_runs for s in shards), unit="run", desc="evaluate", disable=quiet)
+    before = [res.rows.get((t, m.label, s)) for t, ms in plans.items() for m in ms for s in seeds]
+    targets = list(plans)
+    bar = SearchProgress(
+        sum(s.n_runs for s in shards),
+        cfg.search.max_evals,
+        f"evaluate {targets[0]}" if len(targets) == 1 else f"evaluate {len(targets)} targets",
+        quiet,
+        runs_before=sum(r is not None for r in before),
+        solved_before=sum(r is not None and r[0] for r in before),
+    )
     t_last = time.perf_counter()
     try:
-        for shard, runs in executor.map(shards):
+        for shard, runs in executor.map(shards, progress=bar.callback):
+            bar.shard_done(shard, runs)
             target = shard.tag
             for label, r in runs:
                 res.rows[(target, label, r.task_seed)] = (r.solved, r.evaluations)
@@ -270,19 +341,30 @@ def run_all(
             res.elapsed += now - t_last
             t_last = now
             res.save(checkpoint(cfg, out))
-            bar.set_description(target)
-            bar.update(len(runs))
-            bar.set_postfix(solved=sum(r.solved for _, r in runs))
     finally:
         bar.close()
+    if not quiet:
+        print(bar.summary(), file=sys.stderr)
 
 
 def run_evaluation(
-    cfg: EvalConfig, plans: dict[str, list[Method]], out: str, executor: Any, resume: bool = False, quiet: bool = False
+    cfg: EvalConfig,
+    plans: dict[str, list[Method]],
+    out: str,
+    executor: Any,
+    resume: bool = False,
+    quiet: bool = False,
+    notice: str = "",
 ) -> int:
-    """The whole of evaluate.py once its settings and methods are resolved (or continue it with `resume`)."""
+    """The whole of evaluate.py once its settings and methods are resolved (or continue it with `resume`).
+
+    notice: a line printed first (on stderr, even with quiet), once the output folder is taken:
+    which learned BCs were found for an evaluation given no --bcs (`find_trained_bcs`).
+    """
     device = executor.local_device
     prepare_out(out, resume, CONFIG)
+    if notice:
+        print(notice, file=sys.stderr)
     ckpt = checkpoint(cfg, out)
     if resume and ckpt.exists():
         res = Results.load(ckpt, cfg)

@@ -45,6 +45,7 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     from torchbc.analysis.figures import figure6
+    from torchbc.experiment.tblog import add_figure, add_hparams
     from torchbc.maze.render import save_figure
 
     os.makedirs(folder, exist_ok=True)
@@ -62,13 +63,6 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
     write_csv(os.path.join(folder, "curves.csv"), CURVES_HEADER, curve_rows(target, curves))
     fig = figure6(curves, f"{target}: {cfg.tasks} test tasks")
     write_atomic(os.path.join(folder, f"figure6_{target}.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-    tb = os.path.join(folder, "tb")
-    shutil.rmtree(tb, ignore_errors=True)  # written whole from the results, so a resume never doubles a point
-    writer = SummaryWriter(tb)
-    for label, d in data.items():
-        for e, p in zip(d["grid"], d["fraction"]):
-            writer.add_scalar(f"{target}/{label}", 100.0 * float(p), int(e))
-    writer.close()
     methods = {
         label: {
             "method": d["method"].method,
@@ -79,6 +73,20 @@ def write_target(cfg: EvalConfig, target: str, data: dict, folder: str) -> dict:
         for label, d in data.items()
     }
     paired = [{"a": a, "b": b, **mcnemar(data[a]["solved"], data[b]["solved"])} for a, b in combinations(data, 2)]
+    tb = os.path.join(folder, "tb")
+    shutil.rmtree(tb, ignore_errors=True)  # written whole from the results, so a resume never doubles a point
+    writer = SummaryWriter(tb)
+    for label, d in data.items():
+        for e, p in zip(d["grid"], d["fraction"]):
+            writer.add_scalar(f"{target}/{label}", 100.0 * float(p), int(e))
+    writer.close()
+    writer = SummaryWriter(os.path.join(tb, "summary"))  # the figure, the settings and each method's result
+    try:
+        add_figure(writer, f"figure6/{target}", fig)
+        metrics = {f"solved/{label}": m["solved_fraction"] for label, m in methods.items()}
+        add_hparams(writer, {"command": "evaluate", "target": target, **to_dict(cfg)}, metrics)
+    finally:
+        writer.close()
     return {
         "target": target,
         "tasks": cfg.tasks,
@@ -171,6 +179,20 @@ def read_target(folder: str) -> tuple[dict, dict]:
     return s, {m: tuple(np.array(c).T) for m, c in curves.items()}
 
 
+def _tb_figure(tb: str, tag: str, fig: Any) -> None:
+    """A TensorBoard folder `tb` whose summary/ holds just one figure (rewritten whole each time)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from torchbc.experiment.tblog import add_figure
+
+    shutil.rmtree(os.path.join(tb, "summary"), ignore_errors=True)
+    writer = SummaryWriter(os.path.join(tb, "summary"))
+    try:
+        add_figure(writer, tag, fig)
+    finally:
+        writer.close()
+
+
 def combine(folders: list[str], out: str) -> dict:
     """One figure (a panel per target, like the paper's Figure 6), table and summary over several evaluations."""
     from torchbc.analysis.figures import figure6_panels
@@ -183,6 +205,7 @@ def combine(folders: list[str], out: str) -> dict:
     summaries = [s for s, _ in loaded]
     fig = figure6_panels({s["target"]: c for s, c in loaded})
     write_atomic(os.path.join(out, "figure6.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    _tb_figure(os.path.join(out, "tb"), "figure6/all_targets", fig)  # in tb/summary, as for one target
     write_csv(
         os.path.join(out, "curves.csv"), CURVES_HEADER, [row for s, c in loaded for row in curve_rows(s["target"], c)]
     )

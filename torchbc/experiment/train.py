@@ -47,11 +47,24 @@ full until the shard's runs are all started, so a slow last run no longer holds 
 # batch-independent). runs may grow or shrink: source run i always uses training
 # task first_task + i, so the finished runs are a prefix of any longer training.
 # ray: where batches run never changes a result.
-NOT_RESULTS = ("batch_runs", "runs", "ray")
+# Settings a resume may change: scheduling, the run count (runs are independent) and the
+# autoencoder's streaming settings, which `fit` never reads (design §7.5).
+NOT_RESULTS = (
+    "batch_runs",
+    "runs",
+    "ray",
+    "learners.autoencoder.replay_size",
+    "learners.autoencoder.partial_epochs",
+)
 
 
 result_hash = partial(_result_hash, not_results=NOT_RESULTS)
 """result_hash(cfg): the hash of the settings that determine the results (what a checkpoint must match)."""
+
+
+def default_out(source: str) -> str:
+    """Where `train.py --source S` writes without --out, and where evaluate.py looks for S's learned BCs."""
+    return os.path.join("runs", f"train_{source}")
 
 
 def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
@@ -156,9 +169,9 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     checkpoint and TensorBoard in task order, so the files never depend on it.
     """
     from torch.utils.tensorboard import SummaryWriter
-    from tqdm.auto import tqdm
 
     from torchbc.experiment.distributed import Shard
+    from torchbc.experiment.progress import SearchProgress
 
     seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
     per = SHARD_BATCHES * cfg.batch_runs
@@ -177,15 +190,21 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     ]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
-    bar = tqdm(total=cfg.runs, initial=prog.done, unit="run", desc=f"source runs ({cfg.source})", disable=quiet)
-    bar.set_postfix(successes=prog.successes)
+    bar = SearchProgress(
+        cfg.runs - prog.done,
+        cfg.search.max_evals,
+        f"source runs ({cfg.source})",
+        quiet,
+        runs_before=prog.done,
+        solved_before=prog.successes,
+    )
     finished: dict[int, list] = {}
     taken = 0  # shards taken into prog, in order
     t_last = time.perf_counter()
     try:
-        for shard, results in executor.map(shards):
+        for shard, results in executor.map(shards, progress=bar.callback):
+            bar.shard_done(shard, results)
             finished[shard.index] = [r for _, r in results]
-            bar.update(len(results))
             while taken in finished:
                 results = finished.pop(taken)
                 taken += 1
@@ -206,10 +225,11 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
                     writer.add_scalar("collect/success_rate", succ / step, step)
                 writer.flush()
                 prog.save(checkpoint(cfg, out))
-                bar.set_postfix(successes=prog.successes)
     finally:
         bar.close()
         writer.close()
+    if not quiet:
+        print(bar.summary(), file=sys.stderr)
     return prog
 
 
@@ -228,7 +248,8 @@ def fit_learners(
         t0 = time.perf_counter()
         tb = os.path.join(out, "tb", name)
         # where and how it runs, for the learners that take it (never what it learns)
-        runtime = {"device": str(device), "log_dir": tb, "progress": not quiet}
+        # (a progress bar only on a terminal, like the search's: tqdm's disable=None)
+        runtime = {"device": str(device), "log_dir": tb, "progress": not quiet and sys.stderr.isatty()}
         accepted = entry.cls().get_params()
         runtime = {k: v for k, v in runtime.items() if k in accepted}
         if "log_dir" in runtime:
@@ -243,8 +264,11 @@ def fit_learners(
     return facts
 
 
-def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
-    """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1)."""
+def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
+    """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1).
+
+    Returns their statistics; `images`, if given, receives the figures by name (for TensorBoard).
+    """
     from torchbc.analysis.features import against_greedy_stats, cumulative_weight
     from torchbc.analysis.figures import figure4, figure5
     from torchbc.learners import I2S, XS
@@ -269,10 +293,14 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str) -> dict:
             }
     if "i2s λ=1" not in curves:
         raise UsageError("every I2S weight is zero (initial and successful behaviours are identical); nothing to learn")
-    fig = figure4(curves, top=500)
-    write_atomic(os.path.join(out, "figure4.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-    fig = figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {cfg.source}")
-    write_atomic(os.path.join(out, "figure5.png"), lambda f: save_figure(fig, f, "png"), binary=True)
+    figs = {
+        "figure4": figure4(curves, top=500),
+        "figure5": figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {cfg.source}"),
+    }
+    for name, fig in figs.items():
+        write_atomic(os.path.join(out, f"{name}.png"), lambda f, fig=fig: save_figure(fig, f, "png"), binary=True)
+    if images is not None:
+        images.update(figs)
     greedy = {k: against_greedy_stats(curves[k], n_sensors) for k in ("i2s λ=1", "i2s λ=8") if k in curves}
     return {"figure4": stats, "figure5_against_greedy": greedy}
 
@@ -283,6 +311,35 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
     m = float(np.mean(values))
     se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
     return m, se
+
+
+def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out: str) -> None:
+    """tb/summary: Figures 4 and 5 as images, and the settings with the headline results as hparams.
+
+    Written whole at the end (a resumed training rewrites it), like the figures.
+    """
+    from torch.utils.tensorboard import SummaryWriter
+
+    from torchbc.experiment.tblog import add_figure, add_hparams
+
+    tb = os.path.join(out, "tb", "summary")
+    shutil.rmtree(tb, ignore_errors=True)
+    writer = SummaryWriter(tb)
+    try:
+        for name, fig in images.items():
+            add_figure(writer, f"figures/{name}", fig)
+        metrics = {
+            "result/success_rate": summary["success_rate"],
+            "result/successful_runs": summary["successful_runs"],
+            "result/size_S": summary["size_S"],
+            "result/mean_evaluations_solved": summary["mean_evaluations_solved"],
+        }
+        for name, facts in summary["learners"].items():
+            if isinstance(facts.get("final_loss"), (int, float)):
+                metrics[f"result/{name}_final_loss"] = facts["final_loss"]
+        add_hparams(writer, {"command": "train", **to_dict(cfg)}, metrics)
+    finally:
+        writer.close()
 
 
 def write_results(
@@ -297,7 +354,8 @@ def write_results(
     t0 = time.perf_counter()
     x, y = data.spirit(), data.success.astype(np.int64)
     learners = fit_learners(cfg, data, x, y, out, device, quiet)
-    figs = make_figures(cfg, x, y, out)
+    images: dict = {}
+    figs = make_figures(cfg, x, y, out, images)
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))
     write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER, [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
@@ -344,6 +402,7 @@ def write_results(
             SUMMARY,
         ],
     }
+    write_tensorboard_summary(cfg, summary, images, out)
     write_json(os.path.join(out, SUMMARY), summary)  # last: its presence marks a finished training
     checkpoint(cfg, out).remove()
     return summary
