@@ -573,3 +573,25 @@ def test_repeated_kills_during_an_evaluation_lose_and_repeat_nothing(tmp_path: P
     assert rows(out / "per_task.csv") == want
     assert all(len(v) == 101 for v in tb_scalars(out / "tb").values())
     assert not list(out.rglob("*.tmp"))
+
+
+def test_a_resume_refuses_bcs_that_changed_since(tmp_path: Path, bcs) -> None:
+    """An evaluation's results depend on its BC files' contents, not only their paths: after the training
+    folder's I2S is rewritten (as `train.py --resume --runs N` would), extending the evaluation is refused."""
+    from torchbc.learners import load_learner
+    from torchbc.learners.store import save_learner
+
+    folder = tmp_path / "bcs"
+    shutil.copytree(bcs["simple"], folder)
+    args = ("--target", "simple", "--bcs", str(folder), "--tasks", "2", "--max-evals", "300")
+    r = script("evaluate.py", *args, "--methods", "fitness,ns_spirit_i2s", "--out", "out", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    recorded = json.loads((tmp_path / "out" / "summary.json").read_text())["bc_files"]
+    assert str(folder / "bcs" / "i2s.safetensors") in recorded
+    est = load_learner(folder / "bcs" / "i2s.safetensors")
+    est.set_params(lam=1.0)
+    est.weights_ = est.weights_ * 0.5  # other weights in the same place
+    save_learner(est, folder / "bcs" / "i2s.safetensors")
+    r = script("evaluate.py", "--out", "out", "--resume", "--tasks", "3", "--quiet", cwd=tmp_path)
+    assert r.returncode != 0 and "was evaluated with other learned BCs" in r.stderr and "i2s.safetensors" in r.stderr
+    assert len(rows(tmp_path / "out" / "per_task.csv")) == 4  # nothing added

@@ -218,9 +218,40 @@ result_hash = partial(_result_hash, not_results=NOT_RESULTS)
 """result_hash(cfg): the hash of the settings that determine the results (what a checkpoint must match)."""
 
 
+def bc_files(cfg: EvalConfig) -> dict[str, str]:
+    """sha256 of every learned-BC file the evaluation reads, by path: what its results depend on
+    beyond its settings (a training extended with --resume --runs writes new BCs into the same folder)."""
+    import hashlib
+
+    out = {}
+    for folder in cfg.bcs:
+        for name in sorted(LEARNERS):
+            f = os.path.join(folder, "bcs", f"{name}.safetensors")
+            if os.path.isfile(f):
+                with open(f, "rb") as fh:
+                    out[f] = hashlib.sha256(fh.read()).hexdigest()
+    return out
+
+
+def check_bc_files(saved: "dict | None", cfg: EvalConfig, out: str) -> None:
+    """UsageError if a BC file an evaluation used has changed since (None: an older summary without the record)."""
+    if not saved:
+        return
+    now = bc_files(cfg)
+    changed = sorted(f for f in set(saved) | set(now) if saved.get(f) != now.get(f))
+    if changed:
+        raise UsageError(
+            f"--resume: {out!r} was evaluated with other learned BCs: {changed[0]!r} has changed since "
+            "(was its training extended?); evaluate into a new --out folder"
+        )
+
+
 def checkpoint(cfg: EvalConfig, out: str) -> Checkpoint:
-    """The checkpoint of the evaluate in folder `out`."""
-    return Checkpoint(os.path.join(out, CHECKPOINT), "evaluate", result_hash(cfg))
+    """The checkpoint of the evaluate in folder `out` (its hash covers the settings and the BC files' contents)."""
+    import hashlib
+
+    h = hashlib.sha256(json.dumps([result_hash(cfg), bc_files(cfg)], sort_keys=True).encode()).hexdigest()
+    return Checkpoint(os.path.join(out, CHECKPOINT), "evaluate", h)
 
 
 # ----------------------------------------------------------------------------- running
@@ -233,6 +264,7 @@ class Results:
         self.cfg = cfg
         self.rows: dict[tuple[str, str, int], tuple[bool, int]] = {}
         self.elapsed = 0.0
+        self.bc_files: "dict | None" = None  # from a finished summary: the BC files its results used
 
     def save(self, ckpt: Checkpoint) -> None:
         keys = list(self.rows)
@@ -259,6 +291,7 @@ class Results:
             with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
                 s = json.load(f)
             res.elapsed = float(s.get("search_s", 0.0))  # a combined summary has no total: extend from 0
+            res.bc_files = s.get("bc_files")
         except (OSError, ValueError, TypeError, AttributeError):
             pass
         return res
@@ -371,6 +404,7 @@ def run_evaluation(
         write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # tasks may have changed
     elif resume and os.path.isfile(os.path.join(out, SUMMARY)):
         res = Results.from_outputs(cfg, out)
+        check_bc_files(res.bc_files, cfg, out)
         seeds = TEST.seeds(cfg.first_test, cfg.tasks)
         if (
             all((t, m.label, s) in res.rows for t, ms in plans.items() for m in ms for s in seeds)
@@ -391,7 +425,7 @@ def run_evaluation(
             )
     log(executor, quiet)
     run_all(cfg, plans, res, out, executor, quiet)
-    summary = write_outputs(cfg, plans, res, out, device, result_hash(cfg), executor.description)
+    summary = write_outputs(cfg, plans, res, out, device, result_hash(cfg), executor.description, bc_files(cfg))
     ckpt.remove()
     print(table_markdown([summary] if "methods" in summary else summary["targets"]), end="")
     return 0

@@ -129,6 +129,7 @@ def write_outputs(
     device: Any,
     result_hash: str,
     ran_on: str = "this process",
+    bc_files: "dict[str, str] | None" = None,
 ) -> dict:
     """Per-target outputs (in --out for one target, --out/<target>/ for several), then the combined ones."""
     single = len(cfg.targets) == 1
@@ -137,6 +138,7 @@ def write_outputs(
         "version": 1,
         "settings": to_dict(cfg),
         "result_hash": result_hash,
+        "bc_files": bc_files or {},
         "search_s": round(res.elapsed, 2),
         "device": str(device),
         "ran_on": ran_on,
@@ -245,6 +247,7 @@ def combine(folders: list[str], out: str) -> dict:
         "version": 1,
         "targets": summaries,
         "folders": [os.path.relpath(f, out) for f in folders],
+        "bc_files": {f: h for s in summaries for f, h in (s.get("bc_files") or {}).items()},
     }
     write_json(os.path.join(out, SUMMARY), summary)
     return summary
