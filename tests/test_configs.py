@@ -69,6 +69,15 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     # a second run finds every step finished and only recombines
     assert main(argv) == 0
     capsys.readouterr()
+    # with more tasks it extends the evaluations (keeping their rows) and leaves the trainings as they are
+    before = (out / "simple" / "per_task.csv").read_text().splitlines()
+    train_before = (out / "train_complex" / "summary.json").read_text()
+    assert main([*argv[:2], "3", *argv[3:]]) == 0
+    assert json.loads((out / "simple" / "summary.json").read_text())["tasks"] == 3
+    after = (out / "simple" / "per_task.csv").read_text().splitlines()
+    assert set(before) <= set(after) and len(after) - 1 == 3 * (len(before) - 1) // 2
+    assert (out / "train_complex" / "summary.json").read_text() == train_before
+    capsys.readouterr()
     assert main(["run", "--tasks", "0", "--out", str(tmp_path / "q")]) == 2
     assert "--tasks=0 is out of range" in capsys.readouterr().err
 

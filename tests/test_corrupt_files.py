@@ -182,7 +182,7 @@ def _resume(out: Path, *flags: str, capsys) -> subprocess.CompletedProcess:
         return run_here(main, "--out", str(out), "--resume", *flags, cwd=out.parent, capsys=capsys)
     finally:
         while len(_held) > n:
-            _held.pop().close()
+            _held.popitem()[1].close()
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "other-settings"])

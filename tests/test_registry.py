@@ -126,7 +126,7 @@ def test_a_learner_defined_outside_the_package_trains_and_evaluates(tmp_path: Pa
         )
     finally:
         while len(_held) > held:
-            _held.pop().close()
+            _held.popitem()[1].close()
     with open(tmp_path / "e" / "per_task.csv") as f:
         rows = list(csv.DictReader(f))
     assert sorted({r["method"] for r in rows}) == ["fitness", "ns_visits"] and len(rows) == 4

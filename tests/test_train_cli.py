@@ -379,12 +379,12 @@ def test_two_runs_never_share_an_output_folder(tmp_path: Path, capsys) -> None:
         r = run_script("train.py", "--out", "busy", "--resume", cwd=tmp_path)
         one_line_error(r, "--out 'busy' is in use by another torchbc run")
     finally:
-        _held.pop().close()
+        _held.popitem()[1].close()
     # a folder holding only a stale lock file counts as empty
     (tmp_path / "stale").mkdir()
     (tmp_path / "stale" / ".lock").write_text("")
     prepare_out(str(tmp_path / "stale"), resume=False, marker="config.toml")
-    _held.pop().close()
+    _held.popitem()[1].close()
 
 
 @pytest.mark.slow  # CI runs the three fixed kill points above; this adds kills at random moments

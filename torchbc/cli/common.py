@@ -146,13 +146,17 @@ def _remove_stale_temporaries(path: str) -> None:
 
 
 LOCK = ".lock"
-_held: list = []  # open lock files: released when the process ends, however it ends
+_held: dict = {}  # folder -> its open lock file: released when the process ends, however it ends
 
 
 def _lock(path: str) -> None:
-    """Take an exclusive lock on the folder, so two runs never write into one --out at once."""
+    """Take an exclusive lock on the folder, so two runs never write into one --out at once
+    (a folder this process has locked before stays locked by it: a later step may reuse it)."""
     import fcntl
 
+    key = os.path.realpath(path)
+    if key in _held:
+        return
     f = open(os.path.join(path, LOCK), "a+")
     try:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -161,7 +165,7 @@ def _lock(path: str) -> None:
         raise UsageError(
             f"--out {path!r} is in use by another torchbc run; wait for it or use another folder"
         ) from None
-    _held.append(f)
+    _held[key] = f
 
 
 def versions() -> dict:

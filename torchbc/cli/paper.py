@@ -22,6 +22,7 @@ import sys
 from torchbc.cli.common import Parser, run_main
 from torchbc.errors import UsageError, check_int_range
 from torchbc.experiment.methods import PAPER_SOURCES
+from torchbc.sensors import GOAL_FRAMES
 
 # The paper's source-run counts: ~10,300 successes on Complex (20,649 behaviours);
 # for the forest sources the paper gives only the behaviours gathered (see configs/).
@@ -29,12 +30,36 @@ PAPER_TRAIN_RUNS = {"complex": 11_000, "simple_forest": 2_000, "simple_open_fore
 TARGETS = tuple(PAPER_SOURCES)
 
 
-def _step(main, folder: str, fresh: list[str], args) -> None:
-    """Run one train/evaluate step: skip it if finished, resume it if started, else start it."""
+def _finished_size(folder: str, key: str) -> "int | None":
+    """`key` ("tasks", "runs") of a finished step's summary.json, or None if it is not finished."""
+    import json
+
+    try:
+        with open(os.path.join(folder, "summary.json"), encoding="utf-8") as f:
+            return int(json.load(f)[key])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError):
+        raise UsageError(f"{folder!r}: summary.json is unreadable; remove the folder to redo that step") from None
+
+
+def _step(main, folder: str, fresh: list[str], args, extend: "tuple[str, int] | None" = None) -> None:
+    """Run one train/evaluate step: skip it if finished, resume it if started, else start it.
+
+    extend: ("--tasks", N) for an evaluation: a finished one with fewer tasks is extended to N
+    (test task i is always the same, so nothing is redone). Trainings are never extended here:
+    new runs would change the BCs that finished evaluations used.
+    """
     if os.path.isfile(os.path.join(folder, "summary.json")):
-        return
+        if extend is None:
+            if "--runs" in fresh and _finished_size(folder, "runs") != int(fresh[fresh.index("--runs") + 1]):
+                print(f"{folder}: kept as it is (extending a training would change its BCs)", file=sys.stderr)
+            return
+        if _finished_size(folder, extend[0].lstrip("-")) >= extend[1]:
+            return
     resume = os.path.isfile(os.path.join(folder, "config.toml"))
     argv = ["--out", folder, "--resume"] if resume else [*fresh, "--out", folder]
+    argv += [extend[0], str(extend[1])] if extend and resume else []
     argv += ["--quiet"] if args.quiet else []
     argv += ["--threads", str(args.threads)] if args.threads else []
     argv += ["--ray", args.ray] if args.ray else []
@@ -54,12 +79,19 @@ def run(args) -> int:
         if t not in PAPER_SOURCES:
             raise UsageError(f"unknown target {t!r}; allowed: {', '.join(TARGETS)}")
     sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_TRAIN_RUNS).index)
+    dnn = []  # the DNN and sensor settings every step starts with (a resumed step keeps its own)
+    for flag, value in (
+        ("--init-weight", args.init_weight),
+        ("--mutation-order", args.mutation_order),
+        ("--goal-frame", args.goal_frame),
+    ):
+        dnn += [flag, str(value)] if value is not None else []
     bcs = {}
     for src in sources:
         runs = args.train_runs or PAPER_TRAIN_RUNS[src]
         check_int_range("--train-runs", runs, 1, None)
         bcs[src] = os.path.join(args.out, f"train_{src}")
-        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device], args)
+        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device, *dnn], args)
     folders = []
     for t in targets:
         folder = os.path.join(args.out, t)
@@ -74,10 +106,11 @@ def run(args) -> int:
             str(args.tasks),
             "--device",
             args.device,
+            *dnn,
         ]
         if args.max_evals:
             fresh += ["--max-evals", str(args.max_evals)]
-        _step(evaluate_main, folder, fresh, args)
+        _step(evaluate_main, folder, fresh, args, extend=("--tasks", args.tasks))
         folders.append(folder)
     combine(folders, args.out)
     print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
@@ -88,7 +121,12 @@ def build_parser() -> Parser:
     p = Parser(prog="python -m torchbc.cli.paper", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train on the sources and evaluate the six targets")
-    r.add_argument("--tasks", type=int, default=200, help="test tasks per target (the paper used 5,000; default 200)")
+    r.add_argument(
+        "--tasks",
+        type=int,
+        default=200,
+        help="test tasks per target (the paper used 5,000; default 200); run again with more to extend",
+    )
     r.add_argument(
         "--train-runs", type=int, help="source runs per source (default the paper's: 11,000 complex, 2,000 forests)"
     )
@@ -96,6 +134,9 @@ def build_parser() -> Parser:
     r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
     r.add_argument("--out", default="runs/paper", help="experiment folder (default runs/paper); rerun to continue")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
+    r.add_argument("--init-weight", type=float, help="DNN initial weight range [-W, W] (see train.py --help)")
+    r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see train.py --help")
+    r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see train.py --help)")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
     r.add_argument(
         "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)"
