@@ -50,7 +50,7 @@ def test_a_kill_in_the_middle_of_a_write_leaves_the_old_file(tmp_path: Path) -> 
     # the half-written temporary is clutter a resume removes (it is never read)
     (tmp_path / "config.toml").write_text("")
     prepare_out(str(tmp_path), resume=True, marker="config.toml")
-    _held.pop().close()
+    _held.popitem()[1].close()
     assert not list(tmp_path.glob("*.tmp"))
 
 

@@ -76,7 +76,7 @@ def cli(main, *args: str, cwd: Path) -> subprocess.CompletedProcess:
     finally:
         os.chdir(old)
         while len(_held) > held:
-            _held.pop().close()
+            _held.popitem()[1].close()
     return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
