@@ -461,15 +461,7 @@ class StreamState:
                 raise ValueError("columns of different lengths")
             for m, i, s, e in zip(*cols):
                 st.rows[(str(m), int(i))] = (bool(s), int(e))
-            st.parts = [
-                BehaviourSet(
-                    cfg.target,
-                    z["states"].astype(np.int32),
-                    z["actions"].astype(np.int8),
-                    z["success"].astype(bool),
-                    z["task_seed"].astype(np.int64),
-                )
-            ]
+            st.parts = [BehaviourSet.from_arrays(cfg.target, z)]
             st.fed = int(header["fed"])
             st.history = [dict(h) for h in header["history"]]
             st.start = header.get("start")

@@ -143,15 +143,7 @@ class Progress:
         try:
             prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"]]
             prog.elapsed = float(header.get("elapsed_s", 0.0))
-            prog.parts = [
-                BehaviourSet(
-                    cfg.source,
-                    z["states"].astype(np.int32),
-                    z["actions"].astype(np.int8),
-                    z["success"].astype(bool),
-                    z["task_seed"].astype(np.int64),
-                )
-            ]
+            prog.parts = [BehaviourSet.from_arrays(cfg.source, z)]
         except (UsageError, ValueError, TypeError, IndexError) as e:
             raise ckpt.damaged(type(e).__name__) from None
         if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:

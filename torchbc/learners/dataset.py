@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +77,17 @@ class BehaviourSet:
     @property
     def n_success(self) -> int:
         return int(self.success.sum())
+
+    @classmethod
+    def from_arrays(cls, domain: str, z: "Mapping[str, np.ndarray]") -> "BehaviourSet":
+        """The set held in a checkpoint's arrays `z` (states, actions, success, task_seed), in its dtypes."""
+        return cls(
+            domain,
+            z["states"].astype(np.int32),
+            z["actions"].astype(np.int8),
+            z["success"].astype(bool),
+            z["task_seed"].astype(np.int64),
+        )
 
     @classmethod
     def from_runs(cls, domain: str, results: Sequence[RunResult]) -> "BehaviourSet":
