@@ -233,11 +233,12 @@ def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any
         executor.close()
 
 
-def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) -> None:
+def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ray: bool = True) -> None:
     """The flags every run command has: --out, --config, --device, --resume, --ray, --threads, --quiet.
 
     out: how the command picks --out when none is given (for --help; the command fills it in:
-    `args.out` is None then); what: what --resume continues ("training", "evaluation").
+    `args.out` is None then); what: what --resume continues ("training", "evaluation");
+    ray: whether the command can run on Ray (--ray).
     """
     p.add_argument("--out", default=None, help=f"output folder; must be new or empty unless --resume (default {out})")
     p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
@@ -247,7 +248,8 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str) ->
     p.add_argument(
         "--resume", action="store_true", help=f"continue the interrupted {what} in --out with its saved settings"
     )
-    add_ray_flag(p, cls)
+    if ray:
+        add_ray_flag(p, cls)
     add_setting(
         p,
         "--goal-frame",

@@ -17,6 +17,9 @@ of one method with every run in the batch from the start.
 `run_jobs(..., progress=f)` calls `f(Step(...))` once per generation with what
 that generation did (evaluations, runs ended and solved, budget left unspent);
 it only reads counters, so results are the same with and without it.
+`run_jobs(..., observe=f)` calls `f(Generation(...))` once per method and
+generation, after `tell` and before the ended runs leave: what diagnostics
+read (`torchbc.experiment.diagnose`). It must not modify what it is given.
 """
 
 from __future__ import annotations
@@ -82,6 +85,32 @@ class Step:
         )
 
 
+@dataclass(frozen=True)
+class Generation:
+    """One method's generation, as an observer of `run_jobs` sees it (read-only).
+
+    group: the method (a key of run_jobs' `methods`); keys: the job key of each run,
+    in batch order (R runs); episodes: their [R·P] episodes, run-major; fitness:
+    float32 [R, P]; features: the BC's [R, P, D] (None without a BC); search: the
+    method's Search after `tell` (its `scores`, `draws`, `archive`, `config`);
+    bc, ctx: the BC and its context for these runs; world: the batch's World;
+    tasks: int64 [R], each run's task in `world`; ended: batch positions of the
+    runs that end with this generation.
+    """
+
+    group: Hashable
+    keys: list
+    episodes: Episodes
+    fitness: torch.Tensor
+    features: "torch.Tensor | None"
+    search: Search
+    bc: "BC | None"
+    ctx: Any
+    world: World
+    tasks: torch.Tensor
+    ended: list
+
+
 def _rows(episodes: Episodes, lo: int, hi: int) -> Episodes:
     """Episodes lo .. hi − 1 of a batch."""
     return Episodes(**{f.name: getattr(episodes, f.name)[lo:hi] for f in fields(Episodes)})
@@ -116,13 +145,15 @@ def run_jobs(
     device: "str | torch.device" = "cpu",
     mazes: "Sequence[Maze] | None" = None,
     progress: "Callable[[Step], None] | None" = None,
+    observe: "Callable[[Generation], None] | None" = None,
 ) -> dict[Hashable, RunResult]:
     """Every job's run, at most `slots` at once, refilling the batch from the queue in job order.
 
     methods: group → (scorer name, BC or BC name or None); jobs: in the order they
     start; mazes: the tasks of the jobs' distinct task seeds in order of first
     appearance, if already generated; progress: called once per generation with
-    its `Step` (it sees counters only, so it never changes a result). Returns
+    its `Step` (it sees counters only, so it never changes a result); observe: called
+    once per method and generation with its `Generation` (read-only). Returns
     {job key: RunResult}.
     """
     cfg = config or SearchConfig()
@@ -185,7 +216,8 @@ def run_jobs(
 
     refill()
     while any(g.n_runs for g in groups.values()):
-        active = [g for g in groups.values() if g.n_runs]
+        named = [(k, g) for k, g in groups.items() if g.n_runs]
+        active = [g for _, g in named]
         genomes = Genomes.cat([g.search.ask() for g in active])
         agent_task = torch.cat([g.tasks.repeat_interleave(p) for g in active])
         episodes = rollout(world, agent_task, DNNPolicy(dnn, genomes, world, agent_task), cfg.max_steps)
@@ -193,12 +225,16 @@ def run_jobs(
         lo = 0
         evals_before = sum(g.search.evaluations for g in active)
         finished: list[RunResult] = []
-        for g in active:
+        for name, g in named:
             n = g.n_runs
             ep = _rows(episodes, lo, lo + n * p)
             features = g.bc.features(ep, g.ctx, n) if g.bc is not None else None
-            ended = g.search.tell(ep, fitness[lo : lo + n * p].view(n, p), features)
+            fit = fitness[lo : lo + n * p].view(n, p)
+            ended = g.search.tell(ep, fit, features)
             lo += n * p
+            if observe is not None:
+                keys = list(g.search.keys_now)
+                observe(Generation(name, keys, ep, fit, features, g.search, g.bc, g.ctx, world, g.tasks, ended))
             if ended:
                 gone = set(ended)
                 keep = [j for j in range(n) if j not in gone]

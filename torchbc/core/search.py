@@ -171,6 +171,9 @@ class Search:
         parents: int64 [R, n_parents], the indices selected in the last `tell`;
             child c of run r (in the next `ask`) is a mutant of parents[r, c // children_per_parent].
         results: {key: RunResult} of every run that has ended.
+        scores: float32 [R, P], the scores the last `tell` selected parents by (for observers).
+        draws: (u_add, u_slot) of the last `tell`, the archive's uniforms [R, P] each (for
+            observers that shadow the archive; never read back by the search).
         evaluations: the evaluations counted by every `tell` so far, over all runs
             (within each run's budget; for progress displays, never read by the search).
     """
@@ -188,6 +191,8 @@ class Search:
     parents: "torch.Tensor | None" = field(init=False, default=None)
     results: dict = field(init=False, default_factory=dict)
     evaluations: int = field(init=False, default=0)
+    scores: "torch.Tensor | None" = field(init=False, default=None)
+    draws: "tuple[torch.Tensor, torch.Tensor] | None" = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         self.scorer = get_scorer(self.scorer)
@@ -209,6 +214,11 @@ class Search:
     @property
     def n_runs(self) -> int:
         return len(self._runs)
+
+    @property
+    def evaluations_now(self) -> list[int]:
+        """The evaluations each run in the state has counted so far, in batch order."""
+        return [r.evals for r in self._runs]
 
     @property
     def keys_now(self) -> list[Hashable]:
@@ -325,6 +335,7 @@ class Search:
         if self.scorer.needs_bc:
             self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
         self.parents = select_parents(scores, cfg.n_parents)
+        self.scores, self.draws = scores, (u_add, u_slot)
         self._u_scalar = self._rand.rand(p, N_SCALAR_DRAWS)
         self._pending = [True] * r
         self._ended = ended
@@ -358,5 +369,6 @@ class Search:
             self.parents = self.parents[idx]
         if self._u_scalar is not None:
             self._u_scalar = self._u_scalar[idx]
+        self.scores = self.draws = None  # they described the runs before the selection
         self._pending = [self._pending[j] for j in keep]
         self._ended = [keep.index(j) for j in self._ended if j in keep]
