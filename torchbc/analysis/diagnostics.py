@@ -1,4 +1,4 @@
-"""BC diagnostics (design §9): measures of whether a BC is any good, from the populations a search sees.
+"""BC diagnostics (design §12): measures of whether a BC is any good, from the populations a search sees.
 
 Everything here is a pure function of tensors, batched over runs (R runs of P
 individuals), with no randomness: the search driver that feeds them is

@@ -1,4 +1,4 @@
-"""The pipeline behind `python -m torchbc.diagnose` (design §9): short searches that say whether a BC is any good.
+"""The pipeline behind `python -m torchbc.diagnose` (design §12): short searches that say whether a BC is any good.
 
 Every method evaluate.py would run on a target (the same BC folders, the same
 pairing, the same labels) runs on held-out test tasks with a short budget, and a
@@ -284,13 +284,50 @@ def reference_solved(folder: str, target: str) -> dict[str, float]:
     )
 
 
+def mean_rho_test(pairs_by_target: list[list[tuple[float, float]]], n_perm: int = 20_000, seed: int = 0) -> dict:
+    """The mean over targets of Spearman's rho and its two-sided permutation p-value.
+
+    pairs_by_target: per target, (diagnostic, reference) of each method. Under the
+    null the reference ranking is unrelated to the diagnostic: each target's
+    reference values are shuffled among its methods, independently per target,
+    `n_perm` times (a fixed seed: the same p-value every time).
+    """
+    from torchbc.analysis.diagnostics import average_ranks
+
+    usable = [p for p in pairs_by_target if len(p) >= 3]
+    if not usable:
+        return {"mean_rho": None, "p_value": None, "targets": 0}
+    g = torch.Generator().manual_seed(seed)
+    obs, null = [], torch.zeros(n_perm, dtype=torch.float64)
+    for pairs in usable:
+        a = average_ranks(torch.tensor([[x for x, _ in pairs]], dtype=torch.float64))[0]
+        b = average_ranks(torch.tensor([[y for _, y in pairs]], dtype=torch.float64))[0]
+        a, b = a - a.mean(), b - b.mean()
+        den = float(a.norm() * b.norm())
+        if den == 0:
+            continue
+        obs.append(float(a @ b) / den)
+        perm = torch.argsort(torch.rand(n_perm, len(pairs), generator=g), dim=1)
+        null += (b[perm] @ a) / den
+    if not obs:
+        return {"mean_rho": None, "p_value": None, "targets": 0}
+    null /= len(obs)
+    mean = float(np.mean(obs))
+    p = (1 + int((null.abs() >= abs(mean) - 1e-12).sum())) / (1 + n_perm)
+    return {"mean_rho": mean, "p_value": p, "targets": len(obs)}
+
+
+def _pairs(methods: dict, reference: dict[str, float], metric: str) -> list[tuple[float, float]]:
+    labels = [m for m in methods if methods[m]["method"] != "fitness" and m in reference]
+    pairs = [(methods[label][metric]["mean"], reference[label]) for label in labels]
+    return [(a, b) for a, b in pairs if a is not None]
+
+
 def rank_correlations(methods: dict, reference: dict[str, float]) -> dict:
     """{metric: {"rho": Spearman over the BC methods, "n": methods}} of each diagnostic against the reference."""
-    labels = [m for m in methods if methods[m]["method"] != "fitness" and m in reference]
     out = {}
     for m, _, _ in METRICS:
-        pairs = [(methods[label][m]["mean"], reference[label]) for label in labels]
-        pairs = [(a, b) for a, b in pairs if a is not None]
+        pairs = _pairs(methods, reference, m)
         rho = spearman([a for a, _ in pairs], [b for _, b in pairs]) if len(pairs) >= 3 else float("nan")
         out[m] = {"rho": _num(rho), "n": len(pairs)}
     return out
@@ -487,19 +524,18 @@ def correlation_figure(correlations: dict) -> Any:
     return fig
 
 
-def correlation_markdown(correlations: dict) -> str:
-    """The rank-correlation table (rows: diagnostics; columns: targets and their mean)."""
+def correlation_markdown(correlations: dict, overall: "dict | None" = None) -> str:
+    """The rank-correlation table (rows: diagnostics; columns: targets, their mean and its permutation p-value)."""
     targets = list(correlations)
-    lines = ["| diagnostic | " + " | ".join(targets) + " | mean |", "|---" * (len(targets) + 2) + "|"]
+    lines = ["| diagnostic | " + " | ".join(targets) + " | mean | p |", "|---" * (len(targets) + 3) + "|"]
     for m, _, _ in METRICS:
         vals = [correlations[t][m]["rho"] for t in targets]
         fin = [v for v in vals if v is not None]
         cells = [f"{v:+.2f}" if v is not None else "–" for v in vals]
-        lines.append(
-            f"| {m} | " + " | ".join(cells) + f" | {np.mean(fin):+.2f} |"
-            if fin
-            else f"| {m} | " + " | ".join(cells) + " | – |"
-        )
+        mean = f"{np.mean(fin):+.2f}" if fin else "–"
+        p = (overall or {}).get(m, {}).get("p_value")
+        pv = f"{p:.3g}" if p is not None else "–"
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {mean} | {pv} |")
     return "\n".join(lines) + "\n"
 
 
@@ -536,16 +572,20 @@ def run_diagnosis(
         summaries[target] = write_target(
             cfg, target, tables, col, folder, {**extra, "search_s": time.perf_counter() - t0}
         )
-    corr = {}
+    corr, overall = {}, {}
     if reference:
+        refs = {t: reference_solved(reference, t) for t in summaries}
         for target, s in summaries.items():
-            corr[target] = rank_correlations(s["methods"], reference_solved(reference, target))
+            corr[target] = rank_correlations(s["methods"], refs[target])
+        for m, _, _ in METRICS:
+            overall[m] = mean_rho_test([_pairs(s["methods"], refs[t], m) for t, s in summaries.items()])
     summary = {
         "format": "torchbc.diagnose",
         "version": 1,
         "targets": list(summaries),
         "reference": reference or None,
         "rank_correlations": corr,
+        "rank_correlation_over_targets": overall,
         "methods": {t: s["methods"] for t, s in summaries.items()},
         **extra,
     }
@@ -554,7 +594,7 @@ def run_diagnosis(
 
         fig = correlation_figure(corr)
         write_atomic(os.path.join(out, "rank_correlation.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-        write_atomic(os.path.join(out, "rank_correlation.md"), lambda f: f.write(correlation_markdown(corr)))
+        write_atomic(os.path.join(out, "rank_correlation.md"), lambda f: f.write(correlation_markdown(corr, overall)))
     write_json(os.path.join(out, SUMMARY), summary)
     return summary
 
@@ -577,7 +617,9 @@ def summary_text(summary: dict) -> str:
             lines.append(f"  {label:<34} " + "  ".join("    –" if v is None else f"{v:7.3f}" for v in vals))
     if summary.get("rank_correlations"):
         lines.append("Spearman over BCs against " + str(summary["reference"]) + ":")
-        lines.append(correlation_markdown(summary["rank_correlations"]).rstrip())
+        lines.append(
+            correlation_markdown(summary["rank_correlations"], summary.get("rank_correlation_over_targets")).rstrip()
+        )
     return "\n".join(lines) + "\n"
 
 
