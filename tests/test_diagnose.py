@@ -215,7 +215,7 @@ def test_diagnose_writes_every_output(diagnosed: Path) -> None:
     assert "| diagnostic |" in (diagnosed / "rank_correlation.md").read_text()
     for t in TARGETS:
         f = diagnosed / t
-        for png in ("coverage.png", "coverage_maps.png", "diagnostics.png"):
+        for png in ("coverage.png", "coverage_maps.png", "diagnostics.png", "per_generation.png"):
             assert (f / png).read_bytes()[:8] == PNG_MAGIC
         s = json.loads((f / "summary.json").read_text())
         labels = list(s["methods"])

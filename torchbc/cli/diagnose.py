@@ -30,8 +30,10 @@ def build_parser() -> common.Parser:
         prog="python -m torchbc.diagnose",
         description=__doc__.split("\n\n")[0],
         epilog="Outputs in --out: <target>/ (per_task.csv, per_generation.csv, coverage.csv, coverage.png, "
-        "coverage_maps.png, diagnostics.png, summary.json, tb/) per target; summary.json over all, and with "
-        "--reference rank_correlation.md and rank_correlation.png. Methods: " + ", ".join(method_names()) + ". "
+        "coverage_maps.png, diagnostics.png, per_generation.png, summary.json, tb/) per target; summary.json over "
+        "all, and with --reference rank_correlation.md and rank_correlation.png. Methods: "
+        + ", ".join(method_names())
+        + ". "
         "Domains: " + ", ".join(DOMAINS) + ".",
     )
     common.add_setting(p, "--target", DiagnoseConfig, "targets", "target domain(s) (default simple_open)")

@@ -351,6 +351,7 @@ def write_target(cfg: DiagnoseConfig, target: str, tables: dict, col: Collector,
         "coverage": coverage_figure(target, tables),
         "coverage_maps": coverage_maps(cfg, target, col, list(tables["methods"])),
         "diagnostics": diagnostics_figure(target, tables["methods"]),
+        "per_generation": per_generation_figure(target, tables["per_gen"]),
     }
     for name, fig in figs.items():
         write_atomic(os.path.join(folder, f"{name}.png"), lambda f, fig=fig: save_figure(fig, f, "png"), binary=True)
@@ -470,6 +471,28 @@ def coverage_maps(cfg: DiagnoseConfig, target: str, col: Collector, labels: list
     fig.suptitle(
         f"{target}, test task {TEST.start + cfg.first_test + MAP_TASK}: final cells of every evaluation", fontsize=9
     )
+    fig.tight_layout()
+    return fig
+
+
+def per_generation_figure(target: str, per_gen: list[tuple]) -> Any:
+    """Neighbourhood preservation (solid; chance dotted) and novelty ↔ progress against the generation."""
+    fig = _plt_figure(11, 4.0)
+    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    by: dict[str, list] = {}
+    for label, gen, _, nb, ch, pr in per_gen:
+        by.setdefault(label, []).append((gen, *(float(v) if v != "" else np.nan for v in (nb, ch, pr))))
+    for label, pts in by.items():
+        a = np.array(pts, dtype=np.float64)
+        (line,) = ax1.plot(a[:, 0], a[:, 1], label=label)
+        ax1.plot(a[:, 0], a[:, 2], ls=":", color=line.get_color())
+        ax2.plot(a[:, 0], a[:, 3], label=label)
+    ax1.set_title(f"{target}: neighbourhood preservation (dotted: chance)", fontsize=9)
+    ax2.set_title(f"{target}: Spearman(novelty, fitness)", fontsize=9)
+    for ax in (ax1, ax2):
+        ax.set_xlabel("generation")
+    ax2.axhline(0, color="grey", lw=0.5)
+    ax2.legend(fontsize=6)
     fig.tight_layout()
     return fig
 
