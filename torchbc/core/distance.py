@@ -50,9 +50,13 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         for j in range(a.shape[2]):  # one [R, n, m] difference per feature
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
         return d2.sqrt_()
-    ah, bh = a.to(dtype), b.to(dtype)
+    ah = a.to(dtype)
     aa = ah.square().sum(-1)
-    bb = bh.square().sum(-1)
+    if b is a:  # a population against itself (novelty's first call): the same values, computed once
+        bh, bb = ah, aa
+    else:
+        bh = b.to(dtype)
+        bb = bh.square().sum(-1)
     d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
 
@@ -68,5 +72,7 @@ def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = PAD_ACTI
     _check_pair(a, b)
     agree = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     for k in range(n_symbols):
-        agree.baddbmm_((a == k).to(torch.float32), (b == k).to(torch.float32).transpose(1, 2))
+        ak = (a == k).to(torch.float32)
+        bk = ak if b is a else (b == k).to(torch.float32)
+        agree.baddbmm_(ak, bk.transpose(1, 2))
     return a.shape[2] - agree
