@@ -88,6 +88,12 @@ def test_spearman_equals_scipy(p: int, seed: int) -> None:
             assert float(got[r]) == pytest.approx(spearmanr(a[r], b[r]).statistic, abs=1e-12)
 
 
+def test_spearman_is_nan_for_rows_with_nan() -> None:
+    a = torch.tensor([[1.0, 2.0, float("nan"), 4.0], [1.0, 2.0, 3.0, 4.0]])
+    got = spearman_rows(a, torch.tensor([[1.0, 2.0, 3.0, 4.0]] * 2))
+    assert torch.isnan(got[0]) and float(got[1]) == pytest.approx(1.0)
+
+
 def test_uniformity_is_zero_for_evenly_spread_members_and_grows_with_clumping() -> None:
     even = torch.arange(6, dtype=torch.float64)[:, None] * 2.0
     assert uniformity_cv(torch.cdist(even, even)) == pytest.approx(0.0, abs=1e-12)
@@ -237,6 +243,8 @@ def test_diagnose_writes_every_output(diagnosed: Path) -> None:
         assert {r["method"] for r in cov} == set(labels)
         gen = rows(f / "per_generation.csv")
         assert gen and "fitness" not in {r["method"] for r in gen}
+        for r in gen:  # a run's own generations: at most 300 / 100 of them, at most 3 runs in each
+            assert 0 <= int(r["generation"]) < 3 and 1 <= int(r["runs"]) <= 3
         ea = EventAccumulator(str(f / "tb"))
         ea.Reload()
         tags = ea.Tags()
@@ -284,6 +292,7 @@ def test_a_resumed_diagnosis_redoes_only_unfinished_targets(work: Path, diagnose
         (("--reference", "missing_eval"), ("--reference", "missing_eval")),
         (("--max-evals", "-5"), ("max_evals",)),
         (("--stream", "no_such_stream"), ("--stream", "no_such_stream")),
+        (("--stream", "trained"), ("--stream", "trained", "not a task stream")),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(work: Path, trained: Path, args, needles) -> None:

@@ -107,13 +107,16 @@ def average_ranks(x: torch.Tensor) -> torch.Tensor:
 
 
 def spearman_rows(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """float64 [R]: Spearman's rank correlation of a[r] and b[r] ([R, P] each); NaN where either is constant."""
+    """float64 [R]: Spearman's rank correlation of a[r] and b[r] ([R, P] each); NaN where either is
+    constant or holds a NaN."""
+    bad = torch.isnan(a.to(torch.float64)).any(1) | torch.isnan(b.to(torch.float64)).any(1)
     ra, rb = average_ranks(a), average_ranks(b)
     ra = ra - ra.mean(1, keepdim=True)
     rb = rb - rb.mean(1, keepdim=True)
     den = (ra.square().sum(1) * rb.square().sum(1)).sqrt()
     num = (ra * rb).sum(1)
-    return torch.where(den > 0, num / den.clamp_min(1e-300), torch.full_like(num, float("nan"))).cpu()
+    ok = (den > 0) & ~bad.to(den.device)
+    return torch.where(ok, num / den.clamp_min(1e-300), torch.full_like(num, float("nan"))).cpu()
 
 
 def spearman(a: Sequence[float], b: Sequence[float]) -> float:

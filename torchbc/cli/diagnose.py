@@ -129,8 +129,11 @@ def _drift(args: Any) -> int:
         args.out = "runs/diagnose_drift"
     common.apply_threads(args.threads)
     device = pick_device(args.device)
-    if not os.path.isdir(args.stream):
-        raise UsageError(f"--stream {args.stream!r} is not a folder; allowed: an output folder of torchbc.stream")
+    if not all(os.path.isfile(os.path.join(args.stream, f)) for f in ("config.toml", "checkpoint.npz")):
+        raise UsageError(
+            f"--stream {args.stream!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
+            "allowed: an output folder of python -m torchbc.stream"
+        )
     prepare_out(args.out, args.resume, diagnose.SUMMARY)
     s = diagnose.write_drift(args.stream, args.out, device, 15, {"versions": common.versions()})
     if not args.quiet:

@@ -6,6 +6,10 @@ within a run) and returns float32 `[R, n, m]`.
 
 from __future__ import annotations
 
+import contextlib
+import threading
+from collections.abc import Iterator
+
 import torch
 
 from torchbc.errors import UsageError, check_choice
@@ -25,6 +29,27 @@ def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
 
 
 PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
+
+_prepared = threading.local()  # .entry: (key of a tensor view, its float64 values, their squared row norms)
+
+
+def _view_key(t: torch.Tensor) -> tuple:
+    """What identifies a tensor view and its contents: storage, place, shape, strides, version."""
+    return (t.data_ptr(), t.device, t.dtype, tuple(t.shape), tuple(t.stride()), t._version)
+
+
+@contextlib.contextmanager
+def prepared_rows(view: torch.Tensor, wide: torch.Tensor, sq: torch.Tensor) -> Iterator[None]:
+    """Within the block, a float64 `pairwise_euclidean(a, view)` reads `view`'s float64 values `wide` and
+    squared row norms `sq` instead of recomputing them; they must be exactly `view.to(float64)` and
+    its `.square().sum(-1)` (the novelty archive keeps them so, row by row). Any change to `view`
+    (its version) ends the offer."""
+    old = getattr(_prepared, "entry", None)
+    _prepared.entry = (_view_key(view), wide, sq)
+    try:
+        yield
+    finally:
+        _prepared.entry = old
 
 
 def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float64") -> torch.Tensor:
@@ -52,8 +77,11 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         return d2.sqrt_()
     ah = a.to(dtype)
     aa = ah.square().sum(-1)
+    entry = getattr(_prepared, "entry", None)
     if b is a:  # a population against itself (novelty's first call): the same values, computed once
         bh, bb = ah, aa
+    elif dtype == torch.float64 and entry is not None and entry[0] == _view_key(b):
+        bh, bb = entry[1], entry[2]  # the novelty archive's kept float64 rows and norms
     else:
         bh = b.to(dtype)
         bb = bh.square().sum(-1)

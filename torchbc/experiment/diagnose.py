@@ -104,8 +104,7 @@ class Collector:
         self.cells, self.poses = DistinctSet(), DistinctSet()
         self.map_tasks = map_tasks or set()
         self.visits: dict[Any, dict[int, int]] = {}  # key -> {cell code: individuals ending there}
-        self.per_gen: dict[tuple[Any, int], list] = {}  # (group, generation) -> [(neighbours, chance, progress)]
-        self._gen: dict[Any, int] = {}
+        self.per_gen: dict[tuple[Any, int], list] = {}  # (group, run's generation) -> [(neighbours, chance, progress)]
 
     def __call__(self, g: Generation) -> None:
         search, cfg = g.search, g.search.config
@@ -134,28 +133,26 @@ class Collector:
                     v[c] = v.get(c, 0) + 1
         if g.features is None:  # no BC (fitness search): coverage only
             return
-        gen = self._gen.get(g.group, 0)
-        self._gen[g.group] = gen + 1
         d_bc = g.bc.distance(g.features, g.features)
         d_true = torch.cdist(xy.to(torch.float64), xy.to(torch.float64))
         nb, ch = neighbourhood_preservation(d_bc.cpu(), d_true, self.k)
         prog = spearman_rows(search.scores.cpu(), g.fitness.cpu())
         u_add, u_slot = (u.cpu() for u in search.draws)
-        rows = []
+        # the replacement slot as Archive.add computes it: floor(u · max_size) in float32
+        slots = (u_slot * cfg.archive_max).floor().to(torch.int64).clamp_(0, cfg.archive_max - 1)
         for j, run in enumerate(runs):
+            gen = len(run.neighbours)  # this run's own generation (runs of a method start at different times)
+            self.per_gen.setdefault((g.group, gen), []).append((float(nb[j]), float(ch[j]), float(prog[j])))
             run.neighbours.append(float(nb[j]))
             run.chance.append(float(ch[j]))
             run.progress.append(float(prog[j]))
-            rows.append((float(nb[j]), float(ch[j]), float(prog[j])))
             # the archive's additions, exactly as Archive.add makes them (in candidate order)
             for i in (u_add[j] < cfg.archive_p).nonzero().squeeze(1).tolist():
                 code = int(cells[j, i])
                 if len(run.archive) < cfg.archive_max:
                     run.archive.append(code)
                 else:
-                    slot = min(int(math.floor(float(u_slot[j, i]) * cfg.archive_max)), cfg.archive_max - 1)
-                    run.archive[slot] = code
-        self.per_gen.setdefault((g.group, gen), []).extend(rows)
+                    run.archive[int(slots[j, i])] = code
         for j in g.ended:
             members = search.archive.members(j)
             if members.shape[0] >= 3:
@@ -612,6 +609,10 @@ def run_diagnosis(
         "methods": {t: s["methods"] for t, s in summaries.items()},
         **extra,
     }
+    if not corr:  # a resume without --reference: no ranking files that the summary does not back
+        for name in ("rank_correlation.png", "rank_correlation.md"):
+            if os.path.isfile(os.path.join(out, name)):
+                os.unlink(os.path.join(out, name))
     if corr:
         from torchbc.maze.render import save_figure
 
@@ -779,6 +780,8 @@ def drift_figure(rows: list[tuple], facts: dict) -> Any:
 
 def write_drift(folder: str, out: str, device: Any, k: int, extra: dict) -> dict:
     """drift.csv, drift.png, TensorBoard scalars and summary.json of a stream's drift, in `out`."""
+    import shutil
+
     from torch.utils.tensorboard import SummaryWriter
 
     from torchbc.experiment.tblog import add_figure
@@ -786,6 +789,7 @@ def write_drift(folder: str, out: str, device: Any, k: int, extra: dict) -> dict
 
     rows, facts = stream_drift(folder, device, k)
     write_csv(os.path.join(out, "drift.csv"), DRIFT_HEADER, rows)
+    shutil.rmtree(os.path.join(out, "tb"), ignore_errors=True)  # rewritten whole
     fig = drift_figure(rows, facts)
     write_atomic(os.path.join(out, "drift.png"), lambda f: save_figure(fig, f, "png"), binary=True)
     writer = SummaryWriter(os.path.join(out, "tb"))
