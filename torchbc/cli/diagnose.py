@@ -13,12 +13,10 @@ written when it finishes; --resume skips the finished targets.
 
 from __future__ import annotations
 
-import os
 import sys
 from typing import Any
 
 from torchbc.cli import common
-from torchbc.errors import UsageError
 from torchbc.experiment import diagnose, evaluate
 from torchbc.experiment.diagnose import DiagnoseConfig
 from torchbc.experiment.methods import method_names
@@ -129,11 +127,7 @@ def _drift(args: Any) -> int:
         args.out = "runs/diagnose_drift"
     common.apply_threads(args.threads)
     device = pick_device(args.device)
-    if not all(os.path.isfile(os.path.join(args.stream, f)) for f in ("config.toml", "checkpoint.npz")):
-        raise UsageError(
-            f"--stream {args.stream!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
-            "allowed: an output folder of python -m torchbc.stream"
-        )
+    diagnose.check_stream_folder(args.stream)  # before anything is written
     prepare_out(args.out, args.resume, diagnose.SUMMARY)
     s = diagnose.write_drift(args.stream, args.out, device, 15, {"versions": common.versions()})
     if not args.quiet:

@@ -391,12 +391,9 @@ def write_target(cfg: DiagnoseConfig, target: str, tables: dict, col: Collector,
 
 
 def _plt_figure(w: float, h: float) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from torchbc.analysis.figures import _new_figure
 
-    fig = Figure(figsize=(w, h), dpi=110)
-    FigureCanvasAgg(fig)
-    return fig
+    return _new_figure((w, h), 110)
 
 
 def coverage_figure(target: str, tables: dict) -> Any:
@@ -673,6 +670,15 @@ def _distances(est: Any, x: Any) -> torch.Tensor:
     return (sq[:, None] + sq[None, :] - 2 * g).clamp_min_(0).sqrt_()
 
 
+def check_stream_folder(folder: str) -> None:
+    """UsageError unless `folder` holds a task stream (its config.toml and checkpoint.npz)."""
+    if not all(os.path.isfile(os.path.join(folder, f)) for f in ("config.toml", "checkpoint.npz")):
+        raise UsageError(
+            f"--stream {folder!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
+            "allowed: an output folder of python -m torchbc.stream"
+        )
+
+
 def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], dict]:
     """How much each update of a task stream's learner moved its BC (rows of DRIFT_HEADER, facts).
 
@@ -702,12 +708,8 @@ def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], di
         checkpoint as stream_checkpoint,
     )
 
+    check_stream_folder(folder)
     path = os.path.join(folder, STREAM_CONFIG)
-    if not os.path.isfile(path) or not os.path.isfile(os.path.join(folder, "checkpoint.npz")):
-        raise UsageError(
-            f"--stream {folder!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
-            "allowed: an output folder of python -m torchbc.stream"
-        )
     cfg = from_dict(StreamConfig, load_toml(path))
     st = StreamState.load(stream_checkpoint(cfg, folder), cfg, device)
     start = load_start(cfg)
