@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from reference_controllers import reference_action  # noqa: E402
 
+from torchbc.core import kernels  # noqa: E402
 from torchbc.core import policy as policy_mod  # noqa: E402
 from torchbc.core import run as run_module  # noqa: E402
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate  # noqa: E402
@@ -95,6 +96,15 @@ class OriginalDNNPolicy:
 WILD = dict(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1, p_weight=0.5, weight_step=2.0)
 
 PROPS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.fixture(autouse=True, params=["kernel", "eager"])
+def step_mode(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Every test runs with the compiled step (torchbc.core.kernels) and with the eager one."""
+    if request.param == "kernel" and not kernels.enabled():
+        pytest.skip(f"kernels unavailable: {kernels.why_disabled()}")
+    monkeypatch.setattr(kernels, "enabled", (lambda: True) if request.param == "kernel" else (lambda: False))
+    return request.param
 
 
 # --------------------------------------------------------------------------- helpers
@@ -175,6 +185,9 @@ def assert_same_rollouts(
             raise AssertionError(f"step {t}: actions differ for agents {a0[bad][:10].tolist()}")
     for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
         assert torch.equal(getattr(ep_old, f), getattr(ep_new, f)), f
+    fast = new.policy
+    if fast._dense is None and kernels.enabled():
+        assert fast._kernel and fast._view.kernel is not None, "the compiled step was not used"
     return old, new
 
 
@@ -400,7 +413,7 @@ def test_first_argmax_is_argmax_first_on_ties() -> None:
 
 @pytest.mark.parametrize("domain", ["complex", "complex_open_forest"])
 def test_input_tables_equal_the_original_tables(domain: str) -> None:
-    """White box: every tabulated input part equals the original's bmm table, bit for bit."""
+    """White box: every tabulated input part equals the original's bmm table, bit for bit (both step modes)."""
     cfg = DNNConfig(n_sensors=get_domain(domain).n_sensors, max_hidden=12, **WILD)
     genomes = population(cfg, seed=41, g=120, rounds=50)
     world = world_for(domain, 5)

@@ -22,12 +22,15 @@ Registered BCs (`BCS`, looked up by `get_bc`):
 
 from __future__ import annotations
 
+import weakref
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
+from torchbc.core import kernels
 from torchbc.core.distance import PRECISIONS, pairwise_euclidean, pairwise_hamming
 from torchbc.core.sim import Episodes, World
 from torchbc.errors import UsageError, check_choice
@@ -223,6 +226,22 @@ class SpiritContext:
         )
 
 
+_luts: "weakref.WeakKeyDictionary[SpiritContext, torch.Tensor]" = weakref.WeakKeyDictionary()
+
+
+def _local_lut(ctx: SpiritContext) -> torch.Tensor:
+    """int32 [R, n_states]: the local index of each state in each run's layout, -1 where absent (cached per ctx)."""
+    lut = _luts.get(ctx)
+    if lut is None:
+        lut = torch.full((ctx.n_runs, ctx.n_states), -1, dtype=torch.int32)
+        present = ctx.states < ctx.n_states
+        rows = torch.arange(ctx.n_runs)[:, None].expand_as(ctx.states)
+        cols = torch.arange(ctx.max_local, dtype=torch.int32)[None, :].expand_as(ctx.states)
+        lut[rows[present], ctx.states[present]] = cols[present]
+        _luts[ctx] = lut
+    return lut
+
+
 class SpiritBC(BC):
     """SPIRIT_o (design §6) in a per-run local layout: float32 [R, P, S_max · 3].
 
@@ -256,6 +275,8 @@ class SpiritBC(BC):
         p = _n_per_run(episodes, n_runs)
         if n_runs != ctx.n_runs:
             raise UsageError(f"n_runs={n_runs} but the spirit context was built for {ctx.n_runs} runs")
+        if kernels.enabled() and episodes.states.device.type == "cpu":
+            return self._features_kernel(episodes, ctx, n_runs, p)
         s = episodes.states.to(torch.int64).reshape(n_runs, -1)  # [R, P * S]
         local = torch.searchsorted(ctx.states, s).clamp_max_(ctx.max_local - 1)
         known = ctx.states.gather(1, local) == s
@@ -268,6 +289,20 @@ class SpiritBC(BC):
         index = torch.where(visited, local, -1).reshape(episodes.states.shape)
         counts = _spirit_counts(index, episodes.actions, ctx.max_local)
         return _deviation(counts).reshape(n_runs, p, ctx.max_local * N_ACTIONS)
+
+    def _features_kernel(self, episodes: Episodes, ctx: SpiritContext, n_runs: int, p: int) -> torch.Tensor:
+        """`features` in one compiled pass (torchbc.core.kernels.spirit): the same floats."""
+        out = torch.zeros(episodes.states.shape[0], ctx.max_local * N_ACTIONS)
+        touched = np.empty(episodes.states.shape[1], np.int64)
+        states = episodes.states.to(torch.int32).contiguous().numpy()
+        actions = episodes.actions.contiguous().numpy()
+        bad = kernels.spirit(states, actions, p, _local_lut(ctx).numpy(), out.numpy(), touched)
+        if bad >= 0:
+            raise UsageError(
+                "an episode visited a sensor state its run's task cannot produce; "
+                "were the episodes run in the tasks given to context()?"
+            )
+        return out.reshape(n_runs, p, ctx.max_local * N_ACTIONS)
 
     def distance(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return pairwise_euclidean(a, b, self.precision)

@@ -52,9 +52,11 @@ import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
+from torchbc.core import kernels
 from torchbc.core.controllers import DNNConfig, Genomes
 from torchbc.core.dense_policy import DenseDNNPolicy
 
@@ -188,7 +190,8 @@ class _View:
     src3: "torch.Tensor | None" = None  # [n3 · hmax] the local neuron id of each slot (0 where unused)
     w3: "torch.Tensor | None" = None  # float32 [n3, hmax] slot-ordered weights
     hid: "torch.Tensor | None" = None  # int64 [nh] global ids of the hidden neurons
-    h: "torch.Tensor | None" = None  # float32 [nh] their activations
+    h: "torch.Tensor | None" = None  # float32 [nh] their activations (tanh, flush pending with a kernel)
+    kernel: "tuple | None" = None  # the kernel's arguments (NumPy views of the above), once built
 
 
 class DNNPolicy:
@@ -303,6 +306,8 @@ class DNNPolicy:
         if not _bounded(w_in, e_w, ni + hmax):
             self._dense = DenseDNNPolicy(cfg, genomes, world, task)
             return
+        self._h_all = torch.zeros(nh, device=dev)
+        self._view: "_View | None" = None
         per_task = torch.bincount(col_task, minlength=len(utask))  # C_u
         s_task = torch.tensor(tt.count, dtype=torch.int64, device=dev)  # S_u
         sizes = per_task * s_task
@@ -321,8 +326,8 @@ class DNNPolicy:
         index = torch.int32 if self._tab.numel() <= _I32_MAX else torch.int64
         self._cols = per_task[inverse].to(index)  # C_u of each agent's task: the stride of a state
         self._tbase = col_base.to(index)  # of each row
-        self._h_all = torch.zeros(nh, device=dev)
-        self._view: "_View | None" = None
+        self._kernel = kernels.enabled()
+        self._width = kernels.sum_width() if self._kernel else 0
 
     # ------------------------------------------------------------------ views
 
@@ -336,7 +341,8 @@ class DNNPolicy:
                 v.agents, v.version = agents, agents._version
                 return v
             if v.nh:
-                self._h_all.index_copy_(0, v.hid, v.h)
+                h = F.hardshrink(v.h, _SHRINK) if self._kernel else v.h
+                self._h_all.index_copy_(0, v.hid, h)
         v = self._make_view(agents)
         self._view = v
         return v
@@ -388,10 +394,43 @@ class DNNPolicy:
 
     # ------------------------------------------------------------------ step
 
+    def _kernel_args(self, v: _View) -> tuple:
+        """The compiled step's arguments for view v (NumPy views of its tensors, and work buffers)."""
+        n, na = v.off.numel(), self.n_actions
+        i64 = np.zeros(0, np.int64)
+        rec = v.nrr > 0
+        pre = torch.empty(v.tbase.numel(), dtype=torch.float32)
+        h = v.h if v.h is not None else torch.zeros(0, dtype=torch.float32)
+        v.h = h
+        return (
+            v.off.numpy(), self._lut.numpy(), self._tab.numpy(), v.tbase.numpy(),
+            v.row_pos.numpy(), v.row_cols.numpy(), v.nh, n, na,
+            v.radd.numpy() if rec else i64, v.src.numpy() if rec else i64,
+            v.w2.numpy() if rec else np.zeros((2, 0), np.float32),
+            v.rows3.numpy() if rec else i64, v.src3.numpy() if rec else i64,
+            v.w3.numpy() if rec else np.zeros((0, 1), np.float32),
+            max(self.hmax, 1), self._width, h.numpy(), np.float32(_SHRINK),
+            np.empty(n, np.int64), pre.numpy(), np.empty(max(v.nrr, 1), np.float32),
+            np.empty(max(self.hmax, 1), np.float32), pre,
+        )  # fmt: skip
+
+    def _kernel_step(self, v: _View, states: torch.Tensor) -> torch.Tensor:
+        """The step as one compiled pass (kernels.dnn_step) and torch.tanh: the eager step's floats."""
+        if v.kernel is None:
+            v.kernel = self._kernel_args(v)
+        *args, pre = v.kernel
+        out = np.empty(v.off.numel(), np.int64)
+        kernels.dnn_step(states.numpy(), *args, out)
+        if v.nh:
+            torch.tanh(pre[: v.nh], out=v.h)
+        return torch.from_numpy(out)
+
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         if self._dense is not None:
             return self._dense(states, agents)
         v = self._view_for(agents)
+        if self._kernel:
+            return self._kernel_step(v, states)
         loc = self._lut.index_select(0, v.off + states)
         pre = self._tab.index_select(0, torch.addcmul(v.tbase, loc.index_select(0, v.row_pos), v.row_cols))
         if v.nrr:

@@ -1,0 +1,180 @@
+"""The compiled kernels (torchbc.core.kernels) against the eager torch code they replace, bit for bit.
+
+Search results must not depend on whether numba is installed, so every kernel is
+compared with the eager path on the same inputs: the row sums with `torch.sum`, the
+SPIRIT features with the eager features, and whole searches (DNN step, SPIRIT,
+mutation all at once) run both ways.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from torchbc.core import kernels
+from torchbc.core.bcs import SpiritBC
+from torchbc.core.controllers import DNNConfig
+from torchbc.core.rollout import rollout
+from torchbc.core.run import run_search
+from torchbc.core.search import SearchConfig
+from torchbc.core.sim import Episodes, TablePolicy, World
+from torchbc.errors import UsageError
+from torchbc.maze import get_domain
+
+pytestmark = pytest.mark.skipif(not kernels.enabled(), reason=f"kernels unavailable: {kernels.why_disabled()}")
+PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.shape == b.shape and a.dtype == b.dtype and torch.equal(a.view(torch.int32), b.view(torch.int32))
+
+
+def eager(monkeypatch: pytest.MonkeyPatch, fn):
+    """fn() with the kernels switched off."""
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "enabled", lambda: False)
+        return fn()
+
+
+# --------------------------------------------------------------------------- row sums
+
+
+@PROPS
+@given(
+    m=st.integers(1, kernels.MAX_ROW),
+    n=st.integers(1, 40),
+    seed=st.integers(0, 2**31),
+    zeros=st.floats(0.0, 0.9),
+)
+def test_row_sum_is_torch_sum_bit_for_bit(m: int, n: int, seed: int, zeros: float) -> None:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, m, generator=g) * torch.exp(6 * torch.randn(n, m, generator=g))
+    x[torch.rand(n, m, generator=g) < zeros] = 0.0
+    got = np.empty(n, np.float32)
+    kernels.row_sums(x.numpy().reshape(-1), m, kernels.sum_width(), got)
+    assert same_bits(torch.from_numpy(got), x.sum(1))
+
+
+def test_switch_and_reason() -> None:
+    assert kernels.why_disabled() == "" and kernels.sum_width() in (4, 8, 16)
+
+
+def test_environment_variable_turns_kernels_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TORCHBC_KERNELS", "0")
+    assert not kernels.enabled() and kernels.why_disabled() == "TORCHBC_KERNELS=0"
+
+
+# --------------------------------------------------------------------------- SPIRIT
+
+
+@cache
+def world_of(domain: str) -> World:
+    return World.from_mazes(get_domain(domain).tasks(range(3)))
+
+
+def traces(domain: str, seed: int, p: int, max_steps: int, run_tasks: list[int]) -> Episodes:
+    """Random-length traces over each run's producible states (few: repeated visits), padded as rollout's."""
+    world = world_of(domain)
+    rng = np.random.default_rng(seed)
+    task = np.repeat(run_tasks, p)
+    b = task.size
+    states = np.full((b, max_steps), -1, dtype=np.int32)
+    actions = np.full((b, max_steps), 3, dtype=np.int8)
+    for i in range(b):
+        n = int(rng.integers(0, max_steps + 1))
+        pool = world.state_sets[int(task[i])]
+        pool = pool[rng.choice(len(pool), size=min(len(pool), int(rng.integers(1, 8))), replace=False)]
+        states[i, :n] = rng.choice(pool, size=n)
+        actions[i, :n] = rng.integers(0, 3, size=n)
+    z = torch.zeros(b, dtype=torch.int64)
+    return Episodes(
+        states=torch.from_numpy(states),
+        actions=torch.from_numpy(actions),
+        length=z,
+        final_xy=torch.zeros(b, 2, dtype=torch.int64),
+        final_heading=z,
+        success=torch.zeros(b, dtype=torch.bool),
+        success_step=z - 1,
+        task=torch.from_numpy(task.astype(np.int64)),
+    )
+
+
+@PROPS
+@given(
+    domain=st.sampled_from(["complex", "simple_open_forest"]),
+    seed=st.integers(0, 2**31),
+    p=st.integers(1, 6),
+    max_steps=st.integers(1, 60),
+    run_tasks=st.lists(st.integers(0, 2), min_size=1, max_size=4),
+)
+def test_spirit_features_equal_the_eager_features(
+    domain: str, seed: int, p: int, max_steps: int, run_tasks: list[int]
+) -> None:
+    bc = SpiritBC()
+    ctx = bc.context(world_of(domain), torch.tensor(run_tasks))
+    ep = traces(domain, seed, p, max_steps, run_tasks)
+    got = bc.features(ep, ctx, len(run_tasks))
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(kernels, "enabled", lambda: False)
+        want = bc.features(ep, ctx, len(run_tasks))
+    assert same_bits(got, want)
+
+
+@pytest.mark.parametrize("domain", ["complex", "complex_open_forest"])
+def test_spirit_features_of_real_rollouts(domain: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    world = world_of(domain)
+    task = torch.tensor([2, 0, 2]).repeat_interleave(50)
+    table = torch.randint(0, 3, (task.numel(), world.n_states), dtype=torch.int8, generator=torch.Generator().manual_seed(1))
+    ep = rollout(world, task, TablePolicy(table), max_steps=200)
+    bc = SpiritBC()
+    ctx = bc.context(world, torch.tensor([2, 0, 2]))
+    got = bc.features(ep, ctx, 3)
+    assert same_bits(got, eager(monkeypatch, lambda: bc.features(ep, ctx, 3)))
+    assert bool((got != 0).any())
+    sub = bc.context(world, torch.tensor([0, 2, 2, 0])).select(torch.tensor([1, 3]))  # a selected context
+    ep2 = rollout(world, torch.tensor([2, 0]).repeat_interleave(7), TablePolicy(table[:14]), max_steps=200)
+    assert same_bits(bc.features(ep2, sub, 2), eager(monkeypatch, lambda: bc.features(ep2, sub, 2)))
+
+
+def test_spirit_kernel_rejects_states_a_task_cannot_produce() -> None:
+    world = world_of("complex")
+    ep = traces("complex", 0, 3, 20, [0, 1])
+    alien = next(s for s in range(world.n_states) if s not in set(world.state_sets[1].tolist()))
+    ep.states[4, 0] = alien  # run 1 (episodes 3-5)
+    bc = SpiritBC()
+    with pytest.raises(UsageError, match="cannot produce"):
+        bc.features(ep, bc.context(world, torch.tensor([0, 1])), 2)
+
+
+# --------------------------------------------------------------------------- whole searches
+
+WILD = DNNConfig(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1, p_weight=0.5, weight_step=2.0)
+
+
+@pytest.mark.parametrize(
+    "domain, dnn",
+    [("complex", DNNConfig()), ("complex", WILD), ("complex_open_forest", WILD), ("simple", DNNConfig(init_weight=1.0))],
+)
+def test_searches_are_identical_with_and_without_kernels(
+    domain: str, dnn: DNNConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = SearchConfig(pop_size=40, n_parents=10, children_per_parent=4, max_evals=400)
+
+    def search():
+        return run_search(domain, range(4), method="novelty", bc="spirit", config=config, dnn=dnn)
+
+    fast, slow = search(), eager(monkeypatch, search)
+    assert any(int(r.n_hidden.max()) > 0 for r in fast)
+    for a, b in zip(fast, slow):
+        for f in ("task_seed", "solved", "evaluations", "best_fitness"):
+            assert getattr(a, f) == getattr(b, f), f
+        assert np.array_equal(a.n_connections, b.n_connections) and np.array_equal(a.n_hidden, b.n_hidden)
+        for x, y in ((a.first, b.first), (a.success, b.success)):
+            assert (x is None) == (y is None)
+            if x is not None:
+                assert np.array_equal(x.states, y.states) and np.array_equal(x.actions, y.actions)

@@ -1,0 +1,223 @@
+"""Compiled CPU kernels (numba) for the hot loops, exact: the same floats as the torch ops they replace.
+
+A search's time goes to a few loops of small tensor ops (the DNN step: ~17 ops per
+simulator step, each over a few thousand values), so most of it is per-op cost and
+memory traffic. A kernel does such a loop in one pass. Each one computes the same
+IEEE float32 operations, in the same order, as the eager code it replaces, and
+leaves to torch what it cannot reproduce (the DNN step still calls `torch.tanh`:
+ATen's vectorized tanh is not libm's), so search results do not depend on whether
+kernels are used (`tests/test_policy.py`, `tests/test_kernels.py` run both).
+
+Sums of three or more terms are the one place where order matters. `row_sum`
+reproduces `torch.sum` over the rows of a contiguous float32 [n, m] tensor (m <= 16,
+the hidden slots of a DNN), which ATen computes as four interleaved partial sums, or
+as vector lanes and a tail for rows of at least a vector's width. Which width applies
+depends on the CPU and the torch build, so it is not assumed: `enabled()` compares
+the model with `torch.sum` on random rows of every length once per process and uses
+the kernels only if one width reproduces every sum bit for bit.
+
+Kernels are used when numba imports, the tensors are on the CPU, the self-check passes
+and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager code runs
+(the same results, slower). numba compiles each kernel on first use (a few seconds,
+cached on disk next to this file when the folder is writable).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import torch
+
+try:  # an ordinary dependency, but the toolkit must run (slower) where it cannot load
+    import numba
+
+    _NUMBA_ERROR = ""
+except Exception as e:  # pragma: no cover - exercised only where numba is missing or broken
+    numba = None
+    _NUMBA_ERROR = f"{type(e).__name__}: {e}"
+
+MAX_ROW = 16  # the longest row row_sum is checked for (DNNConfig.max_hidden's limit)
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+
+def _jit(fn):
+    if numba is None:
+        return fn
+    return numba.njit(cache=True, nogil=True)(fn)
+
+
+def _row_sum_py(x, base, m, width):
+    """torch.sum of x[base : base + m] (float32), in ATen's order for rows of that length."""
+    if m >= width:  # lanes of `width` values, then the scalar tail, then the lanes in order
+        nv = m // width
+        acc = np.float32(0.0)
+        for k in range(nv * width, m):
+            acc = np.float32(acc + x[base + k])
+        for lane in range(width):
+            s = np.float32(0.0)
+            for v in range(nv):
+                s = np.float32(s + x[base + v * width + lane])
+            acc = np.float32(acc + s)
+        return acc
+    q = m // 4  # four interleaved partial sums, the tail into the first, then the four in order
+    p0 = np.float32(0.0)
+    p1 = np.float32(0.0)
+    p2 = np.float32(0.0)
+    p3 = np.float32(0.0)
+    for i in range(q):
+        p0 = np.float32(p0 + x[base + 4 * i])
+        p1 = np.float32(p1 + x[base + 4 * i + 1])
+        p2 = np.float32(p2 + x[base + 4 * i + 2])
+        p3 = np.float32(p3 + x[base + 4 * i + 3])
+    for i in range(4 * q, m):
+        p0 = np.float32(p0 + x[base + i])
+    return np.float32(np.float32(np.float32(p0 + p1) + p2) + p3)
+
+
+row_sum = _jit(_row_sum_py)
+
+
+def _row_sums_py(x, m, width, out):
+    """out[j] = row_sum of row j of x (flat, rows of m)."""
+    for j in range(out.shape[0]):
+        out[j] = row_sum(x, j * m, m, width)
+
+
+row_sums = _jit(_row_sums_py)
+
+
+def _dnn_step_py(
+    states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
+):  # fmt: skip
+    """One DNN step for n agents (see torchbc.core.policy): pre-activations into `pre`, actions into `out`.
+
+    `h` holds the previous step's tanh values, flushed here on reading (|a| <= shrink -> 0).
+    """
+    for i in range(n):
+        loc[i] = lut[off[i] + states[i]]
+    for j in range(tbase.shape[0]):
+        pre[j] = tab[tbase[j] + loc[row_pos[j]] * row_cols[j]]
+    nrr = radd.shape[0]
+    for i in range(nrr):
+        a = h[src[i]]
+        if abs(a) <= shrink:
+            a = np.float32(0.0)
+        b = h[src[nrr + i]]
+        if abs(b) <= shrink:
+            b = np.float32(0.0)
+        r[i] = np.float32(np.float32(a * w2[0, i]) + np.float32(b * w2[1, i]))
+    for j in range(rows3.shape[0]):
+        for k in range(hmax):
+            a = h[src3[j * hmax + k]]
+            if abs(a) <= shrink:
+                a = np.float32(0.0)
+            prod[k] = np.float32(w3[j, k] * a)
+        r[rows3[j]] = row_sum(prod, 0, hmax, width)
+    for i in range(nrr):
+        pre[radd[i]] = np.float32(pre[radd[i]] + r[i])
+    for i in range(n):
+        best = pre[nh + i]
+        k = 0
+        for c in range(1, na):
+            v = pre[nh + c * n + i]
+            if v > best:
+                k = c
+                best = v
+        out[i] = k
+
+
+dnn_step = _jit(_dnn_step_py)
+
+
+def _check_row_sum(width: int) -> bool:
+    """Whether row_sum(width) equals torch.sum on random float32 rows of every length 1..MAX_ROW."""
+    g = torch.Generator().manual_seed(12345)
+    for m in range(1, MAX_ROW + 1):
+        for n in (1, 3, 64):
+            x = torch.randn(n, m, generator=g) * torch.exp(4 * torch.randn(n, m, generator=g))
+            x[torch.rand(n, m, generator=g) < 0.2] = 0.0
+            want = x.sum(1).numpy()
+            got = np.empty(n, np.float32)
+            row_sums(x.numpy().reshape(-1), m, width, got)
+            if not np.array_equal(got.view(np.int32), want.view(np.int32)):
+                return False
+    return True
+
+
+def sum_width() -> int:
+    """The vector width (floats) at which torch.sum's order is reproduced here; 0 if none is."""
+    with _lock:
+        if "width" not in _state:
+            width = 0
+            if numba is not None:
+                try:
+                    width = next((w for w in (8, 16, 4) if _check_row_sum(w)), 0)
+                except Exception as e:  # pragma: no cover - a numba that cannot compile here
+                    _state["error"] = f"{type(e).__name__}: {e}"
+            _state["width"] = width
+        return int(_state["width"])  # type: ignore[arg-type]
+
+
+def enabled() -> bool:
+    """Whether the kernels run (numba loads, TORCHBC_KERNELS is not "0", the sum order is reproduced)."""
+    if os.environ.get("TORCHBC_KERNELS", "1") == "0":
+        return False
+    return sum_width() > 0
+
+
+def why_disabled() -> str:
+    """'' when enabled(); otherwise the reason, for logs and benchmarks."""
+    if os.environ.get("TORCHBC_KERNELS", "1") == "0":
+        return "TORCHBC_KERNELS=0"
+    if numba is None:
+        return f"numba does not load ({_NUMBA_ERROR})"
+    if sum_width() == 0:
+        return str(_state.get("error", "torch.sum's order is not reproduced on this machine"))
+    return ""
+
+
+def _spirit_py(states, actions, p, lut, out, touched):
+    """SPIRIT deviations (see torchbc.core.bcs.SpiritBC.features) into `out` (zeros, [B, max_local * 3]).
+
+    states int32 [B, S] (-1: no step), actions int8 [B, S]; episode e belongs to run
+    e // p, whose local index of state s is lut[run, s] (-1: its task cannot produce s).
+    The same float32 operations as `_spirit_counts` then `_deviation`: integer visit
+    counts, then count · (1 / visits) − 1/3 for each visited state. Returns the first
+    episode that visited a state its task cannot produce, or -1.
+    """
+    third = np.float32(1.0 / 3.0)
+    one = np.float32(1.0)
+    for e in range(states.shape[0]):
+        run = e // p
+        nt = 0
+        for t in range(states.shape[1]):
+            s = states[e, t]
+            if s < 0:
+                continue
+            loc = lut[run, s]
+            if loc < 0:
+                return e
+            a = actions[e, t]
+            if a >= 3:
+                continue
+            if a < 0:
+                a = 0
+            base = loc * 3
+            if out[e, base] == 0 and out[e, base + 1] == 0 and out[e, base + 2] == 0:
+                touched[nt] = base
+                nt += 1
+            out[e, base + a] += one
+        for i in range(nt):
+            base = touched[i]
+            visits = np.float32(np.float32(out[e, base] + out[e, base + 1]) + out[e, base + 2])
+            inv = np.float32(one / visits)
+            for k in range(3):
+                out[e, base + k] = np.float32(np.float32(out[e, base + k] * inv) - third)
+    return -1
+
+
+spirit = _jit(_spirit_py)
