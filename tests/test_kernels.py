@@ -129,7 +129,9 @@ def test_spirit_features_equal_the_eager_features(
 def test_spirit_features_of_real_rollouts(domain: str, monkeypatch: pytest.MonkeyPatch) -> None:
     world = world_of(domain)
     task = torch.tensor([2, 0, 2]).repeat_interleave(50)
-    table = torch.randint(0, 3, (task.numel(), world.n_states), dtype=torch.int8, generator=torch.Generator().manual_seed(1))
+    table = torch.randint(
+        0, 3, (task.numel(), world.n_states), dtype=torch.int8, generator=torch.Generator().manual_seed(1)
+    )
     ep = rollout(world, task, TablePolicy(table), max_steps=200)
     bc = SpiritBC()
     ctx = bc.context(world, torch.tensor([2, 0, 2]))
@@ -158,7 +160,12 @@ WILD = DNNConfig(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1
 
 @pytest.mark.parametrize(
     "domain, dnn",
-    [("complex", DNNConfig()), ("complex", WILD), ("complex_open_forest", WILD), ("simple", DNNConfig(init_weight=1.0))],
+    [
+        ("complex", DNNConfig()),
+        ("complex", WILD),
+        ("complex_open_forest", WILD),
+        ("simple", DNNConfig(init_weight=1.0)),
+    ],
 )
 def test_searches_are_identical_with_and_without_kernels(
     domain: str, dnn: DNNConfig, monkeypatch: pytest.MonkeyPatch
