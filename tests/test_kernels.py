@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from torchbc.core import kernels
 from torchbc.core.bcs import SpiritBC
-from torchbc.core.controllers import DNNConfig
+from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
@@ -185,3 +185,39 @@ def test_searches_are_identical_with_and_without_kernels(
             assert (x is None) == (y is None)
             if x is not None:
                 assert np.array_equal(x.states, y.states) and np.array_equal(x.actions, y.actions)
+
+
+# --------------------------------------------------------------------------- mutation
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    rounds=st.integers(1, 12),
+    order=st.sampled_from(["weights_first", "structure_first"]),
+    max_hidden=st.sampled_from([0, 1, 3, 16]),
+    n_sensors=st.sampled_from([10, 16]),
+    wild=st.booleans(),
+)
+def test_mutation_equals_the_eager_mutation(
+    seed: int, rounds: int, order: str, max_hidden: int, n_sensors: int, wild: bool
+) -> None:
+    """Generations of mutation from random uniforms (also 0 and near-1 draws): identical genomes."""
+    extra = dict(p_add_conn=0.7, p_del_conn=0.3, p_add_node=0.7, p_del_node=0.3, p_weight=0.7) if wild else {}
+    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=max_hidden, mutation_order=order, **extra)
+    g = torch.Generator().manual_seed(seed)
+    pop = 24
+    genomes = init_genomes(cfg, torch.rand(pop, cfg.n_targets * cfg.n_sources, generator=g))
+    for _ in range(rounds):
+        u = torch.rand(pop, N_SCALAR_DRAWS, generator=g)
+        u[torch.rand(pop, N_SCALAR_DRAWS, generator=g) < 0.05] = 0.0
+        u[torch.rand(pop, N_SCALAR_DRAWS, generator=g) < 0.05] = float(np.float32(1) - np.finfo(np.float32).epsneg)
+        c = int(genomes.n_connections().max()) + 2 + int(torch.randint(0, 3, (1,), generator=g))
+        uw = torch.rand(pop, 2, c, generator=g)
+        got = mutate(cfg, genomes, u, uw)
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(kernels, "enabled", lambda: False)
+            want = mutate(cfg, genomes, u, uw)
+        assert same_bits(got.weight, want.weight)
+        assert torch.equal(got.mask, want.mask) and torch.equal(got.hidden, want.hidden)
+        genomes = got

@@ -25,8 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 
+from torchbc.core import kernels
 from torchbc.errors import check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
 
@@ -191,6 +193,15 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     weight = parents.weight.clone().view(g, m * n)
     mask = parents.mask.clone().view(g, m * n)
     hidden = parents.hidden.clone()
+    if weight.device.type == "cpu" and g and kernels.enabled():  # the same floats, in one compiled pass
+        probs = np.array([cfg.p_weight, cfg.p_add_conn, cfg.p_del_conn, cfg.p_add_node, cfg.p_del_node], np.float32)
+        kernels.mutate(
+            weight.numpy(), mask.numpy(), hidden.numpy(),
+            u.to(torch.float32).contiguous().numpy(), u_weight.to(torch.float32).contiguous().numpy(),
+            cfg.n_sensors, cfg.n_actions, probs, np.float32(cfg.weight_step), np.float32(cfg.weight_limit),
+            np.float32(cfg.init_weight), cfg.mutation_order == "weights_first",
+        )  # fmt: skip
+        return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
     if cfg.mutation_order == "weights_first":
         weight = _perturb(cfg, weight, mask, u_weight)
         _restructure(cfg, weight, mask, hidden, u)
