@@ -96,8 +96,8 @@ PROBE = (
 )
 
 
-def probe(name: str, tree: Path, flags: list[str]) -> str:
-    """Check that `tree`'s evaluate.py imports `tree`'s torchbc and accepts `flags`; returns torchbc.__file__."""
+def probe(name: str, tree: Path, flags: list[str]) -> tuple[str, set[str]]:
+    """Check that `tree`'s evaluate.py imports `tree`'s torchbc and accepts `flags`; (torchbc.__file__, its flags)."""
     if not (tree / "evaluate.py").is_file():
         raise Failure(f"{name} tree {tree} has no top-level evaluate.py")
     r, _ = Child.run([sys.executable, "-c", PROBE], tree)
@@ -111,7 +111,7 @@ def probe(name: str, tree: Path, flags: list[str]) -> str:
     missing = [f for f in flags if f not in help_text.split()]
     if missing:
         raise Failure(f"{name} tree's evaluate.py does not accept {', '.join(missing)}")
-    return str(where)
+    return str(where), {w for w in help_text.split() if w.startswith("--")}
 
 
 def learned_methods(method: str) -> list[str]:
@@ -123,8 +123,15 @@ def default_bcs(target: str) -> str:
     return "results/train_simple_forest" if "forest" in target else "results/train_complex"
 
 
-def evaluate_cmd(args: argparse.Namespace, target: str, tree: Path, out: Path) -> list[str]:
-    cmd = [sys.executable, "evaluate.py", "--target", target, "--tasks", str(args.tasks)]
+# The DNN of every commit before torchbc 0.2 (whose evaluate.py has no --init-weight): what a newer
+# tree must be given to run the same searches as such an old commit.
+LEGACY_DNN_FLAGS = ["--init-weight", "1", "--mutation-order", "structure_first"]
+
+
+def evaluate_cmd(
+    args: argparse.Namespace, target: str, tree: Path, out: Path, extra: "list[str] | None" = None
+) -> list[str]:
+    cmd = [sys.executable, "evaluate.py", "--target", target, "--tasks", str(args.tasks), *(extra or [])]
     cmd += ["--max-evals", str(args.max_evals), "--methods", args.method, "--threads", str(args.threads)]
     cmd += ["--quiet", "--out", str(out)]
     learned = learned_methods(args.method)
@@ -151,13 +158,15 @@ def first_difference(a: Path, b: Path) -> str:
     return f"old has {len(la)} lines, new {len(lb)}" if len(la) != len(lb) else "line endings differ"
 
 
-def measure(args: argparse.Namespace, target: str, trees: dict[str, Path], tmp: Path) -> dict:
+def measure(
+    args: argparse.Namespace, target: str, trees: dict[str, Path], tmp: Path, extra: "dict[str, list[str]]"
+) -> dict:
     times: dict[str, list[float]] = {"old": [], "new": []}
     outputs: dict[str, list[Path]] = {"old": [], "new": []}
     for rep in range(args.repeats):
         for name in ("old", "new") if rep % 2 == 0 else ("new", "old"):
             out = tmp / "runs" / f"{target}-{name}-{len(times[name]) + 1}"
-            cmd = evaluate_cmd(args, target, trees[name], out)
+            cmd = evaluate_cmd(args, target, trees[name], out, extra.get(name))
             r, dt = Child.run(cmd, trees[name])
             if r.returncode != 0:
                 sys.stderr.write(r.stderr[-4000:])
@@ -240,8 +249,14 @@ def _main(args: argparse.Namespace) -> int:
         trees = {"old": old_tree, "new": ROOT}
         print(f"old: {subject[:100]}")
         print(f"new: working tree {ROOT} (HEAD {head}, {dirty} modified tracked files)")
+        known = {}
         for name, tree in trees.items():
-            print(f"{name} imports {probe(name, tree, flags)}")
+            where, known[name] = probe(name, tree, flags)
+            print(f"{name} imports {where}")
+        extra: dict[str, list[str]] = {}
+        if "--init-weight" in known["new"] and "--init-weight" not in known["old"]:
+            extra["new"] = LEGACY_DNN_FLAGS
+            print(f"new also gets {' '.join(LEGACY_DNN_FLAGS)}: the old commit predates the 0.2 DNN defaults")
         if args.bcs is not None:
             bcs = f"; --bcs {Path(args.bcs).resolve()} for both"
         elif learned_methods(args.method):
@@ -253,7 +268,7 @@ def _main(args: argparse.Namespace) -> int:
             f"--threads {args.threads}{bcs}; {args.repeats} runs per tree, alternating",
             flush=True,
         )
-        results = [measure(args, t, trees, tmp) for t in args.target]
+        results = [measure(args, t, trees, tmp, extra) for t in args.target]
     finally:
         cleanup(tmp, old_tree)
     report(results)

@@ -116,13 +116,27 @@ def settings(**kw) -> Namespace:
 def test_identical_and_different_outputs(tmp_path):
     trees = {"old": fake_tree(tmp_path / "a", 300), "new": fake_tree(tmp_path / "b", 300)}
     for name, tree in trees.items():
-        assert vc.probe(name, tree, ["--target", "--quiet", "--threads"]).startswith(str(tree.resolve()))
-    same = vc.measure(settings(), "simple", trees, tmp_path / "t1")
+        where, known = vc.probe(name, tree, ["--target", "--quiet", "--threads"])
+        assert where.startswith(str(tree.resolve())) and {"--target", "--out", "--quiet"} <= known
+    same = vc.measure(settings(), "simple", trees, tmp_path / "t1", {})
     assert same["identical"] and same["evaluations"] == {"old": 300, "new": 300} and same["speedup"] > 0
     assert len(same["old_s"]) == len(same["new_s"]) == 2
     trees["new"] = fake_tree(tmp_path / "c", 299)
-    diff = vc.measure(settings(), "simple", trees, tmp_path / "t2")
+    diff = vc.measure(settings(), "simple", trees, tmp_path / "t2", {})
     assert not diff["identical"] and "'fitness,1000000,0,299'" in diff["difference"], diff["difference"]
+
+
+def test_a_newer_tree_runs_the_dnn_of_a_commit_before_0_2(tmp_path):
+    """Against a commit whose evaluate.py has no --init-weight, the new tree gets the legacy DNN flags."""
+    base = ("--target", "--tasks", "--max-evals", "--methods", "--threads", "--out")
+    old = fake_tree(tmp_path / "a", 300)
+    new = fake_tree(tmp_path / "b", 300, flags=(*base, "--init-weight", "--mutation-order"))
+    assert "--init-weight" not in vc.probe("old", old, ["--target"])[1]
+    assert "--init-weight" in vc.probe("new", new, ["--target"])[1]
+    cmd = vc.evaluate_cmd(settings(), "simple", new, tmp_path / "o", vc.LEGACY_DNN_FLAGS)
+    assert cmd[cmd.index("--init-weight") + 1] == "1" and cmd[cmd.index("--mutation-order") + 1] == "structure_first"
+    res = vc.measure(settings(), "simple", {"old": old, "new": new}, tmp_path / "t", {"new": vc.LEGACY_DNN_FLAGS})
+    assert res["identical"]
 
 
 def test_probe_refuses_a_tree_that_imports_another_torchbc_or_lacks_a_flag(tmp_path):
