@@ -188,6 +188,12 @@ def assert_same_rollouts(
     fast = new.policy
     if fast._dense is None and kernels.enabled():
         assert fast._kernel and fast._view.kernel is not None, "the compiled step was not used"
+    # The bare policy: with the kernels, rollout lets it do whole steps (DNNPolicy.world_step).
+    bare = DNNPolicy(cfg, genomes, world, task)
+    assert bare.fused == (bare._dense is None and kernels.enabled())
+    ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
+    for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
+        assert torch.equal(getattr(ep_old, f), getattr(ep_bare, f)), f
     return old, new
 
 

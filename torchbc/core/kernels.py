@@ -89,7 +89,7 @@ def _row_sums_py(x, m, width, out):
 row_sums = _jit(_row_sums_py)
 
 
-def _dnn_step_py(
+def _dnn_core_py(
     states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
 ):  # fmt: skip
@@ -130,7 +130,49 @@ def _dnn_step_py(
         out[i] = k
 
 
+_dnn_core = _jit(_dnn_core_py)
+
+
+def _dnn_step_py(
+    states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
+):  # fmt: skip
+    """`DNNPolicy`'s step for the given states (see _dnn_core)."""
+    _dnn_core(
+        states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+        radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
+    )  # fmt: skip
+
+
 dnn_step = _jit(_dnn_step_py)
+
+
+def _dnn_world_step_py(
+    sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
+    off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
+):  # fmt: skip
+    """A whole simulator step with the DNN (rollout's generic step): sense, act, record, move, in place.
+
+    gp: int32 [n] the agents' global poses (updated); agents: their batch rows in the
+    records rec_s / rec_a ([steps / k, B, k], step t at [t // k, row, t % k]).
+    """
+    k = rec_s.shape[2]
+    for i in range(n):
+        states[i] = sense[gp[i]]
+    _dnn_core(
+        states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+        radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, acts,
+    )  # fmt: skip
+    ka = rec_a.shape[2]
+    for i in range(n):
+        row = agents[i]
+        rec_s[t // k, row, t % k] = states[i]
+        rec_a[t // ka, row, t % ka] = acts[i]
+        gp[i] = nxt[3 * gp[i] + acts[i]]
+
+
+dnn_world_step = _jit(_dnn_world_step_py)
 
 
 def _check_row_sum(width: int) -> bool:

@@ -425,6 +425,32 @@ class DNNPolicy:
             torch.tanh(pre[: v.nh], out=v.h)
         return torch.from_numpy(out)
 
+    @property
+    def fused(self) -> bool:
+        """Whether `world_step` can run (the compiled kernels are used for this batch)."""
+        return self._dense is None and self._kernel
+
+    def world_step(
+        self, world: "World", gp: torch.Tensor, agents: torch.Tensor, rec_s: torch.Tensor, rec_a: torch.Tensor, t: int
+    ) -> None:
+        """A whole rollout step for `agents` in one compiled pass (rollout's generic step, the same data).
+
+        Senses at the global poses gp (int32, updated in place), acts as `__call__` would,
+        records step t of the states and actions at the agents' rows of the rollout's
+        records (`rollout._record` layout), and moves. Only when `fused`.
+        """
+        v = self._view_for(agents)
+        if v.kernel is None:
+            v.kernel = self._kernel_args(v)
+        *args, pre = v.kernel
+        n = v.off.numel()
+        kernels.dnn_world_step(
+            world.sense.numpy(), world.step.numpy(), gp.numpy(), agents.numpy(), rec_s.numpy(), rec_a.numpy(), t,
+            np.empty(n, np.int32), np.empty(n, np.int64), *args,
+        )  # fmt: skip
+        if v.nh:
+            torch.tanh(pre[: v.nh], out=v.h)
+
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         if self._dense is not None:
             return self._dense(states, agents)

@@ -195,15 +195,23 @@ def _run_policy(
     max_steps: int,
     compact_below: float,
 ) -> None:
-    """The generic path: any policy, asked once a step with int32 states and int64 agent indices."""
+    """The generic path: any policy, asked once a step with int32 states and int64 agent indices.
+
+    A policy with a true `fused` attribute (a `DNNPolicy` using the compiled kernels) instead
+    does each whole step itself, `policy.world_step(world, gp, agents, states, actions, t)`:
+    the same sensing, actions, records and moves in one pass.
+    """
     dev = gpose.device
     b = gpose.shape[0]
     sense, nxt = world.sense, world.step
     gp = gpose
     agents = torch.arange(b, device=dev)  # batch indices of the agents still stepped
     compacted = False
+    fused = bool(getattr(policy, "fused", False)) and dev.type == "cpu"
+    if fused:
+        gp = gp.clone()
     for t in range(max_steps):
-        s = torch.index_select(sense, 0, gp)
+        s = torch.index_select(sense, 0, gp) if not fused or (t and t % _CHECK_EVERY == 0) else None
         if t and t % _CHECK_EVERY == 0:
             running = s >= 0
             n_run = int(running.sum())
@@ -219,6 +227,9 @@ def _run_policy(
                 done = (~running).nonzero().squeeze(1)
                 final[agents[done]] = gp[done]
                 agents, gp, s = agents[keep], gp[keep], s[keep]
+        if fused:
+            policy.world_step(world, gp, agents, states, actions, t)
+            continue
         a = policy(s, agents)
         if a.dtype not in _INDEX_DTYPES:
             a = a.to(torch.int32)
