@@ -19,12 +19,15 @@ from hypothesis import strategies as st
 from torchbc.core import kernels
 from torchbc.core.bcs import SpiritBC
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
+from torchbc.core.distance import pairwise_euclidean
+from torchbc.core.novelty import knn_novelty
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
 from torchbc.core.sim import Episodes, TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
+from torchbc.rng import RunRandom
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason=f"kernels unavailable: {kernels.why_disabled()}")
 PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -221,3 +224,41 @@ def test_mutation_equals_the_eager_mutation(
         assert same_bits(got.weight, want.weight)
         assert torch.equal(got.mask, want.mask) and torch.equal(got.hidden, want.hidden)
         genomes = got
+
+
+# --------------------------------------------------------------------------- novelty
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    runs=st.integers(1, 3),
+    p=st.integers(1, 12),
+    cap=st.integers(0, 10),
+    k=st.integers(1, 16),
+    dim=st.sampled_from([2, 40]),
+    duplicates=st.booleans(),
+)
+def test_knn_novelty_equals_the_eager_novelty(
+    seed: int, runs: int, p: int, cap: int, k: int, dim: int, duplicates: bool
+) -> None:
+    """Random populations and archives of any fill (also empty, also fewer than k neighbours), with ties."""
+    g = torch.Generator().manual_seed(seed)
+    pop = torch.randn(runs, p, dim, generator=g)
+    if duplicates:  # identical behaviours: zero distances and ties
+        pop[:, ::2] = pop[:, :1].clone()
+    archive = torch.randn(runs, cap, dim, generator=g)
+    sizes = torch.randint(0, cap + 1, (runs,), generator=g)
+    got = knn_novelty(pop, archive, sizes, k, pairwise_euclidean)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(kernels, "enabled", lambda: False)
+        want = knn_novelty(pop, archive, sizes, k, pairwise_euclidean)
+    assert same_bits(got, want)
+
+
+def test_run_streams_fill_each_runs_row_from_its_own_generator() -> None:
+    """RunRandom.rand writes each run's draws into its row: the same numbers as a fresh tensor per run."""
+    a, b = RunRandom([5, 6, 7]), RunRandom([5, 6, 7])
+    for shape in ((4,), (10, 2, 33), (0,), (2, 0)):
+        want = torch.stack([torch.rand(shape, generator=g) for g in b.generators])
+        assert torch.equal(a.rand(*shape), want)

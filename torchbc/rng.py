@@ -110,7 +110,9 @@ class RunRandom:
         return len(self.generators)
 
     def rand(self, *shape: int) -> torch.Tensor:
-        out = torch.stack([torch.rand(shape, generator=g) for g in self.generators])
+        out = torch.empty((len(self.generators), *shape))
+        for i, g in enumerate(self.generators):  # each run's draws straight into its row (no stack copy)
+            torch.rand(shape, generator=g, out=out[i])
         return out.to(self.device)
 
     def subset(self, keep: "list[int]") -> "RunRandom":

@@ -388,3 +388,46 @@ def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, l
 
 
 mutate = _jit(_mutate_py)
+
+
+def _knn_py(d, d_arc, sizes, kk, width, out):
+    """`novelty.knn_novelty` from its distance matrices: the mean of each individual's kk smallest distances.
+
+    d: float32 [R, P, P] (population; the diagonal is skipped), d_arc: float32 [R, P, A]
+    (archive; columns >= sizes[r] skipped). As the eager code: the kk smallest values
+    in ascending order, +inf where there are fewer, infinite ones counted as 0 in a
+    torch.sum-ordered sum (row_sum), divided by how many are finite (at least 1).
+    """
+    inf = np.float32(np.inf)
+    best = np.empty(kk, np.float32)
+    vals = np.empty(kk, np.float32)
+    for r in range(d.shape[0]):
+        n_arc = min(sizes[r], d_arc.shape[2])
+        for i in range(d.shape[1]):
+            for m in range(kk):
+                best[m] = inf
+            for j in range(d.shape[2] + n_arc):
+                if j < d.shape[2]:
+                    if j == i:
+                        continue
+                    v = d[r, i, j]
+                else:
+                    v = d_arc[r, i, j - d.shape[2]]
+                if v < best[kk - 1]:
+                    m = kk - 1
+                    while m > 0 and best[m - 1] > v:
+                        best[m] = best[m - 1]
+                        m -= 1
+                    best[m] = v
+            cnt = 0
+            for m in range(kk):
+                if np.isfinite(best[m]):
+                    vals[m] = best[m]
+                    cnt += 1
+                else:
+                    vals[m] = np.float32(0.0)
+            total = row_sum(vals, 0, kk, width)
+            out[r, i] = np.float32(total / np.float32(max(cnt, 1)))
+
+
+knn = _jit(_knn_py)

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
+from torchbc.core import kernels
 from torchbc.core.distance import prepared_rows
 from torchbc.errors import UsageError, check_float_range, check_int_range
 
@@ -65,10 +67,17 @@ def knn_novelty(
     d = distance(pop, pop).to(torch.float32)
     if d.shape != (n_runs, p, p):
         raise UsageError(f"distance returned shape {tuple(d.shape)}, expected {(n_runs, p, p)}")
-    d = d.masked_fill(torch.eye(p, dtype=torch.bool, device=pop.device), inf)
     a_used = min(archive.shape[1], int(archive_size.max())) if n_runs else 0
-    if a_used > 0:
-        d_arc = distance(pop, archive[:, :a_used]).to(torch.float32)
+    d_arc = distance(pop, archive[:, :a_used]).to(torch.float32) if a_used > 0 else None
+    kk = min(k, p + a_used)
+    if kk and d.device.type == "cpu" and kk <= kernels.MAX_ROW and kernels.enabled():  # one compiled pass
+        out = np.empty((n_runs, p), np.float32)
+        arc = d_arc.contiguous().numpy() if d_arc is not None else np.zeros((n_runs, p, 0), np.float32)
+        sizes = archive_size.to(torch.int64).contiguous().numpy()
+        kernels.knn(d.contiguous().numpy(), arc, sizes, kk, kernels.sum_width(), out)
+        return torch.from_numpy(out)
+    d = d.masked_fill(torch.eye(p, dtype=torch.bool, device=pop.device), inf)
+    if d_arc is not None:
         pad = torch.arange(a_used, device=pop.device)[None, :] >= archive_size.to(pop.device)[:, None]
         d = torch.cat([d, d_arc.masked_fill(pad[:, None, :], inf)], dim=2)
     kk = min(k, d.shape[2])

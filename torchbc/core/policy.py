@@ -192,6 +192,7 @@ class _View:
     hid: "torch.Tensor | None" = None  # int64 [nh] global ids of the hidden neurons
     h: "torch.Tensor | None" = None  # float32 [nh] their activations (tanh, flush pending with a kernel)
     kernel: "tuple | None" = None  # the kernel's arguments (NumPy views of the above), once built
+    world: "tuple | None" = None  # world_step's per-view arrays: (gp tensor, its NumPy view, agents, scratch)
 
 
 class DNNPolicy:
@@ -328,6 +329,7 @@ class DNNPolicy:
         self._tbase = col_base.to(index)  # of each row
         self._kernel = kernels.enabled()
         self._width = kernels.sum_width() if self._kernel else 0
+        self._world_np: "tuple | None" = None  # world_step's NumPy views of the World and the records
 
     # ------------------------------------------------------------------ views
 
@@ -442,14 +444,16 @@ class DNNPolicy:
         v = self._view_for(agents)
         if v.kernel is None:
             v.kernel = self._kernel_args(v)
-        *args, pre = v.kernel
-        n = v.off.numel()
-        kernels.dnn_world_step(
-            world.sense.numpy(), world.step.numpy(), gp.numpy(), agents.numpy(), rec_s.numpy(), rec_a.numpy(), t,
-            np.empty(n, np.int32), np.empty(n, np.int64), *args,
-        )  # fmt: skip
+        if self._world_np is None or self._world_np[0] is not rec_s:
+            self._world_np = (rec_s, world.sense.numpy(), world.step.numpy(), rec_s.numpy(), rec_a.numpy())
+        if v.world is None or v.world[0] is not gp:
+            n = v.off.numel()
+            v.world = (gp, gp.numpy(), agents.numpy(), np.empty(n, np.int32), np.empty(n, np.int64))
+        _, sense, step, s_np, a_np = self._world_np
+        _, gp_np, ag_np, st, acts = v.world
+        kernels.dnn_world_step(sense, step, gp_np, ag_np, s_np, a_np, t, st, acts, *v.kernel[:-1])
         if v.nh:
-            torch.tanh(pre[: v.nh], out=v.h)
+            torch.tanh(v.kernel[-1][: v.nh], out=v.h)
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         if self._dense is not None:
