@@ -262,3 +262,45 @@ def test_run_streams_fill_each_runs_row_from_its_own_generator() -> None:
     for shape in ((4,), (10, 2, 33), (0,), (2, 0)):
         want = torch.stack([torch.rand(shape, generator=g) for g in b.generators])
         assert torch.equal(a.rand(*shape), want)
+
+
+# --------------------------------------------------------------------------- distances
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    runs=st.integers(1, 3),
+    n=st.integers(1, 9),
+    m=st.integers(1, 9),
+    dim=st.sampled_from([17, 40, 318, 1383, 4149]),
+    sparse=st.booleans(),
+)
+def test_float64_distances_equal_the_eager_distances(
+    seed: int, runs: int, n: int, m: int, dim: int, sparse: bool
+) -> None:
+    """Norms (torch.sum's float64 order, also the long cascaded rows of forests) and the epilogue: same bits."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(runs, n, dim, generator=g) * torch.exp(2 * torch.randn(runs, n, dim, generator=g))
+    b = torch.randn(runs, m, dim, generator=g)
+    if sparse:  # SPIRIT-like: mostly zeros, some identical rows
+        a[torch.rand(a.shape, generator=g) < 0.9] = 0.0
+        b[:, :1] = a[:, :1]
+    for x, y in ((a, b), (a, a), (a[:, ::2], b)):  # also a population against itself, and a strided view
+        got = pairwise_euclidean(x, y)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(kernels, "enabled", lambda: False)
+            want = pairwise_euclidean(x, y)
+        assert same_bits(got, want)
+
+
+def test_float64_row_sums_follow_torch_for_every_checked_length() -> None:
+    width = kernels.sum64_width()
+    assert width in (2, 4, 8)
+    g = torch.Generator().manual_seed(3)
+    for m in (1, 3, 4, 5, 63, 64, 65, 256, 257, 1024, 4149, 9000):
+        x = torch.randn(5, m, generator=g)
+        wide, norms = torch.empty(5, m, dtype=torch.float64), torch.empty(5, dtype=torch.float64)
+        kernels.sq_norms(x.numpy(), wide.numpy(), norms.numpy(), width)
+        assert torch.equal(wide, x.double())
+        assert torch.equal(norms.view(torch.int64), x.double().square().sum(-1).view(torch.int64)), m

@@ -12,6 +12,7 @@ from collections.abc import Iterator
 
 import torch
 
+from torchbc.core import kernels
 from torchbc.errors import UsageError, check_choice
 from torchbc.sensors import PAD_ACTION
 
@@ -75,18 +76,36 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         for j in range(a.shape[2]):  # one [R, n, m] difference per feature
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
         return d2.sqrt_()
-    ah = a.to(dtype)
-    aa = ah.square().sum(-1)
+    fast = dtype == torch.float64 and a.device.type == "cpu" and kernels.enabled() and kernels.sum64_width() > 0
+    ah, aa = _wide(a, dtype, fast)
     entry = getattr(_prepared, "entry", None)
     if b is a:  # a population against itself (novelty's first call): the same values, computed once
         bh, bb = ah, aa
     elif dtype == torch.float64 and entry is not None and entry[0] == _view_key(b):
         bh, bb = entry[1], entry[2]  # the novelty archive's kept float64 rows and norms
     else:
-        bh = b.to(dtype)
-        bb = bh.square().sum(-1)
+        bh, bb = _wide(b, dtype, fast)
     d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
+    if fast:
+        out = torch.empty(d2.shape, dtype=torch.float32)
+        kernels.sqrt_to32(d2.view(-1).numpy(), out.view(-1).numpy())
+        return out
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
+
+
+def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x in `dtype`, its squared row norms `.square().sum(-1)`); with `fast` (float64 on the CPU) in one
+    compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order)."""
+    if not fast or x.dtype != torch.float32 or x.shape[2] == 0:
+        xh = x.to(dtype)
+        return xh, xh.square().sum(-1)
+    xh = torch.empty(x.shape, dtype=torch.float64)
+    sq = torch.empty(x.shape[:2], dtype=torch.float64)
+    flat = x.reshape(-1, x.shape[2])
+    kernels.sq_norms(
+        flat.contiguous().numpy(), xh.view(-1, x.shape[2]).numpy(), sq.view(-1).numpy(), kernels.sum64_width()
+    )
+    return xh, sq
 
 
 def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = PAD_ACTION + 1) -> torch.Tensor:

@@ -39,7 +39,7 @@ except Exception as e:  # pragma: no cover - exercised only where numba is missi
     _NUMBA_ERROR = f"{type(e).__name__}: {e}"
 
 MAX_ROW = 16  # the longest row row_sum is checked for (DNNConfig.max_hidden's limit)
-_lock = threading.Lock()
+_lock = threading.RLock()
 _state: dict[str, object] = {}
 
 
@@ -431,3 +431,161 @@ def _knn_py(d, d_arc, sizes, kk, width, out):
 
 
 knn = _jit(_knn_py)
+
+
+# ---------------------------------------------------------------- float64 squared norms
+
+
+def _ceil_log2(x):
+    """c10's CeilLog2: 0 for x <= 1, else the least k with 2**k >= x."""
+    k = 0
+    while (1 << k) < x:
+        k += 1
+    return k
+
+
+_ceil_log2_j = _jit(_ceil_log2)
+
+
+def _row_sum64_py(x, base, stride, size, lanes, acc, out):
+    """ATen's `row_sum` (SumKernel.cpp) of `size` items at x[base + i * stride], each `lanes` wide, into out[:lanes].
+
+    Four interleaved partial sums of items (ilp 4), each a cascade of up to four levels
+    (multi_row_sum), the tail into the first, then the four in order. acc: float64 scratch
+    [4 levels, 4 rows, lanes].
+    """
+    size_ilp = size // 4
+    level_power = max(4, _ceil_log2_j(size_ilp) // 4)
+    level_step = 1 << level_power
+    level_mask = level_step - 1
+    for a in range(4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[a, k, ln] = 0.0
+    i = 0
+    while i + level_step <= size_ilp:
+        for _ in range(level_step):
+            for k in range(4):
+                off = base + (i * 4 + k) * stride
+                for ln in range(lanes):
+                    acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
+            i += 1
+        for j in range(1, 4):
+            for k in range(4):
+                for ln in range(lanes):
+                    acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
+                    acc[j - 1, k, ln] = 0.0
+            if (i & (level_mask << (j * level_power))) != 0:
+                break
+    while i < size_ilp:
+        for k in range(4):
+            off = base + (i * 4 + k) * stride
+            for ln in range(lanes):
+                acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
+        i += 1
+    for j in range(1, 4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[0, k, ln] = acc[0, k, ln] + acc[j, k, ln]
+    for i in range(size_ilp * 4, size):  # the tail, into the first partial sum
+        off = base + i * stride
+        for ln in range(lanes):
+            acc[0, 0, ln] = acc[0, 0, ln] + x[off + ln]
+    for k in range(1, 4):
+        for ln in range(lanes):
+            acc[0, 0, ln] = acc[0, 0, ln] + acc[0, k, ln]
+    for ln in range(lanes):
+        out[ln] = acc[0, 0, ln]
+
+
+_row_sum64 = _jit(_row_sum64_py)
+
+
+def _sum64_py(x, base, n, width, acc, lane_out):
+    """torch.sum of the float64 values x[base : base + n] (a contiguous row), in ATen's order."""
+    if n >= width:
+        nv = n // width
+        _row_sum64(x, base, width, nv, width, acc, lane_out)
+        total = 0.0
+        for k in range(nv * width, n):
+            total = total + x[base + k]
+        for ln in range(width):
+            total = total + lane_out[ln]
+        return total
+    _row_sum64(x, base, 1, n, 1, acc, lane_out)
+    return lane_out[0]
+
+
+_sum64 = _jit(_sum64_py)
+
+
+def _sq_norms_py(x, wide, norms, width):
+    """wide = float64(x) and norms = wide.square().sum(-1) for rows of x (float32 [N, D]), as torch computes them.
+
+    A float32 value squared is exact in float64, so only the sum's order matters (_sum64).
+    """
+    n, d = x.shape
+    acc = np.empty((4, 4, max(width, 1)), np.float64)
+    lane_out = np.empty(max(width, 1), np.float64)
+    sq = np.empty(d, np.float64)
+    for i in range(n):
+        for j in range(d):
+            v = np.float64(x[i, j])
+            wide[i, j] = v
+            sq[j] = v * v
+        norms[i] = _sum64(sq, 0, d, width, acc, lane_out)
+
+
+sq_norms = _jit(_sq_norms_py)
+
+
+def _sums64_py(x, width, out):
+    acc = np.empty((4, 4, max(width, 1)), np.float64)
+    lane_out = np.empty(max(width, 1), np.float64)
+    for i in range(x.shape[0]):
+        out[i] = _sum64(x[i], 0, x.shape[1], width, acc, lane_out)
+
+
+_sums64 = _jit(_sums64_py)
+
+_LENGTHS64 = (*range(1, 80), 127, 128, 129, 255, 256, 257, 318, 511, 512, 513, 1023, 1024, 1025, 4096, 4149, 20000)
+
+
+def _check_sum64(width: int) -> bool:
+    """Whether _sum64(width) equals torch.sum on random float64 rows of many lengths (short and cascaded)."""
+    g = torch.Generator().manual_seed(54321)
+    for m in _LENGTHS64:
+        x = torch.randn(3, m, generator=g, dtype=torch.float64)
+        x = x * torch.exp(3 * torch.randn(3, m, generator=g, dtype=torch.float64))
+        x[torch.rand(3, m, generator=g) < 0.3] = 0.0
+        got = np.empty(3, np.float64)
+        _sums64(x.numpy(), width, got)
+        if not np.array_equal(got.view(np.int64), x.sum(1).numpy().view(np.int64)):
+            return False
+    return True
+
+
+def sum64_width() -> int:
+    """The vector width (doubles) at which torch.sum's float64 order is reproduced; 0 if none is."""
+    with _lock:
+        if "width64" not in _state:
+            width = 0
+            if numba is not None and sum_width() > 0:
+                try:
+                    width = next((w for w in (4, 8, 2) if _check_sum64(w)), 0)
+                except Exception as e:  # pragma: no cover
+                    _state["error64"] = f"{type(e).__name__}: {e}"
+            _state["width64"] = width
+        return int(_state["width64"])  # type: ignore[arg-type]
+
+
+def _sqrt_to32_py(d2, out):
+    """out = float32(sqrt(max(d2, 0))) elementwise (NaN stays NaN): clamp_min_, sqrt_ and .to(float32) in one pass."""
+    for i in range(d2.shape[0]):
+        v = d2[i]
+        if v < 0.0:
+            v = 0.0
+        out[i] = np.float32(np.sqrt(v))
+
+
+sqrt_to32 = _jit(_sqrt_to32_py)
