@@ -10,7 +10,11 @@ less than the wall-clock rate. A TablePolicy runs on rollout's table fast path;
 --generic also times the same tables through the generic path (a policy
 rollout has to call every step), as the DNN policy runs.
 
-    python benchmarks/sim_throughput.py [--batch-sizes 1024 16384 65536] [--tasks 64] [--threads 1] [--generic]
+    python benchmarks/sim_throughput.py [--batch-sizes 1024 16384 65536] [--tasks 64] [--threads 1] \
+        [--generic] [--vs-eager]
+
+--vs-eager: also time each batch with the compiled kernels off (TORCHBC_KERNELS=0: the
+torch table path), alternating in this process, and check the episodes are identical.
 
 Last line: sim_throughput agent_steps_per_s=<best batched> reference=<reference> ratio=<batched/reference>
 """
@@ -18,6 +22,7 @@ Last line: sim_throughput agent_steps_per_s=<best batched> reference=<reference>
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -32,8 +37,10 @@ from torchbc.core.sim import TablePolicy, World  # noqa: E402
 from torchbc.maze import get_domain  # noqa: E402
 
 
-def batched(world: World, batch: int, repeats: int, device: str, generic: bool = False) -> tuple[float, float]:
-    """Best agent-steps per second of wall-clock time, and of this process's CPU time."""
+def batched(
+    world: World, batch: int, repeats: int, device: str, generic: bool = False, keep: "list | None" = None
+) -> tuple[float, float]:
+    """Best agent-steps per second of wall-clock time, and of this process's CPU time (`keep`: gets the episodes)."""
     g = torch.Generator().manual_seed(batch)
     table = torch.randint(0, 3, (batch, world.n_states), dtype=torch.int8, generator=g).to(device)
     task = (torch.arange(batch) % world.n_tasks).to(device)
@@ -49,7 +56,26 @@ def batched(world: World, batch: int, repeats: int, device: str, generic: bool =
         steps = int(ep.length.sum())  # forces completion
         best = max(best, steps / (time.perf_counter() - t0))
         best_cpu = max(best_cpu, steps / max(time.process_time() - c0, 1e-9))
+    if keep is not None:
+        keep.append(ep)
     return best, best_cpu
+
+
+def vs_eager(world: World, batch: int, repeats: int, device: str) -> None:
+    """The compiled table path against the torch one (TORCHBC_KERNELS=0), alternating; identical episodes?"""
+    rates: dict[str, float] = {"kernels": 0.0, "eager": 0.0}
+    eps: list = []
+    for mode in ("kernels", "eager", "kernels", "eager"):
+        os.environ["TORCHBC_KERNELS"] = "0" if mode == "eager" else "1"
+        rates[mode] = max(rates[mode], batched(world, batch, repeats, device, keep=eps)[0])
+    os.environ.pop("TORCHBC_KERNELS")
+    fields = ("states", "actions", "length", "final_xy", "success")
+    same = all(torch.equal(getattr(e, f), getattr(eps[0], f)) for e in eps for f in fields)
+    print(
+        f"  B={batch:>7} kernels/eager: {rates['kernels'] / rates['eager']:.2f}x "
+        f"({rates['kernels']:,.0f} vs {rates['eager']:,.0f} agent-steps/s), "
+        f"episodes identical: {'yes' if same else 'NO'}"
+    )
 
 
 def reference(world: World, agents: int) -> float:
@@ -74,6 +100,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--generic", action="store_true", help="also time the tables through rollout's generic path")
+    ap.add_argument("--vs-eager", action="store_true", help="also time each batch with the compiled kernels off")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -87,6 +114,8 @@ def main() -> None:
         rate, cpu = batched(world, b, args.repeats, args.device)
         best = max(best, rate)
         print(f"batched B={b:>7}: {rate:,.0f} agent-steps/s  ({rate / ref:,.0f}x reference; {cpu:,.0f} per CPU-second)")
+        if args.vs_eager:
+            vs_eager(world, b, args.repeats, args.device)
         if args.generic:
             rate, cpu = batched(world, b, args.repeats, args.device, generic=True)
             print(

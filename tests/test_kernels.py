@@ -304,3 +304,40 @@ def test_float64_row_sums_follow_torch_for_every_checked_length() -> None:
         kernels.sq_norms(x.numpy(), wide.numpy(), norms.numpy(), width)
         assert torch.equal(wide, x.double())
         assert torch.equal(norms.view(torch.int64), x.double().square().sum(-1).view(torch.int64)), m
+
+
+# --------------------------------------------------------------------------- table rollouts
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    domain=st.sampled_from(["simple", "complex_open", "simple_forest"]),
+    b=st.integers(1, 700),
+    max_steps=st.integers(1, 200),
+    threads=st.sampled_from([1, 2]),
+    bias=st.booleans(),
+)
+def test_table_rollouts_equal_the_eager_table_path(
+    seed: int, domain: str, b: int, max_steps: int, threads: int, bias: bool
+) -> None:
+    """kernels.table_rollout against rollout's torch table path: every Episodes field, blocks and chunks of any size."""
+    world = world_of(domain)
+    g = torch.Generator().manual_seed(seed)
+    table = torch.randint(0, 3, (b, world.n_states), dtype=torch.int8, generator=g)
+    if bias:  # mostly forward: more agents reach the goal, early and at different steps
+        table[torch.rand(table.shape, generator=g) < 0.7] = 2
+    task = torch.randint(0, world.n_tasks, (b,), generator=g)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        got = rollout(world, task, TablePolicy(table), max_steps=max_steps)
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(kernels, "enabled", lambda: False)
+            want = rollout(world, task, TablePolicy(table), max_steps=max_steps)
+    finally:
+        torch.set_num_threads(old)
+    for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
+        assert torch.equal(getattr(got, f), getattr(want, f)), f
+    int32_table = TablePolicy(table.to(torch.int32))  # the int32 flat table, not the int8 view
+    assert torch.equal(rollout(world, task, int32_table, max_steps=max_steps).states, want.states)

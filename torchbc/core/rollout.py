@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from torchbc.core import kernels
 from torchbc.core.sim import Episodes, Policy, TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.sensors import PAD_ACTION, PAD_STATE
@@ -23,6 +24,7 @@ _INDEX_DTYPES = (torch.int8, torch.uint8, torch.int16, torch.int32, torch.int64)
 _WORDS = {1: torch.int8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
 _GRAIN = 32768  # ATen's grain size: a smaller CPU op runs on the calling thread
 _CHUNK = 4096  # most agents the table fast path steps together on the CPU
+_TABLE_BLOCK = 256  # agents the compiled table path steps together (kernels.table_rollout)
 _GOAL_ZERO: "weakref.WeakKeyDictionary[World, torch.Tensor | None]" = weakref.WeakKeyDictionary()
 
 
@@ -304,9 +306,15 @@ def rollout(
     sense0, n_cols = _goal_zero_sense(world), policy.table.shape[1]
     bounds, workers = _chunks(b, dev)
 
+    compiled = dev.type == "cpu" and kernels.enabled()
+
     def run(lo: int, hi: int) -> None:
         chunk = (states[lo:hi], actions[lo:hi], final[lo:hi])
-        _run_table(sense0, world.step, flat, n_cols, gpose[lo:hi], lo, max_steps, compact_below, *chunk)
+        if compiled:  # the same episodes in one compiled pass (no GIL held: threads step chunks at once)
+            arrays = (sense0.numpy(), world.step.numpy(), flat.numpy(), n_cols, gpose[lo:hi].numpy(), lo, max_steps)
+            kernels.table_rollout(*arrays, *(x.numpy() for x in chunk), _TABLE_BLOCK)
+        else:
+            _run_table(sense0, world.step, flat, n_cols, gpose[lo:hi], lo, max_steps, compact_below, *chunk)
 
     chunks = list(zip(bounds, bounds[1:]))
     if workers == 1:
