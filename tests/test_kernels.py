@@ -217,10 +217,12 @@ def test_mutation_equals_the_eager_mutation(
         u[torch.rand(pop, N_SCALAR_DRAWS, generator=g) < 0.05] = float(np.float32(1) - np.finfo(np.float32).epsneg)
         c = int(genomes.n_connections().max()) + 2 + int(torch.randint(0, 3, (1,), generator=g))
         uw = torch.rand(pop, 2, c, generator=g)
-        got = mutate(cfg, genomes, u, uw)
+        rows = torch.randint(0, pop, (pop,), generator=g)  # parents picked with repeats, as selection does
+        got = mutate(cfg, genomes, u, uw, rows=rows)
         with pytest.MonkeyPatch.context() as m:
             m.setattr(kernels, "enabled", lambda: False)
-            want = mutate(cfg, genomes, u, uw)
+            want = mutate(cfg, genomes, u, uw, rows=rows)
+            assert same_bits(mutate(cfg, genomes[rows], u, uw).weight, want.weight)
         assert same_bits(got.weight, want.weight)
         assert torch.equal(got.mask, want.mask) and torch.equal(got.hidden, want.hidden)
         genomes = got

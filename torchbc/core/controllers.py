@@ -174,8 +174,10 @@ def _valid_pairs(cfg: DNNConfig, hidden: torch.Tensor) -> torch.Tensor:
     return tgt[:, :, None] & src[:, None, :]
 
 
-def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Tensor) -> Genomes:
-    """Children of `parents`, one per row.
+def mutate(
+    cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Tensor, rows: "torch.Tensor | None" = None
+) -> Genomes:
+    """Children of `parents`, one per row (with `rows`, int64 [G]: child i of parent `parents[rows[i]]`).
 
     u: float32 [G, N_SCALAR_DRAWS] uniforms for the structural mutations;
     u_weight: float32 [G, 2, C] uniforms, C >= the connections + 2, for the
@@ -188,12 +190,14 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
     structural changes come first and the child's connections, new ones
     included, are perturbed last.
     """
-    g = len(parents)
     m, n = cfg.n_targets, cfg.n_sources
-    weight = parents.weight.clone().view(g, m * n)
-    mask = parents.mask.clone().view(g, m * n)
-    hidden = parents.hidden.clone()
-    if weight.device.type == "cpu" and g and kernels.enabled():  # the same floats, in one compiled pass
+    if parents.weight.device.type == "cpu" and len(parents) and kernels.enabled():  # the same floats, compiled
+        g = len(parents) if rows is None else rows.numel()
+        src = (parents.weight.reshape(len(parents), m * n), parents.mask.reshape(len(parents), m * n), parents.hidden)
+        weight, mask, hidden = (torch.empty((g, x.shape[1]), dtype=x.dtype) for x in src)
+        pick = torch.arange(g) if rows is None else rows.to(torch.int64)
+        kernels.gather_genomes(*(x.contiguous().numpy() for x in src), pick.contiguous().numpy(),
+                               weight.numpy(), mask.numpy(), hidden.numpy())  # fmt: skip
         probs = np.array([cfg.p_weight, cfg.p_add_conn, cfg.p_del_conn, cfg.p_add_node, cfg.p_del_node], np.float32)
         kernels.mutate(
             weight.numpy(), mask.numpy(), hidden.numpy(),
@@ -202,6 +206,12 @@ def mutate(cfg: DNNConfig, parents: Genomes, u: torch.Tensor, u_weight: torch.Te
             np.float32(cfg.init_weight), cfg.mutation_order == "weights_first",
         )  # fmt: skip
         return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
+    if rows is not None:
+        parents = parents[rows]
+    g = len(parents)
+    weight = parents.weight.clone().view(g, m * n)
+    mask = parents.mask.clone().view(g, m * n)
+    hidden = parents.hidden.clone()
     if cfg.mutation_order == "weights_first":
         weight = _perturb(cfg, weight, mask, u_weight)
         _restructure(cfg, weight, mask, hidden, u)

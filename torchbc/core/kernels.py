@@ -635,3 +635,17 @@ def _table_rollout_py(sense0, nxt, flat, n_cols, gpose, first_row, max_steps, st
 
 
 table_rollout = _jit(_table_rollout_py)
+
+
+def _gather_genomes_py(weight, mask, hidden, rows, w_out, m_out, h_out):
+    """Row i of the outputs = row rows[i] of weight [G, K], mask [G, K], hidden [G, H] (the children's parents)."""
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        for k in range(weight.shape[1]):
+            w_out[i, k] = weight[r, k]
+            m_out[i, k] = mask[r, k]
+        for k in range(hidden.shape[1]):
+            h_out[i, k] = hidden[r, k]
+
+
+gather_genomes = _jit(_gather_genomes_py)

@@ -258,7 +258,7 @@ class Search:
             c = d.n_targets * d.n_sources  # fixed per run: streams stay batch-independent
             u_w = rand.rand(p, 2, c)
             u_s = self._u_scalar[idx].reshape(len(pend) * p, -1)
-            new = mutate(d, self.genomes[flat], u_s, u_w.reshape(len(pend) * p, 2, c))
+            new = mutate(d, self.genomes, u_s, u_w.reshape(len(pend) * p, 2, c), rows=flat)
         self.genomes = new if len(pend) == self.n_runs else self.genomes.put(self._rows(idx), new)
         self._pending = [False] * self.n_runs
         return self.genomes
