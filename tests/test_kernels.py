@@ -18,9 +18,10 @@ from hypothesis import strategies as st
 
 from torchbc.core import kernels
 from torchbc.core.bcs import SpiritBC
-from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
+from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.distance import pairwise_euclidean
 from torchbc.core.novelty import knn_novelty
+from torchbc.core.policy import DNNPolicy
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
@@ -343,3 +344,102 @@ def test_table_rollouts_equal_the_eager_table_path(
         assert torch.equal(getattr(got, f), getattr(want, f)), f
     int32_table = TablePolicy(table.to(torch.int32))  # the int32 flat table, not the int8 view
     assert torch.equal(rollout(world, task, int32_table, max_steps=max_steps).states, want.states)
+
+
+# --------------------------------------------------------------------------- corner cases (review findings)
+
+
+@pytest.mark.parametrize("hidden", [40, 64, 129])
+def test_wide_recurrent_sums_follow_torch_sum(hidden: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An output fed by `hidden` recurrent inputs (max_hidden allows 256): the kernel's sum is torch.sum's.
+
+    The other output's bias is set to the eager sum, so any rounding difference flips the action.
+    """
+    cfg = DNNConfig(n_sensors=get_domain("simple").n_sensors, max_hidden=hidden)
+    world = world_of("simple")
+    ni, m, n = cfg.n_sensors + 1, cfg.n_targets, cfg.n_sources
+    g = torch.Generator().manual_seed(hidden)
+    bias_h, w_rec = torch.rand(hidden, generator=g) * 2 - 1, torch.rand(hidden, generator=g) * 2 - 1
+
+    def genomes(c: float) -> Genomes:
+        w = torch.zeros(1, m, n)
+        w[0, :hidden, cfg.n_sensors] = bias_h  # hidden j: its bias only
+        w[0, hidden, ni : ni + hidden] = w_rec  # output 0: the sum of `hidden` recurrent products
+        w[0, hidden + 1, cfg.n_sensors] = c  # output 1: a constant
+        w[0, hidden + 2, cfg.n_sensors] = -100.0
+        return Genomes(w, w != 0, torch.ones(1, hidden, dtype=torch.bool))
+
+    task = torch.zeros(1, dtype=torch.int64)
+    h = torch.tanh(bias_h)  # every hidden activation from step 1 on
+    exact = float((w_rec * h).sum())  # torch.sum's order (the eager step's)
+    eps = {}
+    for mode in ("kernel", "eager"):
+        with monkeypatch.context() as mp:
+            if mode == "eager":
+                mp.setattr(kernels, "enabled", lambda: False)
+            for c in (exact, float(np.nextafter(np.float32(exact), np.float32(1))), 0.0):
+                gen = genomes(c)
+                eps[mode, c] = rollout(world, task, DNNPolicy(cfg, gen, world, task), 30)
+    for key in [k for k in eps if k[0] == "kernel"]:
+        assert torch.equal(eps[key].actions, eps["eager", key[1]].actions), key
+
+
+def test_spirit_kernel_rejects_states_past_the_state_count() -> None:
+    world = world_of("complex")
+    bc = SpiritBC()
+    ctx = bc.context(world, torch.tensor([0, 1]))
+    for bad in (world.n_states + int(world.state_sets[1][0]), 10**6):
+        ep = traces("complex", 1, 3, 20, [0, 1])
+        ep.states[4, 0] = bad
+        with pytest.raises(UsageError, match="cannot produce"):
+            bc.features(ep, ctx, 2)
+
+
+def test_direct_policy_calls_check_their_states() -> None:
+    cfg = DNNConfig(n_sensors=10, max_hidden=4)
+    world = world_of("complex")
+    genomes = init_genomes(
+        cfg, torch.rand(2, cfg.n_targets * cfg.n_sources, generator=torch.Generator().manual_seed(0))
+    )
+    pol = DNNPolicy(cfg, genomes, world, torch.zeros(2, dtype=torch.int64))
+    with pytest.raises(IndexError, match="sensor states"):
+        pol(torch.tensor([5, world.n_states], dtype=torch.int32), torch.arange(2))
+
+
+def test_distances_of_permuted_features_equal_the_eager_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    g = torch.Generator().manual_seed(5)
+    a = torch.randn(2, 300, 50, generator=g).transpose(1, 2)  # [2, 50, 300], not contiguous
+    b = a[:, :30] + 1e-4 * torch.randn(2, 30, 300, generator=g)
+    got = pairwise_euclidean(a, b)
+    monkeypatch.setattr(kernels, "enabled", lambda: False)
+    assert same_bits(got, pairwise_euclidean(a, b))
+
+
+def test_spirit_features_are_float32_whatever_the_default_dtype() -> None:
+    bc = SpiritBC()
+    ctx = bc.context(world_of("complex"), torch.tensor([0]))
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        assert bc.features(traces("complex", 0, 2, 10, [0]), ctx, 1).dtype == torch.float32
+    finally:
+        torch.set_default_dtype(old)
+
+
+def test_mutation_with_float64_uniforms_fails_as_the_eager_path_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = DNNConfig()
+    g = torch.Generator().manual_seed(0)
+    genomes = init_genomes(cfg, torch.rand(4, cfg.n_targets * cfg.n_sources, generator=g))
+    u = torch.rand(4, N_SCALAR_DRAWS, generator=g, dtype=torch.float64)
+    uw = torch.rand(4, 2, 40, generator=g, dtype=torch.float64)
+    outcomes = []
+    for mode in ("kernel", "eager"):
+        with monkeypatch.context() as mp:
+            if mode == "eager":
+                mp.setattr(kernels, "enabled", lambda: False)
+            try:
+                mutate(cfg, genomes, u, uw)
+                outcomes.append("ok")
+            except Exception as e:  # the eager path's own error, whatever it is
+                outcomes.append(type(e).__name__)
+    assert outcomes[0] == outcomes[1]

@@ -292,7 +292,7 @@ class SpiritBC(BC):
 
     def _features_kernel(self, episodes: Episodes, ctx: SpiritContext, n_runs: int, p: int) -> torch.Tensor:
         """`features` in one compiled pass (torchbc.core.kernels.spirit): the same floats."""
-        out = torch.zeros(episodes.states.shape[0], ctx.max_local * N_ACTIONS)
+        out = torch.zeros(episodes.states.shape[0], ctx.max_local * N_ACTIONS, dtype=torch.float32)
         touched = np.empty(episodes.states.shape[1], np.int64)
         states = episodes.states.to(torch.int32).contiguous().numpy()
         actions = episodes.actions.contiguous().numpy()

@@ -191,7 +191,8 @@ def mutate(
     included, are perturbed last.
     """
     m, n = cfg.n_targets, cfg.n_sources
-    if parents.weight.device.type == "cpu" and len(parents) and kernels.enabled():  # the same floats, compiled
+    compiled = parents.weight.device.type == "cpu" and u.dtype == u_weight.dtype == torch.float32
+    if compiled and len(parents) and kernels.enabled():  # the same floats, in one compiled pass
         g = len(parents) if rows is None else rows.numel()
         src = (parents.weight.reshape(len(parents), m * n), parents.mask.reshape(len(parents), m * n), parents.hidden)
         weight, mask, hidden = (torch.empty((g, x.shape[1]), dtype=x.dtype) for x in src)
@@ -201,7 +202,7 @@ def mutate(
         probs = np.array([cfg.p_weight, cfg.p_add_conn, cfg.p_del_conn, cfg.p_add_node, cfg.p_del_node], np.float32)
         kernels.mutate(
             weight.numpy(), mask.numpy(), hidden.numpy(),
-            u.to(torch.float32).contiguous().numpy(), u_weight.to(torch.float32).contiguous().numpy(),
+            u.contiguous().numpy(), u_weight.contiguous().numpy(),
             cfg.n_sensors, cfg.n_actions, probs, np.float32(cfg.weight_step), np.float32(cfg.weight_limit),
             np.float32(cfg.init_weight), cfg.mutation_order == "weights_first",
         )  # fmt: skip

@@ -96,7 +96,14 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
 def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """(x in `dtype`, its squared row norms `.square().sum(-1)`); with `fast` (float64 on the CPU) in one
     compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order)."""
-    if not fast or x.dtype != torch.float32 or x.shape[2] == 0:
+    rows = x.shape[0] * x.shape[1]
+    if (
+        not fast
+        or x.dtype != torch.float32
+        or x.shape[2] == 0
+        or not x.is_contiguous()  # `.to` would keep a permuted layout, which torch sums (and multiplies) otherwise
+        or (rows == 1 and x.shape[2] >= 32768 and torch.get_num_threads() > 1)  # ATen's two-pass parallel sum
+    ):
         xh = x.to(dtype)
         return xh, xh.square().sum(-1)
     xh = torch.empty(x.shape, dtype=torch.float64)

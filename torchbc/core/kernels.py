@@ -9,12 +9,14 @@ ATen's vectorized tanh is not libm's), so search results do not depend on whethe
 kernels are used (`tests/test_policy.py`, `tests/test_kernels.py` run both).
 
 Sums of three or more terms are the one place where order matters. `row_sum`
-reproduces `torch.sum` over the rows of a contiguous float32 [n, m] tensor (m <= 16,
-the hidden slots of a DNN), which ATen computes as four interleaved partial sums, or
-as vector lanes and a tail for rows of at least a vector's width. Which width applies
-depends on the CPU and the torch build, so it is not assumed: `enabled()` compares
-the model with `torch.sum` on random rows of every length once per process and uses
-the kernels only if one width reproduces every sum bit for bit.
+reproduces `torch.sum` over the rows of a contiguous float32 [n, m] tensor (m up to
+MAX_ROW = 256, DNNConfig.max_hidden's limit), which ATen computes as four interleaved
+partial sums, each a cascade of levels, over single values or, for rows of at least a
+vector's width, over vectors whose lanes are added last (SumKernel.cpp). Which width
+applies depends on the CPU and the torch build, so it is not assumed: `enabled()`
+compares the model with `torch.sum` on random rows of every length 1..MAX_ROW once per
+process and uses the kernels only if one width reproduces every sum bit for bit.
+`sum64_width()` does the same for the float64 model of the squared norms.
 
 Kernels are used when numba imports, the tensors are on the CPU, the self-check passes
 and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager code runs
@@ -38,7 +40,7 @@ except Exception as e:  # pragma: no cover - exercised only where numba is missi
     numba = None
     _NUMBA_ERROR = f"{type(e).__name__}: {e}"
 
-MAX_ROW = 16  # the longest row row_sum is checked for (DNNConfig.max_hidden's limit)
+MAX_ROW = 256  # the longest row row_sum is checked for (DNNConfig.max_hidden's limit; kNN's k up to it)
 _lock = threading.RLock()
 _state: dict[str, object] = {}
 
@@ -49,34 +51,81 @@ def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn)
 
 
+def _ceil_log2(x):
+    """The least k with 2**k >= x (0 for x <= 1). c10's CeilLog2 differs for x <= 2 (it gives 1), which
+    `max(4, k // 4)` never sees."""
+    k = 0
+    while (1 << k) < x:
+        k += 1
+    return k
+
+
+_ceil_log2_j = _jit(_ceil_log2)
+
+
 def _row_sum_py(x, base, m, width):
-    """torch.sum of x[base : base + m] (float32), in ATen's order for rows of that length."""
-    if m >= width:  # lanes of `width` values, then the scalar tail, then the lanes in order
+    """torch.sum of the float32 values x[base : base + m] (a contiguous row), in ATen's order (SumKernel.cpp).
+
+    Rows of at least `width`: vectors of `width` lanes summed by `_cascade32` (four interleaved
+    partial sums of vectors, each a cascade of levels), then the scalar tail, then the lanes in
+    order. Shorter rows: the same cascade over single values.
+    """
+    if m >= width:
         nv = m // width
+        lanes = _cascade32(x, base, width, nv, width)
         acc = np.float32(0.0)
         for k in range(nv * width, m):
             acc = np.float32(acc + x[base + k])
-        for lane in range(width):
-            s = np.float32(0.0)
-            for v in range(nv):
-                s = np.float32(s + x[base + v * width + lane])
-            acc = np.float32(acc + s)
+        for ln in range(width):
+            acc = np.float32(acc + lanes[ln])
         return acc
-    q = m // 4  # four interleaved partial sums, the tail into the first, then the four in order
-    p0 = np.float32(0.0)
-    p1 = np.float32(0.0)
-    p2 = np.float32(0.0)
-    p3 = np.float32(0.0)
-    for i in range(q):
-        p0 = np.float32(p0 + x[base + 4 * i])
-        p1 = np.float32(p1 + x[base + 4 * i + 1])
-        p2 = np.float32(p2 + x[base + 4 * i + 2])
-        p3 = np.float32(p3 + x[base + 4 * i + 3])
-    for i in range(4 * q, m):
-        p0 = np.float32(p0 + x[base + i])
-    return np.float32(np.float32(np.float32(p0 + p1) + p2) + p3)
+    return _cascade32(x, base, 1, m, 1)[0]
 
 
+def _cascade32_py(x, base, stride, size, lanes):
+    """ATen's `row_sum` (ilp 4 over multi_row_sum's levelled cascade) of `size` items of `lanes` float32 values
+    at x[base + i * stride], with float32 accumulators; returns the `lanes` sums."""
+    acc = np.zeros((4, 4, lanes), np.float32)
+    size_ilp = size // 4
+    level_power = max(4, _ceil_log2_j(size_ilp) // 4)
+    level_step = 1 << level_power
+    level_mask = level_step - 1
+    i = 0
+    while i + level_step <= size_ilp:
+        for _ in range(level_step):
+            for k in range(4):
+                off = base + (i * 4 + k) * stride
+                for ln in range(lanes):
+                    acc[0, k, ln] = np.float32(acc[0, k, ln] + x[off + ln])
+            i += 1
+        for j in range(1, 4):
+            for k in range(4):
+                for ln in range(lanes):
+                    acc[j, k, ln] = np.float32(acc[j, k, ln] + acc[j - 1, k, ln])
+                    acc[j - 1, k, ln] = np.float32(0.0)
+            if (i & (level_mask << (j * level_power))) != 0:
+                break
+    while i < size_ilp:
+        for k in range(4):
+            off = base + (i * 4 + k) * stride
+            for ln in range(lanes):
+                acc[0, k, ln] = np.float32(acc[0, k, ln] + x[off + ln])
+        i += 1
+    for j in range(1, 4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[0, k, ln] = np.float32(acc[0, k, ln] + acc[j, k, ln])
+    for i in range(size_ilp * 4, size):
+        off = base + i * stride
+        for ln in range(lanes):
+            acc[0, 0, ln] = np.float32(acc[0, 0, ln] + x[off + ln])
+    for k in range(1, 4):
+        for ln in range(lanes):
+            acc[0, 0, ln] = np.float32(acc[0, 0, ln] + acc[0, k, ln])
+    return acc[0, 0].copy()
+
+
+_cascade32 = _jit(_cascade32_py)
 row_sum = _jit(_row_sum_py)
 
 
@@ -96,6 +145,7 @@ def _dnn_core_py(
     """One DNN step for n agents (see torchbc.core.policy): pre-activations into `pre`, actions into `out`.
 
     `h` holds the previous step's tanh values, flushed here on reading (|a| <= shrink -> 0).
+    States must be in -1 .. n_states - 1 (the caller checks; see DNNPolicy._kernel_step).
     """
     for i in range(n):
         loc[i] = lut[off[i] + states[i]]
@@ -229,7 +279,7 @@ def _spirit_py(states, actions, p, lut, out, touched):
     e // p, whose local index of state s is lut[run, s] (-1: its task cannot produce s).
     The same float32 operations as `_spirit_counts` then `_deviation`: integer visit
     counts, then count · (1 / visits) − 1/3 for each visited state. Returns the first
-    episode that visited a state its task cannot produce, or -1.
+    episode that visited a state its task cannot produce (or no state at all: >= n_states), or -1.
     """
     third = np.float32(1.0 / 3.0)
     one = np.float32(1.0)
@@ -240,6 +290,8 @@ def _spirit_py(states, actions, p, lut, out, touched):
             s = states[e, t]
             if s < 0:
                 continue
+            if s >= lut.shape[1]:
+                return e
             loc = lut[run, s]
             if loc < 0:
                 return e
@@ -434,17 +486,6 @@ knn = _jit(_knn_py)
 
 
 # ---------------------------------------------------------------- float64 squared norms
-
-
-def _ceil_log2(x):
-    """c10's CeilLog2: 0 for x <= 1, else the least k with 2**k >= x."""
-    k = 0
-    while (1 << k) < x:
-        k += 1
-    return k
-
-
-_ceil_log2_j = _jit(_ceil_log2)
 
 
 def _row_sum64_py(x, base, stride, size, lanes, acc, out):

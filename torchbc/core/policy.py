@@ -230,6 +230,7 @@ class DNNPolicy:
         states, lut = world.task_states(utask)
         tt = _task_tables(states, lut, cfg.n_sensors)
         self._lut = tt.lut
+        self._n_states = tt.stride - 1
         self._lut_off = inverse * tt.stride + 1
         if tt.lut.numel() <= _I32_MAX:
             self._lut_off = self._lut_off.to(torch.int32)
@@ -420,6 +421,10 @@ class DNNPolicy:
         """The step as one compiled pass (kernels.dnn_step) and torch.tanh: the eager step's floats."""
         if v.kernel is None:
             v.kernel = self._kernel_args(v)
+        if states.numel():  # the compiled step reads its tables unchecked: a bad state fails here, as eager would
+            lo, hi = torch.aminmax(states)
+            if int(lo) < -1 or int(hi) >= self._n_states:
+                raise IndexError(f"sensor states must be in -1 to {self._n_states - 1}, got {int(lo)} to {int(hi)}")
         *args, pre = v.kernel
         out = np.empty(v.off.numel(), np.int64)
         kernels.dnn_step(states.numpy(), *args, out)
