@@ -60,7 +60,7 @@ def test_row_sum_is_torch_sum_bit_for_bit(m: int, n: int, seed: int, zeros: floa
     x = torch.randn(n, m, generator=g) * torch.exp(6 * torch.randn(n, m, generator=g))
     x[torch.rand(n, m, generator=g) < zeros] = 0.0
     got = np.empty(n, np.float32)
-    kernels.row_sums(x.numpy().reshape(-1), m, kernels.sum_width(), got)
+    kernels.row_sums(x.numpy(), kernels.sum_width(), got)
     assert same_bits(torch.from_numpy(got), x.sum(1))
 
 

@@ -63,29 +63,15 @@ def _ceil_log2(x):
 _ceil_log2_j = _jit(_ceil_log2)
 
 
-def _row_sum_py(x, base, m, width):
-    """torch.sum of the float32 values x[base : base + m] (a contiguous row), in ATen's order (SumKernel.cpp).
+def _cascade_py(x, base, stride, size, lanes, acc, out):
+    """ATen's `row_sum` (SumKernel.cpp) of `size` items of `lanes` values at x[base + i * stride], into out[:lanes].
 
-    Rows of at least `width`: vectors of `width` lanes summed by `_cascade32` (four interleaved
-    partial sums of vectors, each a cascade of levels), then the scalar tail, then the lanes in
-    order. Shorter rows: the same cascade over single values.
+    Four interleaved partial sums of items (ilp 4), each a cascade of up to four levels
+    (multi_row_sum), the leftover items into the first, then the four in order. The
+    accumulators are `acc` ([4 levels, 4 sums, >= lanes], float32 or float64: the precision
+    torch accumulates in), zeroed here.
     """
-    if m >= width:
-        nv = m // width
-        lanes = _cascade32(x, base, width, nv, width)
-        acc = np.float32(0.0)
-        for k in range(nv * width, m):
-            acc = np.float32(acc + x[base + k])
-        for ln in range(width):
-            acc = np.float32(acc + lanes[ln])
-        return acc
-    return _cascade32(x, base, 1, m, 1)[0]
-
-
-def _cascade32_py(x, base, stride, size, lanes):
-    """ATen's `row_sum` (ilp 4 over multi_row_sum's levelled cascade) of `size` items of `lanes` float32 values
-    at x[base + i * stride], with float32 accumulators; returns the `lanes` sums."""
-    acc = np.zeros((4, 4, lanes), np.float32)
+    acc[:] = 0
     size_ilp = size // 4
     level_power = max(4, _ceil_log2_j(size_ilp) // 4)
     level_step = 1 << level_power
@@ -96,43 +82,76 @@ def _cascade32_py(x, base, stride, size, lanes):
             for k in range(4):
                 off = base + (i * 4 + k) * stride
                 for ln in range(lanes):
-                    acc[0, k, ln] = np.float32(acc[0, k, ln] + x[off + ln])
+                    acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
             i += 1
         for j in range(1, 4):
             for k in range(4):
                 for ln in range(lanes):
-                    acc[j, k, ln] = np.float32(acc[j, k, ln] + acc[j - 1, k, ln])
-                    acc[j - 1, k, ln] = np.float32(0.0)
+                    acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
+                    acc[j - 1, k, ln] = 0
             if (i & (level_mask << (j * level_power))) != 0:
                 break
     while i < size_ilp:
         for k in range(4):
             off = base + (i * 4 + k) * stride
             for ln in range(lanes):
-                acc[0, k, ln] = np.float32(acc[0, k, ln] + x[off + ln])
+                acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
         i += 1
     for j in range(1, 4):
         for k in range(4):
             for ln in range(lanes):
-                acc[0, k, ln] = np.float32(acc[0, k, ln] + acc[j, k, ln])
+                acc[0, k, ln] = acc[0, k, ln] + acc[j, k, ln]
     for i in range(size_ilp * 4, size):
         off = base + i * stride
         for ln in range(lanes):
-            acc[0, 0, ln] = np.float32(acc[0, 0, ln] + x[off + ln])
+            acc[0, 0, ln] = acc[0, 0, ln] + x[off + ln]
     for k in range(1, 4):
         for ln in range(lanes):
-            acc[0, 0, ln] = np.float32(acc[0, 0, ln] + acc[0, k, ln])
-    return acc[0, 0].copy()
+            acc[0, 0, ln] = acc[0, 0, ln] + acc[0, k, ln]
+    for ln in range(lanes):
+        out[ln] = acc[0, 0, ln]
 
 
-_cascade32 = _jit(_cascade32_py)
+_cascade = _jit(_cascade_py)
+
+
+def _sum_row_py(x, base, n, width, acc, out):
+    """torch.sum of x[base : base + n] (a contiguous row), in ATen's order; acc, out: scratch of the
+    accumulation dtype ([4, 4, width] and [width + 1]).
+
+    Rows of at least `width`: vectors of `width` lanes through `_cascade`, then the scalar
+    tail, then the lanes in order (vectorized_inner_sum). Shorter rows: `_cascade` over values.
+    """
+    if n >= width:
+        nv = n // width
+        _cascade(x, base, width, nv, width, acc, out)
+        out[width] = 0
+        for k in range(nv * width, n):
+            out[width] = out[width] + x[base + k]
+        for ln in range(width):
+            out[width] = out[width] + out[ln]
+        return out[width]
+    _cascade(x, base, 1, n, 1, acc, out)
+    return out[0]
+
+
+_sum_row = _jit(_sum_row_py)
+
+
+def _row_sum_py(x, base, m, width):
+    """torch.sum of the float32 values x[base : base + m] (float32 accumulation, as torch's)."""
+    return _sum_row(x, base, m, width, np.empty((4, 4, width), np.float32), np.empty(width + 1, np.float32))
+
+
 row_sum = _jit(_row_sum_py)
 
 
-def _row_sums_py(x, m, width, out):
-    """out[j] = row_sum of row j of x (flat, rows of m)."""
-    for j in range(out.shape[0]):
-        out[j] = row_sum(x, j * m, m, width)
+def _row_sums_py(x, width, out):
+    """out[i] = torch.sum of row i of x ([N, m], float32 or float64), accumulated in x's dtype."""
+    acc = np.empty((4, 4, width), x.dtype)
+    tmp = np.empty(width + 1, x.dtype)
+    for i in range(x.shape[0]):
+        out[i] = _sum_row(x[i], 0, x.shape[1], width, acc, tmp)
 
 
 row_sums = _jit(_row_sums_py)
@@ -225,33 +244,48 @@ def _dnn_world_step_py(
 dnn_world_step = _jit(_dnn_world_step_py)
 
 
-def _check_row_sum(width: int) -> bool:
-    """Whether row_sum(width) equals torch.sum on random float32 rows of every length 1..MAX_ROW."""
-    g = torch.Generator().manual_seed(12345)
-    for m in range(1, MAX_ROW + 1):
+def _check_sums(width: int, dtype: torch.dtype, lengths: "tuple[int, ...]", seed: int) -> bool:
+    """Whether row_sums(width) equals torch.sum, bit for bit, on random rows (wide magnitudes, zeros) of `lengths`."""
+    rng = np.random.default_rng(seed)
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    for m in lengths:
         for n in (1, 3, 64):
-            x = torch.randn(n, m, generator=g) * torch.exp(4 * torch.randn(n, m, generator=g))
-            x[torch.rand(n, m, generator=g) < 0.2] = 0.0
-            want = x.sum(1).numpy()
-            got = np.empty(n, np.float32)
-            row_sums(x.numpy().reshape(-1), m, width, got)
-            if not np.array_equal(got.view(np.int32), want.view(np.int32)):
+            x = (rng.standard_normal((n, m)) * np.exp(4 * rng.standard_normal((n, m)))).astype(np_dtype)
+            x[rng.random((n, m)) < 0.2] = 0.0
+            want = torch.from_numpy(x).sum(1).numpy()
+            got = np.empty(n, np_dtype)
+            row_sums(x, width, got)
+            if not (np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))):
                 return False
     return True
 
 
-def sum_width() -> int:
-    """The vector width (floats) at which torch.sum's order is reproduced here; 0 if none is."""
+_LENGTHS32 = tuple(range(1, MAX_ROW + 1))
+_LENGTHS64 = (*range(1, 80), 127, 128, 129, 255, 256, 257, 318, 511, 512, 513, 1023, 1024, 1025, 4096, 4149, 20000)
+
+
+def _width(key: str, dtype: torch.dtype, candidates: "tuple[int, ...]", lengths: "tuple[int, ...]", seed: int) -> int:
+    """The first candidate vector width at which torch.sum's order for `dtype` is reproduced (cached); 0 if none."""
     with _lock:
-        if "width" not in _state:
+        if key not in _state:
             width = 0
             if numba is not None:
                 try:
-                    width = next((w for w in (8, 16, 4) if _check_row_sum(w)), 0)
+                    width = next((w for w in candidates if _check_sums(w, dtype, lengths, seed)), 0)
                 except Exception as e:  # pragma: no cover - a numba that cannot compile here
                     _state["error"] = f"{type(e).__name__}: {e}"
-            _state["width"] = width
-        return int(_state["width"])  # type: ignore[arg-type]
+            _state[key] = width
+        return int(_state[key])  # type: ignore[arg-type]
+
+
+def sum_width() -> int:
+    """The vector width (floats) at which torch.sum's float32 order is reproduced here; 0 if none is."""
+    return _width("width", torch.float32, (8, 16, 4), _LENGTHS32, 12345)
+
+
+def sum64_width() -> int:
+    """The vector width (doubles) at which torch.sum's float64 order is reproduced here; 0 if none is."""
+    return _width("width64", torch.float64, (4, 8, 2), _LENGTHS64, 54321) if sum_width() else 0
 
 
 def enabled() -> bool:
@@ -488,136 +522,24 @@ knn = _jit(_knn_py)
 # ---------------------------------------------------------------- float64 squared norms
 
 
-def _row_sum64_py(x, base, stride, size, lanes, acc, out):
-    """ATen's `row_sum` (SumKernel.cpp) of `size` items at x[base + i * stride], each `lanes` wide, into out[:lanes].
-
-    Four interleaved partial sums of items (ilp 4), each a cascade of up to four levels
-    (multi_row_sum), the tail into the first, then the four in order. acc: float64 scratch
-    [4 levels, 4 rows, lanes].
-    """
-    size_ilp = size // 4
-    level_power = max(4, _ceil_log2_j(size_ilp) // 4)
-    level_step = 1 << level_power
-    level_mask = level_step - 1
-    for a in range(4):
-        for k in range(4):
-            for ln in range(lanes):
-                acc[a, k, ln] = 0.0
-    i = 0
-    while i + level_step <= size_ilp:
-        for _ in range(level_step):
-            for k in range(4):
-                off = base + (i * 4 + k) * stride
-                for ln in range(lanes):
-                    acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
-            i += 1
-        for j in range(1, 4):
-            for k in range(4):
-                for ln in range(lanes):
-                    acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
-                    acc[j - 1, k, ln] = 0.0
-            if (i & (level_mask << (j * level_power))) != 0:
-                break
-    while i < size_ilp:
-        for k in range(4):
-            off = base + (i * 4 + k) * stride
-            for ln in range(lanes):
-                acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
-        i += 1
-    for j in range(1, 4):
-        for k in range(4):
-            for ln in range(lanes):
-                acc[0, k, ln] = acc[0, k, ln] + acc[j, k, ln]
-    for i in range(size_ilp * 4, size):  # the tail, into the first partial sum
-        off = base + i * stride
-        for ln in range(lanes):
-            acc[0, 0, ln] = acc[0, 0, ln] + x[off + ln]
-    for k in range(1, 4):
-        for ln in range(lanes):
-            acc[0, 0, ln] = acc[0, 0, ln] + acc[0, k, ln]
-    for ln in range(lanes):
-        out[ln] = acc[0, 0, ln]
-
-
-_row_sum64 = _jit(_row_sum64_py)
-
-
-def _sum64_py(x, base, n, width, acc, lane_out):
-    """torch.sum of the float64 values x[base : base + n] (a contiguous row), in ATen's order."""
-    if n >= width:
-        nv = n // width
-        _row_sum64(x, base, width, nv, width, acc, lane_out)
-        total = 0.0
-        for k in range(nv * width, n):
-            total = total + x[base + k]
-        for ln in range(width):
-            total = total + lane_out[ln]
-        return total
-    _row_sum64(x, base, 1, n, 1, acc, lane_out)
-    return lane_out[0]
-
-
-_sum64 = _jit(_sum64_py)
-
-
 def _sq_norms_py(x, wide, norms, width):
     """wide = float64(x) and norms = wide.square().sum(-1) for rows of x (float32 [N, D]), as torch computes them.
 
-    A float32 value squared is exact in float64, so only the sum's order matters (_sum64).
+    A float32 value squared is exact in float64, so only the sum's order matters (_sum_row).
     """
     n, d = x.shape
-    acc = np.empty((4, 4, max(width, 1)), np.float64)
-    lane_out = np.empty(max(width, 1), np.float64)
+    acc = np.empty((4, 4, width), np.float64)
+    tmp = np.empty(width + 1, np.float64)
     sq = np.empty(d, np.float64)
     for i in range(n):
         for j in range(d):
             v = np.float64(x[i, j])
             wide[i, j] = v
             sq[j] = v * v
-        norms[i] = _sum64(sq, 0, d, width, acc, lane_out)
+        norms[i] = _sum_row(sq, 0, d, width, acc, tmp)
 
 
 sq_norms = _jit(_sq_norms_py)
-
-
-def _sums64_py(x, width, out):
-    acc = np.empty((4, 4, max(width, 1)), np.float64)
-    lane_out = np.empty(max(width, 1), np.float64)
-    for i in range(x.shape[0]):
-        out[i] = _sum64(x[i], 0, x.shape[1], width, acc, lane_out)
-
-
-_sums64 = _jit(_sums64_py)
-
-_LENGTHS64 = (*range(1, 80), 127, 128, 129, 255, 256, 257, 318, 511, 512, 513, 1023, 1024, 1025, 4096, 4149, 20000)
-
-
-def _check_sum64(width: int) -> bool:
-    """Whether _sum64(width) equals torch.sum on random float64 rows of many lengths (short and cascaded)."""
-    g = torch.Generator().manual_seed(54321)
-    for m in _LENGTHS64:
-        x = torch.randn(3, m, generator=g, dtype=torch.float64)
-        x = x * torch.exp(3 * torch.randn(3, m, generator=g, dtype=torch.float64))
-        x[torch.rand(3, m, generator=g) < 0.3] = 0.0
-        got = np.empty(3, np.float64)
-        _sums64(x.numpy(), width, got)
-        if not np.array_equal(got.view(np.int64), x.sum(1).numpy().view(np.int64)):
-            return False
-    return True
-
-
-def sum64_width() -> int:
-    """The vector width (doubles) at which torch.sum's float64 order is reproduced; 0 if none is."""
-    with _lock:
-        if "width64" not in _state:
-            width = 0
-            if numba is not None and sum_width() > 0:
-                try:
-                    width = next((w for w in (4, 8, 2) if _check_sum64(w)), 0)
-                except Exception as e:  # pragma: no cover
-                    _state["error64"] = f"{type(e).__name__}: {e}"
-            _state["width64"] = width
-        return int(_state["width64"])  # type: ignore[arg-type]
 
 
 def _sqrt_to32_py(d2, out):
