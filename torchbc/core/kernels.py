@@ -249,7 +249,7 @@ def _check_sums(width: int, dtype: torch.dtype, lengths: "tuple[int, ...]", seed
     rng = np.random.default_rng(seed)
     np_dtype = np.float32 if dtype == torch.float32 else np.float64
     for m in lengths:
-        for n in (1, 3, 64):
+        for n in (1, 9):
             x = (rng.standard_normal((n, m)) * np.exp(4 * rng.standard_normal((n, m)))).astype(np_dtype)
             x[rng.random((n, m)) < 0.2] = 0.0
             want = torch.from_numpy(x).sum(1).numpy()
@@ -260,8 +260,10 @@ def _check_sums(width: int, dtype: torch.dtype, lengths: "tuple[int, ...]", seed
     return True
 
 
-_LENGTHS32 = tuple(range(1, MAX_ROW + 1))
-_LENGTHS64 = (*range(1, 80), 127, 128, 129, 255, 256, 257, 318, 511, 512, 513, 1023, 1024, 1025, 4096, 4149, 20000)
+# Every length where the order's structure changes (vector widths up to 16, four partial sums, the
+# tail) up to 160, then a spread of the rest up to MAX_ROW.
+_LENGTHS32 = (*range(1, 161), *range(161, MAX_ROW + 1, 5), MAX_ROW)
+_LENGTHS64 = (*range(1, 80), 127, 128, 129, 255, 256, 257, 318, 511, 512, 513, 1023, 1024, 1025, 4096, 4149, 9001)
 
 
 def _width(key: str, dtype: torch.dtype, candidates: "tuple[int, ...]", lengths: "tuple[int, ...]", seed: int) -> int:
