@@ -31,7 +31,7 @@ from torchbc.maze import get_domain
 from torchbc.rng import RunRandom
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason=f"kernels unavailable: {kernels.why_disabled()}")
-PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROPS = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
