@@ -63,6 +63,17 @@ def _ceil_log2(x):
 _ceil_log2_j = _jit(_ceil_log2)
 
 
+def _add_group_py(x, start, stride, lanes, acc):
+    """Add one group of four items (each `lanes` values, the k-th at x[start + k * stride]) into acc's first level."""
+    for k in range(4):
+        off = start + k * stride
+        for ln in range(lanes):
+            acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
+
+
+_add_group = _jit(_add_group_py)
+
+
 def _cascade_py(x, base, stride, size, lanes, acc, out):
     """ATen's `row_sum` (SumKernel.cpp) of `size` items of `lanes` values at x[base + i * stride], into out[:lanes].
 
@@ -79,10 +90,7 @@ def _cascade_py(x, base, stride, size, lanes, acc, out):
     i = 0
     while i + level_step <= size_ilp:
         for _ in range(level_step):
-            for k in range(4):
-                off = base + (i * 4 + k) * stride
-                for ln in range(lanes):
-                    acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
+            _add_group(x, base + i * 4 * stride, stride, lanes, acc)
             i += 1
         for j in range(1, 4):
             for k in range(4):
@@ -92,10 +100,7 @@ def _cascade_py(x, base, stride, size, lanes, acc, out):
             if (i & (level_mask << (j * level_power))) != 0:
                 break
     while i < size_ilp:
-        for k in range(4):
-            off = base + (i * 4 + k) * stride
-            for ln in range(lanes):
-                acc[0, k, ln] = acc[0, k, ln] + x[off + ln]
+        _add_group(x, base + i * 4 * stride, stride, lanes, acc)
         i += 1
     for j in range(1, 4):
         for k in range(4):
