@@ -207,18 +207,7 @@ def _dnn_core_py(
 _dnn_core = _jit(_dnn_core_py)
 
 
-def _dnn_step_py(
-    states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
-    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
-):  # fmt: skip
-    """`DNNPolicy`'s step for the given states (see _dnn_core)."""
-    _dnn_core(
-        states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
-        radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
-    )  # fmt: skip
-
-
-dnn_step = _jit(_dnn_step_py)
+dnn_step = _dnn_core  # DNNPolicy's step for given states
 
 
 def _dnn_world_step_py(
