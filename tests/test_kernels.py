@@ -443,3 +443,135 @@ def test_mutation_with_float64_uniforms_fails_as_the_eager_path_does(monkeypatch
             except Exception as e:  # the eager path's own error, whatever it is
                 outcomes.append(type(e).__name__)
     assert outcomes[0] == outcomes[1]
+
+
+# --------------------------------------------------------------------------- sparse float64 distances
+
+
+def blocked_model(a: np.ndarray, b: np.ndarray, kc: int) -> np.ndarray:
+    """The order sparse_sq_dists reproduces, dense and in plain numpy: c = |a|² + |b|², then per block of kc
+    features c = c + (-2)·(the block's products summed in feature order from 0). Norms as torch sums them."""
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    aa = torch.from_numpy(a64).square().sum(-1).numpy()
+    bb = torch.from_numpy(b64).square().sum(-1).numpy()
+    out = aa[:, :, None] + bb[:, None, :]
+    for r in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            for j in range(b.shape[1]):
+                c = out[r, i, j]
+                for k0 in range(0, a.shape[2], kc):
+                    acc = 0.0
+                    for k in range(k0, min(a.shape[2], k0 + kc)):
+                        acc = acc + a64[r, i, k] * b64[r, j, k]
+                    c = c + (-2.0) * acc
+                out[r, i, j] = c
+    return out
+
+
+def csr(x: np.ndarray) -> tuple:
+    flat = np.ascontiguousarray(x.reshape(-1, x.shape[-1]))
+    ptr, idx, val = np.empty(flat.shape[0] + 1, np.int64), np.empty(flat.size, np.int32), np.empty(flat.size)
+    norms = np.empty(flat.shape[0])
+    assert kernels.sparse_rows(flat, kernels.sum64_width(), True, ptr, idx, val, norms) == 0
+    return ptr, idx, val, norms
+
+
+@PROPS
+@given(
+    d=st.integers(1, 700),
+    n=st.integers(1, 9),
+    m=st.integers(1, 9),
+    kc=st.sampled_from([8, 16, 128, 160, 256]),
+    density=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31),
+)
+def test_sparse_distances_sum_in_the_blocked_order(d: int, n: int, m: int, kc: int, density: float, seed: int) -> None:
+    # Skipping zero products changes no bit: the sparse kernel equals the dense blocked sum, on any CPU.
+    rng = np.random.default_rng(seed)
+    x = (rng.standard_normal((2, n + m, d)) * np.exp(3 * rng.standard_normal((2, n + m, 1)))).astype(np.float32)
+    x[rng.random(x.shape) > density] = 0.0
+    x[:, -1] = x[:, 0]  # a repeated row
+    a, b = np.ascontiguousarray(x[:, :n]), np.ascontiguousarray(x[:, n:])
+    got = np.empty((2, n, m))
+    kernels.sparse_sq_dists(*csr(a), *csr(b), n, m, d, kc, got)
+    want = blocked_model(a, b, kc)
+    assert np.array_equal(got, want)
+    ptr, idx, val, norms = csr(a)
+    assert np.array_equal(norms, torch.from_numpy(a.astype(np.float64)).square().sum(-1).numpy().reshape(-1))
+    assert np.array_equal(idx[: ptr[-1]], np.nonzero(a.reshape(-1, d))[1])
+
+
+def test_sparse_rows_report_non_finite_and_dense_inputs() -> None:
+    x = np.zeros((3, 40), np.float32)
+    x[1, 5] = np.inf
+    ptr, idx, val, norms = np.empty(4, np.int64), np.empty(120, np.int32), np.empty(120), np.empty(3)
+    assert kernels.sparse_rows(x, kernels.sum64_width(), True, ptr, idx, val, norms) == 1
+    x[1, 5] = 1.0
+    x[2, :] = 2.0
+    assert kernels.sparse_rows(x, kernels.sum64_width(), True, ptr, idx[:10], val[:10], norms) == 2
+
+
+_AVX_SCRIPT = r"""
+import numpy as np, torch
+torch.set_num_threads(1)
+from torchbc.core import distance, kernels
+from torchbc.core.run import run_search
+from torchbc.core.search import SearchConfig
+blocks = {d: kernels.gemm_block(d) for d in (318, 4149, 300, 100)}
+print("blocks", blocks)
+if 0 in blocks.values():
+    print("UNREPRODUCED")
+    raise SystemExit(0)
+sparse = distance._sparse_euclidean
+dense = lambda *a: None
+rng = np.random.default_rng(7)
+cases = ((4149, 100, 300, 0.03), (318, 100, 100, 0.1), (318, 8, 4, 0.05), (4149, 7, 40, 0.01), (1000, 30, 3, 0.02))
+for d, n, m, dens in cases:
+    shape = (3, n + m + 5, d)
+    x = torch.from_numpy((rng.standard_normal(shape) * (rng.random(shape) < dens)).astype(np.float32))
+    a = x[:, :n].contiguous()
+    for b in (a, x[:, n:n + m].contiguous(), x[:, n:n + m]):
+        distance._sparse_euclidean = dense
+        want = distance.pairwise_euclidean(a, b)
+        distance._sparse_euclidean = sparse
+        got = distance.pairwise_euclidean(a, b)
+        assert torch.equal(got.view(torch.int32), want.view(torch.int32)), (d, n, m)
+for step in range(6):  # fresh tensors of one shape, each freed before the next (its memory is reused)
+    x = torch.rand(2, 50, 4149, generator=torch.Generator().manual_seed(step))
+    x = x * (x < 0.02)  # torch's allocator hands the same memory to consecutive tensors of one size
+    distance._sparse_euclidean = sparse
+    got = [distance.pairwise_euclidean(x, x), distance.pairwise_euclidean(x, x[:, :20].contiguous())]
+    distance._sparse_euclidean = dense
+    want = [distance.pairwise_euclidean(x, x), distance.pairwise_euclidean(x, x[:, :20].contiguous())]
+    assert all(torch.equal(g, w) for g, w in zip(got, want)), step
+    del x, got, want
+used = []
+def counted(*args):
+    r = sparse(*args)
+    used.append(r is not None)
+    return r
+out = {}
+for mode in ("sparse", "dense"):
+    distance._sparse_euclidean = counted if mode == "sparse" else dense
+    cfg = SearchConfig(max_evals=2500)
+    res = run_search("complex_open_forest", range(3), method="novelty", bc="spirit", config=cfg)
+    out[mode] = [(r.solved, r.evaluations, r.best_fitness, r.n_connections.tolist(), r.n_hidden.tolist()) for r in res]
+assert out["sparse"] == out["dense"], out
+assert sum(used) > 20, used  # the search did take the sparse product
+print("SAME")
+"""
+
+
+def test_sparse_distances_equal_the_dense_product_under_mkl_cbwr_avx(tmp_path) -> None:
+    # The sparse kernel runs only where it reproduces MKL's dgemm (MKL_CBWR=AVX, one thread); CI's default
+    # native MKL path takes the dense product, so this runs a process with the AVX path.
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MKL_CBWR": "AVX", "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-c", _AVX_SCRIPT], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    if "UNREPRODUCED" in r.stdout:
+        pytest.skip(f"MKL's AVX path is not reproduced on this CPU: {r.stdout.strip()}")
+    assert "SAME" in r.stdout

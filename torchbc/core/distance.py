@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import weakref
 from collections.abc import Iterator
 
+import numpy as np
 import torch
 
 from torchbc.core import kernels
@@ -77,8 +79,12 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
         return d2.sqrt_()
     fast = dtype == torch.float64 and a.device.type == "cpu" and kernels.enabled() and kernels.sum64_width() > 0
-    ah, aa = _wide(a, dtype, fast)
     entry = getattr(_prepared, "entry", None)
+    if fast:
+        out = _sparse_euclidean(a, b, entry)
+        if out is not None:
+            return out
+    ah, aa = _wide(a, dtype, fast)
     if b is a:  # a population against itself (novelty's first call): the same values, computed once
         bh, bb = ah, aa
     elif dtype == torch.float64 and entry is not None and entry[0] == _view_key(b):
@@ -91,6 +97,67 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         kernels.sqrt_to32(d2.view(-1).numpy(), out.view(-1).numpy())
         return out
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
+
+
+# .entry: the last `a` (weakly referenced: a freed tensor's memory is reused at once), its version, its rows
+_sparse_cache = threading.local()
+
+
+def _csr(x: torch.Tensor, norms: "np.ndarray | None") -> "tuple | None":
+    """(ptr, idx, val, norms) of x's rows [R·n, D] (kernels.sparse_rows), `norms` if given; None if x is not
+    finite or more than 1/8 of it is nonzero (the dense product is cheaper then)."""
+    flat = x.reshape(-1, x.shape[2]).numpy()
+    n = flat.shape[0]
+    ptr = np.empty(n + 1, np.int64)
+    cap = max(1, flat.size // 8)
+    idx, val = np.empty(cap, np.int32), np.empty(cap, np.float64)
+    want = norms is None
+    norms = np.empty(n, np.float64) if want else np.ascontiguousarray(norms.reshape(-1))
+    if kernels.sparse_rows(flat, kernels.sum64_width(), want, ptr, idx, val, norms) != 0:
+        return None
+    return ptr, idx, val, norms
+
+
+def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -> "torch.Tensor | None":
+    """The float64 distances of sparse float32 features from their common nonzero features only (kernels.
+    sparse_sq_dists), bit for bit the dense product's; None where that product's order is not reproduced
+    here (kernels.gemm_block), the inputs do not fit or are not sparse: the dense product is taken then.
+    A population's rows are kept from one call to the next (novelty compares it with itself, then with
+    the archive)."""
+    n_runs, n, d = a.shape
+    m = b.shape[1]
+    if (
+        a.dtype != torch.float32
+        or b.dtype != torch.float32
+        or not a.is_contiguous()
+        or (b.stride(2) != 1 or b.stride(1) != d)  # rows of a contiguous [R, cap, D] store (the archive's) or a itself
+        or n < kernels.GEMM_MIN_ROWS
+        or m < kernels.GEMM_MIN_COLS
+    ):
+        return None
+    kc = kernels.gemm_block(d)
+    if kc == 0:
+        return None
+    last = getattr(_sparse_cache, "entry", None)  # (weak reference to a tensor, its version, its rows)
+    if last is not None and last[0]() is a and last[1] == a._version:  # the same live tensor, unchanged
+        ca = last[2]
+    else:
+        ca = _csr(a, None)
+        _sparse_cache.entry = (weakref.ref(a), a._version, ca)
+    if ca is None:
+        return None
+    if b is a:
+        cb = ca
+    else:
+        kept = entry is not None and entry[0] == _view_key(b)
+        cb = _csr(b if b.is_contiguous() else b.contiguous(), entry[2].numpy() if kept else None)
+        if cb is None:
+            return None
+    d2 = np.empty((n_runs, n, m), np.float64)
+    kernels.sparse_sq_dists(*ca, *cb, n, m, d, kc, d2)
+    out = torch.empty((n_runs, n, m), dtype=torch.float32)
+    kernels.sqrt_to32(d2.reshape(-1), out.view(-1).numpy())
+    return out
 
 
 def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool) -> tuple[torch.Tensor, torch.Tensor]:
