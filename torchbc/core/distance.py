@@ -34,6 +34,10 @@ def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
 PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
 
 _prepared = threading.local()  # .entry: (key of a tensor view, its float64 values, their squared row norms)
+# Novelty compares a population with itself, then with the archive: a sparse product keeps the population's
+# nonzeros for the second call. `.entry`: (a weak reference to it, as a freed tensor's memory is reused at
+# once; its version; its rows).
+_sparse_cache = threading.local()
 
 
 def _view_key(t: torch.Tensor) -> tuple:
@@ -99,10 +103,6 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
 
 
-# .entry: the last `a` (weakly referenced: a freed tensor's memory is reused at once), its version, its rows
-_sparse_cache = threading.local()
-
-
 def _csr(x: torch.Tensor, norms: "np.ndarray | None") -> "tuple | None":
     """(ptr, idx, val, norms) of x's rows [R·n, D] (kernels.sparse_rows), `norms` if given; None if x is not
     finite or more than 1/8 of it is nonzero (the dense product is cheaper then)."""
@@ -138,7 +138,7 @@ def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -
     kc = kernels.gemm_block(d)
     if kc == 0:
         return None
-    last = getattr(_sparse_cache, "entry", None)  # (weak reference to a tensor, its version, its rows)
+    last = getattr(_sparse_cache, "entry", None)
     if last is not None and last[0]() is a and last[1] == a._version:  # the same live tensor, unchanged
         ca = last[2]
     else:
