@@ -575,3 +575,19 @@ def test_sparse_distances_equal_the_dense_product_under_mkl_cbwr_avx(tmp_path) -
     if "UNREPRODUCED" in r.stdout:
         pytest.skip(f"MKL's AVX path is not reproduced on this CPU: {r.stdout.strip()}")
     assert "SAME" in r.stdout
+
+
+# --------------------------------------------------------------------------- world tables
+
+
+@pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_forest", "complex_open_forest"])
+@pytest.mark.parametrize("frame", ["egocentric", "compass"])
+def test_world_tables_equal_the_eager_tables(domain: str, frame: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    mazes = get_domain(domain).with_goal_frame(frame).tasks(range(3, 6))
+    assert {m.goal_frame for m in mazes} == {frame}
+    fast = World.from_mazes(mazes)
+    slow = eager(monkeypatch, lambda: World.from_mazes(mazes))
+    assert torch.equal(fast.sense, slow.sense) and torch.equal(fast.step, slow.step)
+    assert len(fast.state_sets) == len(slow.state_sets) == 3
+    for a, b in zip(fast.state_sets, slow.state_sets):
+        assert a.dtype == b.dtype and np.array_equal(a, b)

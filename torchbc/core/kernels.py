@@ -721,6 +721,80 @@ def gemm_block(d: int) -> int:
         return int(_state[key])  # type: ignore[arg-type]
 
 
+# ---------------------------------------------------------------- world tables
+
+
+def _world_tables_py(g, xmin, ymin, gx, gy, compass, base, wall, tree, sense, step, seen):
+    """sim.sense_table and sim.transition_table of one maze in one pass, as World.from_mazes stores them.
+
+    g: uint8 [h, w] grid of the extent (FREE 0, `wall`, `tree`); (gx, gy) the goal in maze coordinates;
+    compass: goal slices of a north-facing agent. sense[(cell·4 + heading)] gets the sensor state (PAD_STATE
+    -1 on the goal), step[pose·3 + action] the global pose reached (`base` = this task's first pose), and
+    seen[state] is set for every state sensed at a free cell (World.state_sets).
+    """
+    h, w = g.shape
+    hv = ((0, 1), (1, 0), (0, -1), (-1, 0))  # sensors.HEADING_VECTORS
+    gcx, gcy = gx - xmin, gy - ymin
+    for y in range(h):
+        for x in range(w):
+            cell = y * w + x
+            vx, vy = gx - (xmin + x), gy - (ymin + y)
+            for hd in range(4):
+                dx, dy = hv[hd]
+                lx, ly = -dy, dx
+                state = 0
+                for i in range(6):
+                    if i == 0:
+                        ox, oy = lx, ly
+                    elif i == 1:
+                        ox, oy = dx + lx, dy + ly
+                    elif i == 2:
+                        ox, oy = dx, dy
+                    elif i == 3:
+                        ox, oy = dx - lx, dy - ly
+                    elif i == 4:
+                        ox, oy = -lx, -ly
+                    else:
+                        ox, oy = -dx, -dy
+                    nx, ny = x + ox, y + oy
+                    nb = g[ny, nx] if 0 <= nx < w and 0 <= ny < h else 0
+                    if nb == wall:
+                        state |= 1 << i  # WALL_BIT0 = 0
+                    if nb == tree:
+                        state |= 1 << (10 + i)  # TREE_BIT0 = 10
+                fx, fy = (0, 1) if compass else (dx, dy)
+                f = vx * fx + vy * fy
+                lft = vx * -fy + vy * fx
+                sl = -1
+                if f > 0 and -f <= lft and lft < f:
+                    sl = 0
+                if lft < 0 and lft <= f and f < -lft:
+                    sl = 1
+                if f < 0 and f < lft and lft <= -f:
+                    sl = 2
+                if lft > 0 and -lft < f and f <= lft:
+                    sl = 3
+                if sl >= 0:
+                    state |= 1 << (6 + sl)  # GOAL_BIT0 = 6
+                pose = cell * 4 + hd
+                if x == gcx and y == gcy:
+                    sense[pose] = -1
+                    for a in range(3):
+                        step[pose * 3 + a] = base + pose
+                    continue
+                sense[pose] = state
+                if g[y, x] == 0:
+                    seen[state] = True
+                step[pose * 3] = base + cell * 4 + (hd + 3) % 4  # ACTION_LEFT
+                step[pose * 3 + 1] = base + cell * 4 + (hd + 1) % 4  # ACTION_RIGHT
+                ax, ay = x + dx, y + dy
+                ahead_free = 0 <= ax < w and 0 <= ay < h and g[ay, ax] == 0
+                step[pose * 3 + 2] = base + ((cell + dy * w + dx) * 4 + hd if ahead_free else pose)
+
+
+world_tables = _jit(_world_tables_py)
+
+
 # ---------------------------------------------------------------- table-policy rollout
 
 

@@ -18,6 +18,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from torchbc.core import kernels
 from torchbc.errors import UsageError
 from torchbc.maze.generate import FREE, TREE, WALL, Maze
 from torchbc.sensors import (
@@ -168,7 +169,15 @@ class World:
         sense = np.empty((len(mazes), ppt), dtype=np.int32)
         state_sets = []
         step = np.empty((len(mazes), ppt * 3), dtype=np.int32)
+        fast = kernels.enabled()
         for i, m in enumerate(mazes):
+            if fast:  # the same tables in one compiled pass
+                seen = np.zeros(1 << 16, dtype=np.bool_)
+                gx, gy = m.goal
+                compass = m.goal_frame == "compass"
+                kernels.world_tables(m.grid, xmin, ymin, gx, gy, compass, i * ppt, WALL, TREE, sense[i], step[i], seen)
+                state_sets.append(np.flatnonzero(seen).astype(np.int32))
+                continue
             sense[i] = sense_table(m).reshape(-1)
             sense[i, goal[i] * 4 : goal[i] * 4 + 4] = PAD_STATE
             free = np.repeat(m.grid.reshape(-1) == FREE, 4)  # poses are cell * 4 + heading
