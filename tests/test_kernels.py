@@ -591,3 +591,30 @@ def test_world_tables_equal_the_eager_tables(domain: str, frame: str, monkeypatc
     assert len(fast.state_sets) == len(slow.state_sets) == 3
     for a, b in zip(fast.state_sets, slow.state_sets):
         assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
+# --------------------------------------------------------------------------- maze rejection sampling
+
+
+@PROPS
+@given(seed=st.integers(0, 2**63 - 1), attempt=st.integers(0, 10**6))
+def test_maze_complexity_equals_the_python_draw(seed: int, attempt: int) -> None:
+    # generate_maze rejects draws by the compiled complexity: it must be _draw's, draw for draw.
+    from torchbc.maze.domains import DOMAINS
+    from torchbc.maze.generate import _draw
+    from torchbc.rng import stable_key
+
+    for dom in DOMAINS.values():
+        for a in range(attempt, attempt + 12):
+            *_, complexity = _draw(dom, seed, a)
+            key = np.uint64(stable_key("torchbc-maze-v1", dom.name, seed, a))
+            assert kernels.maze_complexity(key, dom.size, dom.n_walls, dom.forest) == complexity, (dom.name, seed, a)
+
+
+def test_mazes_are_the_same_with_and_without_the_compiled_rejection(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("complex", "simple_open", "complex_open_forest"):
+        fast = get_domain(name).tasks(range(7))
+        slow = eager(monkeypatch, lambda: get_domain(name).tasks(range(7)))
+        for a, b in zip(fast, slow):
+            assert a.attempt == b.attempt and a.goal == b.goal and a.complexity == b.complexity
+            assert np.array_equal(a.box, b.box) and a.tree_key == b.tree_key

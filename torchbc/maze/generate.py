@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from torchbc.core import kernels
 from torchbc.errors import UsageError, check_int_range
 from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
 from torchbc.sensors import n_sensors
@@ -307,8 +308,18 @@ def generate_maze(domain: "Domain", seed: int, max_steps: int = 200) -> Maze:
     """Draw the task of `domain` for `seed` (rejection-sampled to `domain.min_complexity`)."""
     check_int_range("seed", seed, 0, (1 << 63) - 1)
     check_int_range("max_steps", max_steps, 1, 100_000)
+    fast = domain.min_complexity > 0 and kernels.enabled()
     for attempt in range(domain.max_attempts):
+        if fast:  # most draws are rejected: their complexity from a compiled copy of _draw
+            key = stable_key("torchbc-maze-v1", domain.name, seed, attempt)
+            quick = kernels.maze_complexity(np.uint64(key), domain.size, domain.n_walls, domain.forest)
+            if quick < 0 or quick < domain.min_complexity:
+                continue
         walls, leaves, goal, complexity = _draw(domain, seed, attempt)
+        if fast and complexity != quick:  # pragma: no cover - tests compare the two on every domain
+            raise RuntimeError(
+                f"maze {domain.name} seed {seed} attempt {attempt}: compiled complexity {quick} != {complexity}"
+            )
         if complexity < 0 or complexity < domain.min_complexity:
             continue
         start_chamber = leaves[_room_of(leaves, *START)]
