@@ -90,6 +90,9 @@ class LoopbackCluster:
         if r.returncode != 0:
             self.stop()
             raise RuntimeError(f"ray start failed:\n{r.stdout}\n{r.stderr}")
+        # `--ray auto` reads RAY_ADDRESS before the machine's latest cluster: with test workers running
+        # clusters side by side (pytest -n 2), the latest may be the other worker's, with another token
+        self.env["RAY_ADDRESS"] = self.address
 
     def pids(self) -> list[int]:
         out = []

@@ -105,7 +105,7 @@ def test_evaluate_through_ray_equals_single_process(cluster, work, trained):
         *QUIET,
     ]
     a, b = work / "eval_local", work / "eval_ray"
-    # 'auto' finds the cluster that `ray start` registered on this machine
+    # 'auto' finds the cluster through RAY_ADDRESS (cluster.env), as Ray resolves it
     both("evaluate.py", args, a, b, ["auto"], cluster.env)
     assert "Ray cluster (auto): 1 node(s), 2 CPUs" in json.loads((b / "summary.json").read_text())["ran_on"]
     same_files(a, b, EVAL_FILES)
