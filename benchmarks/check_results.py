@@ -54,7 +54,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_TARGETS = ("simple", "complex", "simple_open", "complex_open", "simple_open_forest", "complex_open_forest")
 # target name -> committed evaluate.py folder, relative to the results folder
-EVAL_FOLDERS = {**{t: f"paper/{t}" for t in PAPER_TARGETS}, "lam1_complex_open": "lam1_complex_open"}
+EVAL_FOLDERS = {
+    **{t: f"paper/{t}" for t in PAPER_TARGETS},  # the replication at the 0.2 defaults
+    **{f"v1_{t}": f"paper_v1/{t}" for t in PAPER_TARGETS},  # the first one, 200 tasks, pre-0.2 DNN
+    "lam1_complex_open": "lam1_complex_open",
+}
 TRAIN_FOLDER = "train_complex"
 DATASET_ARRAYS = ("states", "actions", "success", "task_seed")
 # settings that only size or schedule the sample (not what each run computes)

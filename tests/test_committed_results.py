@@ -141,6 +141,12 @@ def test_script_exits_nonzero_and_shows_the_row_when_a_committed_row_differs(tmp
         ignore=shutil.ignore_patterns("*.png", "tb"),
     )
     shutil.copytree(RESULTS / "train_complex", results / "train_complex", ignore=shutil.ignore_patterns("*.png"))
+    # the BCs the committed evaluation read (its config.toml's bcs, relative to the results' parent)
+    shutil.copytree(
+        RESULTS / "paper" / "train_complex",
+        results / "paper" / "train_complex",
+        ignore=shutil.ignore_patterns("*.png", "tb", "dataset.npz"),
+    )
     per_task = results / "paper" / "simple_open" / "per_task.csv"
     row = next(ln for ln in per_task.read_text().splitlines() if ln.startswith("ns_spirit,1000000,"))
     bad = row.rsplit(",", 1)[0] + "," + str(int(row.rsplit(",", 1)[1]) + 1)
@@ -199,7 +205,7 @@ def test_resuming_a_pre_dnn_folder_keeps_its_dnn(tmp_path):
     import os
 
     folder = tmp_path / "simple"
-    shutil.copytree(RESULTS / "paper" / "simple", folder)
+    shutil.copytree(RESULTS / "paper_v1" / "simple", folder)  # the first replication, made before 0.2
     assert "[dnn]" not in (folder / "config.toml").read_text()
     committed = (folder / "per_task.csv").read_text().splitlines()
     last = max(int(line.split(",")[1]) for line in committed[1:])
