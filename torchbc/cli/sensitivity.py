@@ -9,7 +9,7 @@ same test tasks in every cell. Every step is a train/evaluate folder under --out
 (`wW_F/train_complex`, `wW_F/<target>`), so running the command again continues.
 Cells can run in separate processes (`--cells`), which is how two cores are used.
 
-    python -m torchbc.cli.sensitivity report --out runs/sensitivity [--legacy results/paper]
+    python -m torchbc.cli.sensitivity report --out runs/sensitivity [--legacy results/paper_v1]
 
 writes `sensitivity.md` and `sensitivity.json`: per cell, target and method the solved
 fraction with its standard error, and McNemar's exact paired test (same tasks) for
