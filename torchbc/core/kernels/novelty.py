@@ -1,0 +1,257 @@
+"""kNN novelty, float64 squared norms and distances, dense epilogue and sparse products (design §3.3, §5.2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from torchbc.core.kernels.base import _jit, _lock, _state, _sum_row, numba, row_sum, sum64_width
+
+
+def _knn_py(d, d_arc, sizes, kk, width, out):
+    """`novelty.knn_novelty` from its distance matrices: the mean of each individual's kk smallest distances.
+
+    d: float32 [R, P, P] (population; the diagonal is skipped), d_arc: float32 [R, P, A]
+    (archive; columns >= sizes[r] skipped). As the eager code: the kk smallest values
+    in ascending order, +inf where there are fewer, infinite ones counted as 0 in a
+    torch.sum-ordered sum (row_sum), divided by how many are finite (at least 1).
+    """
+    inf = np.float32(np.inf)
+    best = np.empty(kk, np.float32)
+    vals = np.empty(kk, np.float32)
+    for r in range(d.shape[0]):
+        n_arc = min(sizes[r], d_arc.shape[2])
+        for i in range(d.shape[1]):
+            for m in range(kk):
+                best[m] = inf
+            for j in range(d.shape[2] + n_arc):
+                if j < d.shape[2]:
+                    if j == i:
+                        continue
+                    v = d[r, i, j]
+                else:
+                    v = d_arc[r, i, j - d.shape[2]]
+                if v < best[kk - 1]:
+                    m = kk - 1
+                    while m > 0 and best[m - 1] > v:
+                        best[m] = best[m - 1]
+                        m -= 1
+                    best[m] = v
+            cnt = 0
+            for m in range(kk):
+                if np.isfinite(best[m]):
+                    vals[m] = best[m]
+                    cnt += 1
+                else:
+                    vals[m] = np.float32(0.0)
+            total = row_sum(vals, 0, kk, width)
+            out[r, i] = np.float32(total / np.float32(max(cnt, 1)))
+
+
+knn = _jit(_knn_py)
+
+
+# ---------------------------------------------------------------- float64 squared norms
+
+
+def _sq_norms_py(x, wide, norms, width):
+    """wide = float64(x) and norms = wide.square().sum(-1) for rows of x (float32 [N, D]), as torch computes them.
+
+    A float32 value squared is exact in float64, so only the sum's order matters (_sum_row).
+    """
+    n, d = x.shape
+    acc = np.empty((4, 4, width), np.float64)
+    tmp = np.empty(width + 1, np.float64)
+    sq = np.empty(d, np.float64)
+    for i in range(n):
+        for j in range(d):
+            v = np.float64(x[i, j])
+            wide[i, j] = v
+            sq[j] = v * v
+        norms[i] = _sum_row(sq, 0, d, width, acc, tmp)
+
+
+sq_norms = _jit(_sq_norms_py)
+
+
+def _sqrt_to32_py(d2, out):
+    """out = float32(sqrt(max(d2, 0))) elementwise (NaN stays NaN): clamp_min_, sqrt_ and .to(float32) in one pass."""
+    for i in range(d2.shape[0]):
+        v = d2[i]
+        if v < 0.0:
+            v = 0.0
+        out[i] = np.float32(np.sqrt(v))
+
+
+sqrt_to32 = _jit(_sqrt_to32_py)
+
+
+# ---------------------------------------------------------------- sparse float64 distances
+
+
+def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
+    """The nonzeros of the rows of x (float32 [N, D]) as CSR (ptr [N + 1], idx, val: float64) and, with
+    want_norms, their float64 squared norms in torch.sum's order (_sum_row). Returns 0; 1 if a value is not
+    finite (inf · 0 is not 0, so such rows stay dense); 2 if they do not fit in idx (too dense to be worth it)."""
+    n, d = x.shape
+    cap = idx.shape[0]
+    acc4 = np.empty((4, 4, width), np.float64)
+    tmp = np.empty(width + 1, np.float64)
+    sq = np.zeros(d, np.float64)
+    nnz = 0
+    for i in range(n):
+        ptr[i] = nnz
+        for k in range(d):
+            v = np.float64(x[i, k])
+            sq[k] = v * v
+            if v != 0.0:
+                if not np.isfinite(v):
+                    return 1
+                if nnz == cap:
+                    return 2
+                idx[nnz] = k
+                val[nnz] = v
+                nnz += 1
+        if want_norms:
+            norms[i] = _sum_row(sq, 0, d, width, acc4, tmp)
+    ptr[n] = nnz
+    return 0
+
+
+sparse_rows = _jit(_sparse_rows_py)
+
+
+def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, kc, out):
+    """out[r, i, j] = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64ᵀ, alpha=-2) for features given as
+    CSR rows (sparse_rows; run r's rows r·n ... of a, r·m ... of b) with squared norms aa [R·n], bb [R·m], as
+    MKL's dgemm computes it under MKL_CBWR=AVX: per output, the dot product in blocks of `kc` features, each
+    block summed in feature order from 0, then c = c + (-2)·block, block after block.
+
+    Only products of two nonzero features are formed: a float32 product is exact in float64 and adding a
+    zero product (or a block of them) leaves a sum unchanged, so skipping them changes no bit. Each row of
+    a meets, feature by feature, the rows of b nonzero there (b's columns, built per run in row order), so
+    the work is the number of common nonzero features.
+    """
+    n_runs = out.shape[0]
+    most = 1
+    for r in range(n_runs):
+        most = max(most, b_ptr[(r + 1) * m] - b_ptr[r * m])
+    col_start = np.empty(d + 1, np.int64)
+    col_pos = np.empty(d, np.int64)
+    col_rows = np.empty(most, np.int32)
+    col_vals = np.empty(most, np.float64)
+    acc = np.zeros(m, np.float64)
+    touched = np.zeros(m, np.bool_)
+    hit = np.empty(m, np.int32)
+    for r in range(n_runs):
+        lo, hi_b = b_ptr[r * m], b_ptr[(r + 1) * m]
+        for k in range(d + 1):
+            col_start[k] = 0
+        for t in range(lo, hi_b):
+            col_start[b_idx[t] + 1] += 1
+        for k in range(d):
+            col_start[k + 1] += col_start[k]
+            col_pos[k] = col_start[k]
+        for j in range(m):  # each column lists its rows in ascending order
+            for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
+                k = b_idx[t]
+                p = col_pos[k]
+                col_rows[p] = j
+                col_vals[p] = b_val[t]
+                col_pos[k] = p + 1
+        for i in range(n):
+            ai = aa[r * n + i]
+            for j in range(m):
+                out[r, i, j] = ai + bb[r * m + j]
+            t = a_ptr[r * n + i]
+            end = a_ptr[r * n + i + 1]
+            while t < end:
+                hi = (a_idx[t] // kc + 1) * kc  # the end of this feature's block
+                n_hit = 0
+                while t < end and a_idx[t] < hi:
+                    k = a_idx[t]
+                    x = a_val[t]
+                    for p in range(col_start[k], col_start[k + 1]):
+                        j = col_rows[p]
+                        if not touched[j]:
+                            touched[j] = True
+                            hit[n_hit] = j
+                            n_hit += 1
+                        acc[j] = acc[j] + x * col_vals[p]
+                    t += 1
+                for q in range(n_hit):
+                    j = hit[q]
+                    out[r, i, j] = out[r, i, j] + (-2.0) * acc[j]
+                    acc[j] = 0.0
+                    touched[j] = False
+
+
+sparse_sq_dists = _jit(_sparse_sq_dists_py)
+
+
+def _gemm_check(d: int, kc: int, seed: int) -> bool:
+    """Whether sparse_sq_dists with blocks of `kc` equals torch.baddbmm bit for bit on random features of width d:
+    sparse and dense rows, wide magnitudes, repeated and zero rows, b a batch-strided view or a itself."""
+    rng = np.random.default_rng(seed)
+    for n, m, dens, kept in ((37, 53, 0.1, True), (64, 0, 0.12, False), (8, 130, 0.02, False), (100, 4, 0.1, True)):
+        x = rng.standard_normal((2, n + (m or n), d)) * np.exp(2 * rng.standard_normal((2, n + (m or n), 1)))
+        x[rng.random(x.shape) > dens] = 0.0
+        x[:, 1] = x[:, 0]
+        x[:, 2] = 0.0
+        x32 = torch.from_numpy(x.astype(np.float32))
+        a = x32[:, :n].contiguous()
+        ah = a.to(torch.float64)
+        if not m:  # a population against itself
+            b, bh = a, ah
+        elif kept:  # the novelty archive: rows of a larger store, float64 rows kept beside it (prepared_rows)
+            store = torch.zeros(2, m + 7, d, dtype=torch.float32)
+            store[:, :m] = x32[:, n:]
+            b, bh = store[:, :m], store.to(torch.float64)[:, :m]
+        else:
+            b = x32[:, n:].contiguous()
+            bh = b.to(torch.float64)
+        aa, bb = ah.square().sum(-1), bh.square().sum(-1)
+        want = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
+        csr = []
+        for x in (a, b):
+            flat = x.reshape(-1, d).contiguous().numpy()
+            ptr, idx, val = np.empty(flat.shape[0] + 1, np.int64), np.empty(flat.size, np.int32), np.empty(flat.size)
+            norms = np.empty(flat.shape[0], np.float64)
+            if sparse_rows(flat, sum64_width(), True, ptr, idx, val, norms) != 0:
+                return False
+            csr.append((ptr, idx, val, norms))
+        (ap, ai, av, an), (bp, bi, bv, bn) = csr
+        if not (np.array_equal(an, aa.reshape(-1).numpy()) and np.array_equal(bn, bb.reshape(-1).numpy())):
+            return False
+        got = np.empty(want.shape, np.float64)
+        sparse_sq_dists(ap, ai, av, an, bp, bi, bv, bn, a.shape[1], b.shape[1], d, kc, got)
+        if not np.array_equal(got, want.numpy()):
+            return False
+    return True
+
+
+GEMM_MIN_ROWS, GEMM_MIN_COLS = 8, 4
+"""The smallest [n, m] products sparse_sq_dists is used for: MKL takes other paths for fewer rows or columns
+(measured under MKL_CBWR=AVX: some products with n < 8 or m < 4 differ; none from there to 200 × 1,100)."""
+
+
+def gemm_block(d: int) -> int:
+    """The block of features (kc) at which `sparse_sq_dists` reproduces torch.baddbmm's float64 products of
+    width `d` here (cached); 0 if no block tried does, e.g. MKL's native AVX-512 path, which sums in another
+    order, or more than one thread (MKL then splits a product into tiles whose edges sum otherwise): then
+    distances stay dense."""
+    key = ("gemm", d)
+    if torch.get_num_threads() != 1:
+        return 0
+    with _lock:
+        if key not in _state:
+            kc = 0
+            if numba is not None and d > 0:
+                half = -(-d // 2)
+                tried = dict.fromkeys((256, -(-half // 8) * 8, half // 8 * 8, 128, d))  # in order, no repeats
+                try:
+                    kc = next((c for c in tried if c > 0 and _gemm_check(d, c, 2468 + d)), 0)
+                except Exception as e:  # pragma: no cover - a numba that cannot compile here
+                    _state["error"] = f"{type(e).__name__}: {e}"
+            _state[key] = kc
+        return int(_state[key])  # type: ignore[arg-type]

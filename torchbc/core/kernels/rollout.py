@@ -1,0 +1,129 @@
+"""Rollout kernels: the DNN step, the whole fused rollout step of a DNN policy, table-policy rollouts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchbc.core.kernels.base import _jit, row_sum
+
+
+def _dnn_core_py(
+    states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
+):  # fmt: skip
+    """One DNN step for n agents (see torchbc.core.policy): pre-activations into `pre`, actions into `out`.
+
+    `h` holds the previous step's tanh values, flushed here on reading (|a| <= shrink -> 0).
+    States must be in -1 .. n_states - 1 (the caller checks; see DNNPolicy._kernel_step).
+    """
+    for i in range(n):
+        loc[i] = lut[off[i] + states[i]]
+    for j in range(tbase.shape[0]):
+        pre[j] = tab[tbase[j] + loc[row_pos[j]] * row_cols[j]]
+    nrr = radd.shape[0]
+    for i in range(nrr):
+        a = h[src[i]]
+        if abs(a) <= shrink:
+            a = np.float32(0.0)
+        b = h[src[nrr + i]]
+        if abs(b) <= shrink:
+            b = np.float32(0.0)
+        r[i] = np.float32(np.float32(a * w2[0, i]) + np.float32(b * w2[1, i]))
+    for j in range(rows3.shape[0]):
+        for k in range(hmax):
+            a = h[src3[j * hmax + k]]
+            if abs(a) <= shrink:
+                a = np.float32(0.0)
+            prod[k] = np.float32(w3[j, k] * a)
+        r[rows3[j]] = row_sum(prod, 0, hmax, width)
+    for i in range(nrr):
+        pre[radd[i]] = np.float32(pre[radd[i]] + r[i])
+    for i in range(n):
+        best = pre[nh + i]
+        k = 0
+        for c in range(1, na):
+            v = pre[nh + c * n + i]
+            if v > best:
+                k = c
+                best = v
+        out[i] = k
+
+
+_dnn_core = _jit(_dnn_core_py)
+
+
+dnn_step = _dnn_core  # DNNPolicy's step for given states
+
+
+def _dnn_world_step_py(
+    sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
+    off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
+):  # fmt: skip
+    """A whole simulator step with the DNN (rollout's generic step): sense, act, record, move, in place.
+
+    gp: int32 [n] the agents' global poses (updated); agents: their batch rows in the
+    records rec_s / rec_a ([steps / k, B, k], step t at [t // k, row, t % k]).
+    """
+    k = rec_s.shape[2]
+    for i in range(n):
+        states[i] = sense[gp[i]]
+    _dnn_core(
+        states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+        radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, acts,
+    )  # fmt: skip
+    ka = rec_a.shape[2]
+    for i in range(n):
+        row = agents[i]
+        rec_s[t // k, row, t % k] = states[i]
+        rec_a[t // ka, row, t % ka] = acts[i]
+        gp[i] = nxt[3 * gp[i] + acts[i]]
+
+
+dnn_world_step = _jit(_dnn_world_step_py)
+
+
+# ---------------------------------------------------------------- table-policy rollout
+
+
+def _table_rollout_py(sense0, nxt, flat, n_cols, gpose, first_row, max_steps, states, actions, final, block):
+    """rollout's table fast path for one chunk (see rollout._run_table): the same episodes, integer lookups only.
+
+    Agent i (table row first_row + i) starts at global pose gpose[i]; at each step its state
+    sense0[pose] (0 on the goal) is recorded, the table gives its action, `nxt` its next pose.
+    An agent on the goal stays there: its remaining states are 0 and its actions are left as
+    they are (rollout's `_episodes` pads both). Agents go in blocks of `block`, step by step
+    within a block, so their independent lookups overlap and their records stay in cache.
+    """
+    b = gpose.shape[0]
+    gp = np.empty(block, np.int64)
+    live = np.empty(block, np.bool_)
+    for lo in range(0, b, block):
+        hi = min(b, lo + block)
+        for i in range(lo, hi):
+            gp[i - lo] = gpose[i]
+            live[i - lo] = True
+        n_live = hi - lo
+        for t in range(max_steps):
+            if n_live == 0:
+                break
+            for i in range(lo, hi):
+                if not live[i - lo]:
+                    continue
+                g = gp[i - lo]
+                s = sense0[g]
+                states[i, t] = s
+                if s == 0:  # on the goal: done
+                    live[i - lo] = False
+                    n_live -= 1
+                    for u in range(t + 1, max_steps):
+                        states[i, u] = 0
+                    continue
+                a = flat[(first_row + i) * n_cols + s]
+                actions[i, t] = a
+                gp[i - lo] = nxt[3 * g + a]
+        for i in range(lo, hi):
+            final[i] = gp[i - lo]
+
+
+table_rollout = _jit(_table_rollout_py)
