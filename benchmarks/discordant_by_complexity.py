@@ -19,15 +19,12 @@ import csv
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import binomtest, mannwhitneyu
+from scipy.stats import mannwhitneyu
 
+from torchbc.analysis.curves import mcnemar
 from torchbc.maze import get_domain
 
 TARGETS = ("simple", "complex", "simple_open", "complex_open")
-
-
-def mcnemar_p(n10: int, n01: int) -> float:
-    return float(binomtest(n10, n10 + n01).pvalue) if n10 + n01 else 1.0
 
 
 def report(folder: Path, target: str, a_name: str = "ns_spirit_i2s", b_name: str = "ns_spirit") -> list[str]:
@@ -45,12 +42,11 @@ def report(folder: Path, target: str, a_name: str = "ns_spirit_i2s", b_name: str
     lines += ["|---|---|---|---|---|---|---|"]
     for name, lo, hi in (("low", -1, cuts[0]), ("middle", cuts[0], cuts[1]), ("high", cuts[1], np.inf)):
         ss = [s for s in seeds if lo < comp[s] <= hi]
-        n10 = sum(1 for s in ss if a[s] and not b[s])
-        n01 = sum(1 for s in ss if b[s] and not a[s])
+        t = mcnemar(np.array([a[s] for s in ss]), np.array([b[s] for s in ss]))
         lines.append(
             f"| {name} | {len(ss)} | {min(comp[s] for s in ss)}–{max(comp[s] for s in ss)} | "
             f"{100 * np.mean([b[s] for s in ss]):.1f} | {100 * np.mean([a[s] for s in ss]):.1f} | "
-            f"{n10} / {n01} | {mcnemar_p(n10, n01):.2g} |"
+            f"{t['only_a']} / {t['only_b']} | {t['p_value']:.2g} |"
         )
     only_a = [comp[s] for s in seeds if a[s] and not b[s]]
     only_b = [comp[s] for s in seeds if b[s] and not a[s]]

@@ -19,6 +19,8 @@ import hashlib
 import numpy as np
 import torch
 
+from torchbc.core import kernels
+
 MASK64 = (1 << 64) - 1
 _GAMMA = 0x9E3779B97F4A7C15
 _M1 = 0xBF58476D1CE4E5B9
@@ -106,8 +108,6 @@ class _Stream:
     __slots__ = ("state", "pos")
 
     def __init__(self, seed: int) -> None:
-        from torchbc.core import kernels
-
         self.state = np.empty(kernels.MT_N, np.uint32)
         self.pos = np.empty(2, np.int64)
         kernels.mt_init(seed & 0xFFFFFFFF, self.state, self.pos)
@@ -121,8 +121,6 @@ class RunRandom:
     """
 
     def __init__(self, seeds: "list[int]", device: "str | torch.device" = "cpu") -> None:
-        from torchbc.core import kernels
-
         compiled = kernels.enabled()
         self.generators: list = [_Stream(s) if compiled else torch.Generator().manual_seed(s) for s in seeds]
         self.device = torch.device(device)
@@ -131,8 +129,6 @@ class RunRandom:
         return len(self.generators)
 
     def rand(self, *shape: int) -> torch.Tensor:
-        from torchbc.core import kernels
-
         out = torch.empty((len(self.generators), *shape))
         flat = out.view(len(self.generators), -1).numpy()
         for i, g in enumerate(self.generators):  # each run's draws straight into its row (no stack copy)

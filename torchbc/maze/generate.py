@@ -313,7 +313,7 @@ def generate_maze(domain: "Domain", seed: int, max_steps: int = 200) -> Maze:
         if fast:  # most draws are rejected: their complexity from a compiled copy of _draw
             key = stable_key("torchbc-maze-v1", domain.name, seed, attempt)
             quick = kernels.maze_complexity(np.uint64(key), domain.size, domain.n_walls, domain.forest)
-            if quick < 0 or quick < domain.min_complexity:
+            if quick < domain.min_complexity:  # > 0 here, so this also rejects -1 (no path)
                 continue
         walls, leaves, goal, complexity = _draw(domain, seed, attempt)
         if fast and complexity != quick:  # pragma: no cover - tests compare the two on every domain
