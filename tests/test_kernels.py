@@ -636,3 +636,57 @@ def test_mazes_are_the_same_with_and_without_the_compiled_rejection(monkeypatch:
         for a, b in zip(fast, slow):
             assert a.attempt == b.attempt and a.goal == b.goal and a.complexity == b.complexity
             assert np.array_equal(a.box, b.box) and a.tree_key == b.tree_key
+
+
+# --------------------------------------------------------------------------- torch.tanh from compiled code
+
+
+@pytest.mark.skipif(not kernels.vml_tanh(), reason="torch.tanh's function is not callable from compiled code here")
+@PROPS
+@given(bits=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=300), scale=st.floats(1e-30, 50.0))
+def test_compiled_tanh_is_torch_tanh_bit_for_bit(bits: list[int], scale: float) -> None:
+    """kernels.tanh_into against torch.tanh: any float32 bit pattern, and spread finite values, any length."""
+    raw = np.array(bits, dtype=np.uint32).view(np.float32)
+    spread = (np.random.default_rng(len(bits)).standard_normal(len(bits)) * scale).astype(np.float32)
+    for x in (raw, spread):
+        got = np.empty_like(x)
+        kernels.tanh_into(x, got, x.size)
+        want = torch.tanh(torch.from_numpy(x)).numpy()
+        assert np.array_equal(got.view(np.int32), want.view(np.int32)) or np.array_equal(got, want, equal_nan=True)
+
+
+def test_compiled_tanh_is_checked_before_use(monkeypatch: pytest.MonkeyPatch) -> None:
+    """vml_tanh() compares the call with torch.tanh: a function that differs in one value is not used."""
+    from torchbc.core.kernels import tanh as ktanh
+
+    monkeypatch.setattr(ktanh, "_state", {})
+    monkeypatch.setattr(ktanh, "tanh_into", lambda src, dst, n: dst.__setitem__(slice(0, n), np.tanh(src[:n])))
+    assert not ktanh.vml_tanh()  # numpy's tanh is not torch's on every value
+    monkeypatch.setattr(ktanh, "_state", {})
+    monkeypatch.setenv("TORCHBC_KERNELS", "0")
+    assert not ktanh.vml_tanh()
+
+
+@pytest.mark.parametrize("domain, dnn", [("complex", WILD), ("simple_open_forest", WILD), ("complex", DNNConfig())])
+def test_stretches_of_steps_equal_single_steps(domain: str, dnn: DNNConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rollouts whose steps run several at a time in one kernel call (tanh inside it) equal those stepped one
+    call and one torch.tanh at a time: every Episodes field, with finished agents compacted away midway."""
+    world = world_of(domain)
+    g = torch.Generator().manual_seed(7)
+    genomes = init_genomes(dnn, torch.rand(300, dnn.n_targets * dnn.n_sources, generator=g))
+    for _ in range(8):
+        c = int(genomes.n_connections().max()) + 2
+        genomes = mutate(dnn, genomes, torch.rand(300, N_SCALAR_DRAWS, generator=g), torch.rand(300, 2, c, generator=g))
+    task = torch.randint(0, world.n_tasks, (300,), generator=g)
+
+    def run(multi: bool):
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "vml_tanh", lambda: multi)
+            policy = DNNPolicy(dnn, genomes, world, task)
+            assert policy.fused
+            return rollout(world, task, policy, 200, compact_below=0.9)
+
+    a, b = run(True), run(False)
+    assert int(genomes.hidden.sum()) > 0
+    for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f

@@ -192,8 +192,12 @@ def assert_same_rollouts(
     bare = DNNPolicy(cfg, genomes, world, task)
     assert bare.fused == (bare._dense is None and kernels.enabled())
     ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
+    with pytest.MonkeyPatch.context() as m:  # and one step per kernel call, torch.tanh between
+        m.setattr(kernels, "vml_tanh", lambda: False)
+        ep_single = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200, compact_below=compact_below)
     for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
         assert torch.equal(getattr(ep_old, f), getattr(ep_bare, f)), f
+        assert torch.equal(getattr(ep_old, f), getattr(ep_single, f)), f
     return old, new
 
 

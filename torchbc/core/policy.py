@@ -438,14 +438,25 @@ class DNNPolicy:
         return self._dense is None and self._kernel
 
     def world_step(
-        self, world: "World", gp: torch.Tensor, agents: torch.Tensor, rec_s: torch.Tensor, rec_a: torch.Tensor, t: int
+        self,
+        world: "World",
+        gp: torch.Tensor,
+        agents: torch.Tensor,
+        rec_s: torch.Tensor,
+        rec_a: torch.Tensor,
+        t: int,
+        t_end: "int | None" = None,
     ) -> None:
-        """A whole rollout step for `agents` in one compiled pass (rollout's generic step, the same data).
+        """Whole rollout steps t .. t_end - 1 (default: step t) for `agents` in compiled passes
+        (rollout's generic step, the same data).
 
-        Senses at the global poses gp (int32, updated in place), acts as `__call__` would,
-        records step t of the states and actions at the agents' rows of the rollout's
-        records (`rollout._record` layout), and moves. Only when `fused`.
+        Each step senses at the global poses gp (int32, updated in place), acts as `__call__`
+        would, records that step's states and actions at the agents' rows of the rollout's
+        records (`rollout._record` layout), and moves. Several steps go in one kernel call
+        where compiled code can call torch.tanh's own function (`kernels.vml_tanh`), one call
+        and one `torch.tanh` per step otherwise; the floats are the same. Only when `fused`.
         """
+        t_end = t + 1 if t_end is None else t_end
         v = self._view_for(agents)
         if v.kernel is None:
             v.kernel = self._kernel_args(v)
@@ -456,9 +467,13 @@ class DNNPolicy:
             v.world = (gp, gp.numpy(), agents.numpy(), np.empty(n, np.int32), np.empty(n, np.int64))
         _, sense, step, s_np, a_np = self._world_np
         _, gp_np, ag_np, st, acts = v.world
-        kernels.dnn_world_step(sense, step, gp_np, ag_np, s_np, a_np, t, st, acts, *v.kernel[:-1])
-        if v.nh:
-            torch.tanh(v.kernel[-1][: v.nh], out=v.h)
+        if t_end > t + 1 and kernels.vml_tanh():  # the steps and their tanh in one call: the same floats
+            kernels.dnn_world_steps(sense, step, gp_np, ag_np, s_np, a_np, t, t_end, st, acts, *v.kernel[:-1])
+            return
+        for u in range(t, t_end):
+            kernels.dnn_world_step(sense, step, gp_np, ag_np, s_np, a_np, u, st, acts, *v.kernel[:-1])
+            if v.nh:
+                torch.tanh(v.kernel[-1][: v.nh], out=v.h)
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         if self._dense is not None:

@@ -212,7 +212,8 @@ def _run_policy(
     fused = bool(getattr(policy, "fused", False)) and dev.type == "cpu"
     if fused:
         gp = gp.clone()
-    for t in range(max_steps):
+    t = 0
+    while t < max_steps:
         s = torch.index_select(sense, 0, gp) if not fused or (t and t % _CHECK_EVERY == 0) else None
         if t and t % _CHECK_EVERY == 0:
             running = s >= 0
@@ -229,8 +230,10 @@ def _run_policy(
                 done = (~running).nonzero().squeeze(1)
                 final[agents[done]] = gp[done]
                 agents, gp, s = agents[keep], gp[keep], s[keep]
-        if fused:
-            policy.world_step(world, gp, agents, states, actions, t)
+        if fused:  # up to the next check at once
+            t_end = min(max_steps, (t // _CHECK_EVERY + 1) * _CHECK_EVERY)
+            policy.world_step(world, gp, agents, states, actions, t, t_end)
+            t = t_end
             continue
         a = policy(s, agents)
         if a.dtype not in _INDEX_DTYPES:
@@ -242,6 +245,7 @@ def _run_policy(
             _step(states, t).copy_(s)
             _step(actions, t).copy_(a)
         gp = torch.index_select(nxt, 0, torch.add(a, gp, alpha=3))
+        t += 1
     if compacted:
         final[agents] = gp
     else:

@@ -50,9 +50,10 @@ from torchbc.core.kernels.novelty import (
     sq_norms,
     sqrt_to32,
 )
-from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, table_rollout
+from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, table_rollout
 from torchbc.core.kernels.spirit import spirit
 from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
+from torchbc.core.kernels.tanh import tanh_into, vml_tanh
 from torchbc.core.kernels.world import maze_complexity, world_tables
 
 __all__ = [
@@ -63,6 +64,7 @@ __all__ = [
     "MT_N",
     "dnn_step",
     "dnn_world_step",
+    "dnn_world_steps",
     "enabled",
     "gather_genomes",
     "gemm_block",
@@ -82,6 +84,8 @@ __all__ = [
     "sum64_width",
     "sum_width",
     "table_rollout",
+    "tanh_into",
+    "vml_tanh",
     "why_disabled",
     "world_tables",
 ]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from torchbc.core.kernels.base import _jit, row_sum
+from torchbc.core.kernels.tanh import vms_tanh
 
 
 def _dnn_core_py(
@@ -81,6 +82,27 @@ def _dnn_world_step_py(
 
 
 dnn_world_step = _jit(_dnn_world_step_py)
+
+
+def _dnn_world_steps_py(
+    sense, nxt, gp, agents, rec_s, rec_a, t0, t1, states, acts,
+    off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
+):  # fmt: skip
+    """Steps t0 .. t1 - 1 of `dnn_world_step`, each followed by the hidden activations' tanh
+    (h[:nh] = tanh(pre[:nh]) by torch.tanh's own function, kernels.tanh): one call for a stretch
+    of steps. Only where kernels.vml_tanh() holds."""
+    for t in range(t0, t1):
+        dnn_world_step(
+            sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
+            off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+            radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
+        )  # fmt: skip
+        if nh:
+            vms_tanh(pre, h, nh)
+
+
+dnn_world_steps = _jit(_dnn_world_steps_py)
 
 
 # ---------------------------------------------------------------- table-policy rollout
