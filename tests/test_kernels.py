@@ -8,6 +8,7 @@ mutation all at once) run both ways.
 
 from __future__ import annotations
 
+import os
 from functools import cache
 
 import numpy as np
@@ -690,3 +691,45 @@ def test_stretches_of_steps_equal_single_steps(domain: str, dnn: DNNConfig, monk
     assert int(genomes.hidden.sum()) > 0
     for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
         assert torch.equal(getattr(a, f), getattr(b, f)), f
+
+
+# --------------------------------------------------------------------------- sums over nonzeros, cache stamps
+
+
+@PROPS
+@given(
+    d=st.sampled_from([1, 3, 4, 15, 16, 63, 64, 65, 255, 256, 257, 327, 1024, 1443, 4149, 9001]),
+    density=st.floats(0.0, 1.0),
+    seed=st.integers(0, 2**31),
+)
+def test_sparse_squared_norms_are_torch_sums(d: int, density: float, seed: int) -> None:
+    """kernels.sq_norms sums only the nonzero squares, in torch.sum's order (every level flush at its
+    place): bit for bit `x.to(float64).square().sum(-1)`, and its float64 copy is exact."""
+    rng = np.random.default_rng(seed)
+    x = (rng.standard_normal((7, d)) * np.exp(3 * rng.standard_normal((7, d)))).astype(np.float32)
+    x[rng.random(x.shape) >= density] = 0.0
+    x[0, : d // 2] = -0.0  # signed zeros square to +0 and are skipped
+    wide, norms = np.empty(x.shape, np.float64), np.empty(7, np.float64)
+    kernels.sq_norms(x, wide, norms, kernels.sum64_width())
+    want = torch.from_numpy(x).to(torch.float64)
+    assert np.array_equal(wide, want.numpy())
+    assert np.array_equal(norms, want.square().sum(-1).numpy())
+
+
+def test_cached_kernels_are_stamped_with_the_whole_package(tmp_path) -> None:
+    """A kernel's machine code holds the kernels it calls from other modules, so its cache must go stale
+    when any module of the package changes, not only its own file (numba's stamp)."""
+    from torchbc.core.kernels import base
+
+    if not base._CACHE:
+        pytest.skip("numba's caching is not laid out as known: kernels are not cached")
+    kernels.knn  # noqa: B018 - a kernel defined in another module than base
+    assert kernels.knn._cache._impl.locator.get_source_stamp() == base.package_stamp()
+    for name in os.listdir(base._DIR):
+        if name.endswith(".py"):
+            (tmp_path / name).write_bytes(open(os.path.join(base._DIR, name), "rb").read())
+    stamp = base.package_stamp(str(tmp_path))
+    assert stamp == base.package_stamp()
+    with open(tmp_path / "evolve.py", "ab") as f:
+        f.write(b"\n# an edit\n")
+    assert base.package_stamp(str(tmp_path)) != stamp

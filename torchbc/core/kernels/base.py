@@ -3,6 +3,7 @@ gate every kernel."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 
@@ -22,10 +23,63 @@ _lock = threading.RLock()
 _state: dict[str, object] = {}
 
 
+_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def package_stamp(directory: str = _DIR) -> str:
+    """sha256 over the sources of every module in `directory` (this package): what a cached kernel was
+    compiled from. A kernel calls kernels of other modules, which numba inlines into its machine code,
+    while numba's own stamp covers only the file a function is defined in; so with numba's stamp an edit
+    of one module would leave stale copies of it in the others' caches."""
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(directory)):
+        if name.endswith(".py"):
+            with open(os.path.join(directory, name), "rb") as f:
+                h.update(name.encode() + b"\0" + f.read() + b"\0")
+    return h.hexdigest()
+
+
+def _use_package_stamp() -> bool:
+    """Make numba stamp the caches of this package's kernels with `package_stamp()` (see there): each of
+    numba's file-backed cache locators gets a variant, tried first, for functions defined here. False
+    (kernels then compile in every process, uncached) where numba's caching is not laid out as known."""
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    mixin = getattr(caching, "_SourceFileBackedLocatorMixin", None)
+    if impl is None or mixin is None or not isinstance(getattr(impl, "_locator_classes", None), list):
+        return False
+
+    stamp = package_stamp()
+
+    def variant(base: type) -> type:
+        class PackageStamped(base):  # type: ignore[misc, valid-type]
+            def get_source_stamp(self):
+                return stamp
+
+            @classmethod
+            def from_function(cls, py_func, py_file):
+                if os.path.dirname(os.path.abspath(py_file)) != _DIR:
+                    return None
+                return super().from_function(py_func, py_file)
+
+        PackageStamped.__name__ = PackageStamped.__qualname__ = "TorchbcKernels" + base.__name__
+        return PackageStamped
+
+    classes = impl._locator_classes
+    if not any(c.__name__.startswith("TorchbcKernels") for c in classes):
+        backed = [c for c in classes if isinstance(c, type) and issubclass(c, mixin)]
+        impl._locator_classes = [variant(c) for c in backed] + list(classes)
+    return True
+
+
+_CACHE = numba is not None and _use_package_stamp()
+
+
 def _jit(fn):
     if numba is None:
         return fn
-    return numba.njit(cache=True, nogil=True)(fn)
+    return numba.njit(cache=_CACHE, nogil=True)(fn)
 
 
 def _ceil_log2(x):
@@ -97,13 +151,60 @@ def _cascade_py(x, base, stride, size, lanes, acc, out):
 _cascade = _jit(_cascade_py)
 
 
+def _lane4_py(x, start, stride, size, z):
+    """`_cascade` of `size` single values at x[start + i * stride] when no level is ever flushed
+    (size // 4 < 16 <= its level step): the four partial sums in registers. z: +0 of the
+    accumulation dtype; the levels' zeros are added once (x + 0 + 0 + 0 is x + 0)."""
+    a0 = z
+    a1 = z
+    a2 = z
+    a3 = z
+    for i in range(size // 4):
+        off = start + 4 * i * stride
+        a0 = a0 + x[off]
+        a1 = a1 + x[off + stride]
+        a2 = a2 + x[off + 2 * stride]
+        a3 = a3 + x[off + 3 * stride]
+    a0 = a0 + z
+    a1 = a1 + z
+    a2 = a2 + z
+    a3 = a3 + z
+    for i in range(size // 4 * 4, size):
+        a0 = a0 + x[start + i * stride]
+    return ((a0 + a1) + a2) + a3
+
+
+_lane4 = _jit(_lane4_py)
+SMALL_ITEMS = 64  # below this many items (vectors, or values), `_cascade` never flushes a level
+
+
+def _small_sum_py(x, base, n, width, z):
+    """`_sum_row` of a row with fewer than SMALL_ITEMS items, without scratch: the same additions in
+    the same order (lanes of vectors are independent sums; then the tail, then the lanes)."""
+    if n >= width:
+        total = z
+        for k in range(n // width * width, n):
+            total = total + x[base + k]
+        for ln in range(width):
+            total = total + _lane4(x, base + ln, width, n // width, z)
+        return total
+    return _lane4(x, base, 1, n, z)
+
+
+_small_sum = _jit(_small_sum_py)
+
+
 def _sum_row_py(x, base, n, width, acc, out):
     """torch.sum of x[base : base + n] (a contiguous row), in ATen's order; acc, out: scratch of the
     accumulation dtype ([4, 4, width] and [width + 1]).
 
     Rows of at least `width`: vectors of `width` lanes through `_cascade`, then the scalar
     tail, then the lanes in order (vectorized_inner_sum). Shorter rows: `_cascade` over values.
+    Rows of fewer than SMALL_ITEMS items go through `_small_sum` (no scratch, the same order).
     """
+    if (n // width if n >= width else n) < SMALL_ITEMS:
+        out[width] = 0
+        return _small_sum(x, base, n, width, out[width])
     if n >= width:
         nv = n // width
         _cascade(x, base, width, nv, width, acc, out)
@@ -120,8 +221,90 @@ def _sum_row_py(x, base, n, width, acc, out):
 _sum_row = _jit(_sum_row_py)
 
 
+def _flush_py(acc, i, level_power, lanes):
+    """`_cascade`'s level flush after its i-th group (i a multiple of its level step)."""
+    level_mask = (1 << level_power) - 1
+    for j in range(1, 4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
+                acc[j - 1, k, ln] = 0
+        if (i & (level_mask << (j * level_power))) != 0:
+            break
+
+
+_flush = _jit(_flush_py)
+
+
+def _sparse_sum_row_py(pos, val, count, n, width, acc, out):
+    """`_sum_row` of a row of n values that are +0 except val[:count] at the increasing positions
+    pos[:count], all >= +0 or NaN (squares): adding a +0 to such a sum changes no bit, so only the
+    nonzeros are added, each into the accumulator `_cascade` adds it to, with every level flush done
+    at its place. O(count) instead of O(n)."""
+    if n < width:
+        lanes, items = 1, n
+    else:
+        lanes, items = width, n // width
+    acc[:, :, :lanes] = 0
+    size_ilp = items // 4
+    level_power = max(4, _ceil_log2_j(size_ilp) // 4)
+    level_step = 1 << level_power
+    flushes = 0  # level flushes done; the f-th comes after group f * level_step
+    last = size_ilp // level_step
+    phase_c = False
+    out[width] = 0
+    tail = out[width]
+    for q in range(count):
+        p = pos[q]
+        item = p // lanes
+        if item >= items:  # the scalar tail, summed after the lanes: below
+            continue
+        ln = p - item * lanes
+        g = item // 4
+        if g < size_ilp:
+            while flushes < last and (flushes + 1) * level_step <= g:
+                flushes += 1
+                _flush(acc, flushes * level_step, level_power, lanes)
+            acc[0, item % 4, ln] = acc[0, item % 4, ln] + val[q]
+        else:  # a leftover item: after every flush and the levels' sum
+            if not phase_c:
+                while flushes < last:
+                    flushes += 1
+                    _flush(acc, flushes * level_step, level_power, lanes)
+                for j in range(1, 4):
+                    for k in range(4):
+                        for c in range(lanes):
+                            acc[0, k, c] = acc[0, k, c] + acc[j, k, c]
+                phase_c = True
+            acc[0, 0, ln] = acc[0, 0, ln] + val[q]
+    if not phase_c:
+        while flushes < last:
+            flushes += 1
+            _flush(acc, flushes * level_step, level_power, lanes)
+        for j in range(1, 4):
+            for k in range(4):
+                for c in range(lanes):
+                    acc[0, k, c] = acc[0, k, c] + acc[j, k, c]
+    for k in range(1, 4):
+        for c in range(lanes):
+            acc[0, 0, c] = acc[0, 0, c] + acc[0, k, c]
+    if n < width:
+        return acc[0, 0, 0]
+    for q in range(count):
+        if pos[q] >= items * width:
+            tail = tail + val[q]
+    for c in range(width):
+        tail = tail + acc[0, 0, c]
+    return tail
+
+
+_sparse_sum_row = _jit(_sparse_sum_row_py)
+
+
 def _row_sum_py(x, base, m, width):
     """torch.sum of the float32 values x[base : base + m] (float32 accumulation, as torch's)."""
+    if (m // width if m >= width else m) < SMALL_ITEMS:
+        return _small_sum(x, base, m, width, np.float32(0.0))
     return _sum_row(x, base, m, width, np.empty((4, 4, width), np.float32), np.empty(width + 1, np.float32))
 
 
@@ -151,6 +334,22 @@ def _check_sums(width: int, dtype: torch.dtype, lengths: "tuple[int, ...]", seed
             got = np.empty(n, np_dtype)
             row_sums(x, width, got)
             if not (np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))):
+                return False
+            if dtype == torch.float64 and not _check_sparse(x, width, rng):
+                return False
+    return True
+
+
+def _check_sparse(x: np.ndarray, width: int, rng: np.random.Generator) -> bool:
+    """Whether _sparse_sum_row gives torch.sum of the squares of x's rows, at several densities."""
+    acc, tmp = np.empty((4, 4, width), np.float64), np.empty(width + 1, np.float64)
+    for density in (0.02, 0.3, 1.0):
+        sq = np.square(np.where(rng.random(x.shape) < density, x, 0.0))
+        want = torch.from_numpy(sq).sum(1).numpy()
+        for i in range(sq.shape[0]):
+            pos = np.flatnonzero(sq[i])
+            val = np.ascontiguousarray(sq[i, pos])
+            if _sparse_sum_row(pos, val, pos.size, sq.shape[1], width, acc, tmp) != want[i]:
                 return False
     return True
 

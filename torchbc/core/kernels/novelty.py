@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchbc.core.kernels.base import _jit, _lock, _state, _sum_row, numba, row_sum, sum64_width
+from torchbc.core.kernels.base import _jit, _lock, _sparse_sum_row, _state, numba, row_sum, sum64_width
 
 
 def _knn_py(d, d_arc, sizes, kk, width, out):
@@ -57,18 +57,25 @@ knn = _jit(_knn_py)
 def _sq_norms_py(x, wide, norms, width):
     """wide = float64(x) and norms = wide.square().sum(-1) for rows of x (float32 [N, D]), as torch computes them.
 
-    A float32 value squared is exact in float64, so only the sum's order matters (_sum_row).
+    A float32 value squared is exact in float64, so only the sum's order matters: torch.sum's
+    (_sum_row), over the nonzero squares only (_sparse_sum_row: the features are mostly zeros).
     """
     n, d = x.shape
     acc = np.empty((4, 4, width), np.float64)
     tmp = np.empty(width + 1, np.float64)
+    pos = np.empty(d, np.int64)
     sq = np.empty(d, np.float64)
     for i in range(n):
         for j in range(d):
-            v = np.float64(x[i, j])
-            wide[i, j] = v
-            sq[j] = v * v
-        norms[i] = _sum_row(sq, 0, d, width, acc, tmp)
+            wide[i, j] = np.float64(x[i, j])
+        c = 0
+        for j in range(d):
+            v = wide[i, j]
+            if v != 0.0 or v != v:
+                pos[c] = j
+                sq[c] = v * v
+                c += 1
+        norms[i] = _sparse_sum_row(pos, sq, c, d, width, acc, tmp)
 
 
 sq_norms = _jit(_sq_norms_py)
@@ -97,13 +104,14 @@ def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
     cap = idx.shape[0]
     acc4 = np.empty((4, 4, width), np.float64)
     tmp = np.empty(width + 1, np.float64)
-    sq = np.zeros(d, np.float64)
+    pos = np.empty(d, np.int64)
+    sq = np.empty(d, np.float64)
     nnz = 0
     for i in range(n):
         ptr[i] = nnz
+        c = 0
         for k in range(d):
             v = np.float64(x[i, k])
-            sq[k] = v * v
             if v != 0.0:
                 if not np.isfinite(v):
                     return 1
@@ -112,8 +120,11 @@ def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
                 idx[nnz] = k
                 val[nnz] = v
                 nnz += 1
+                pos[c] = k
+                sq[c] = v * v
+                c += 1
         if want_norms:
-            norms[i] = _sum_row(sq, 0, d, width, acc4, tmp)
+            norms[i] = _sparse_sum_row(pos, sq, c, d, width, acc4, tmp)
     ptr[n] = nnz
     return 0
 
