@@ -76,10 +76,12 @@ def _use_package_stamp() -> bool:
 _CACHE = numba is not None and _use_package_stamp()
 
 
-def _jit(fn):
+def _jit(fn, inline: bool = False):
+    """fn compiled (cached, releasing the GIL); with `inline`, compiled into each kernel that calls it
+    (for small helpers called in inner loops, where a call costs more than the work)."""
     if numba is None:
         return fn
-    return numba.njit(cache=_CACHE, nogil=True)(fn)
+    return numba.njit(cache=_CACHE, nogil=True, inline="always" if inline else "never")(fn)
 
 
 def _ceil_log2(x):
@@ -174,7 +176,7 @@ def _lane4_py(x, start, stride, size, z):
     return ((a0 + a1) + a2) + a3
 
 
-_lane4 = _jit(_lane4_py)
+_lane4 = _jit(_lane4_py, inline=True)
 SMALL_ITEMS = 64  # below this many items (vectors, or values), `_cascade` never flushes a level
 
 
@@ -191,7 +193,7 @@ def _small_sum_py(x, base, n, width, z):
     return _lane4(x, base, 1, n, z)
 
 
-_small_sum = _jit(_small_sum_py)
+_small_sum = _jit(_small_sum_py, inline=True)
 
 
 def _sum_row_py(x, base, n, width, acc, out):
@@ -308,7 +310,7 @@ def _row_sum_py(x, base, m, width):
     return _sum_row(x, base, m, width, np.empty((4, 4, width), np.float32), np.empty(width + 1, np.float32))
 
 
-row_sum = _jit(_row_sum_py)
+row_sum = _jit(_row_sum_py, inline=True)
 
 
 def _row_sums_py(x, width, out):
