@@ -733,3 +733,22 @@ def test_cached_kernels_are_stamped_with_the_whole_package(tmp_path) -> None:
     with open(tmp_path / "evolve.py", "ab") as f:
         f.write(b"\n# an edit\n")
     assert base.package_stamp(str(tmp_path)) != stamp
+
+
+def test_reused_float64_scratch_never_leaks_between_calls() -> None:
+    """The dense path's float64 copies live in reused scratch: results of earlier calls stay as they were,
+    and equal the eager product's, whatever shapes come between (growing, shrinking, self and other)."""
+    g = torch.Generator().manual_seed(3)
+
+    def feats(r: int, n: int, d: int) -> torch.Tensor:
+        x = torch.rand(r, n, d, generator=g)
+        return torch.where(torch.rand(r, n, d, generator=g) < 0.2, x, torch.zeros(()))
+
+    pairs = [(feats(2, 30, 300), feats(2, 9, 300)), (feats(3, 70, 500), None), (feats(1, 5, 40), feats(1, 6, 40))]
+    got = [pairwise_euclidean(a, a if b is None else b) for a, b in pairs]
+    for (a, b), d in zip(pairs, got):
+        b = a if b is None else b
+        ah, bh = a.double(), b.double()
+        c = ah.square().sum(-1)[:, :, None] + bh.square().sum(-1)[:, None, :]
+        want = torch.baddbmm(c, ah, bh.transpose(1, 2), alpha=-2.0).clamp_min_(0.0).sqrt_().float()
+        assert torch.equal(d, want)

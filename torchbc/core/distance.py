@@ -38,6 +38,23 @@ _prepared = threading.local()  # .entry: (key of a tensor view, its float64 valu
 # nonzeros for the second call. `.entry`: (a weak reference to it, as a freed tensor's memory is reused at
 # once; its version; its rows).
 _sparse_cache = threading.local()
+# The float64 copies of the dense path, reused from call to call: a copy of a forest population (3,200 ×
+# 1,443 doubles, 37 MB) is above glibc's largest mmap threshold, so a fresh one is new memory from the
+# system each time and its first touch (page faults) costs more than the copy (measured: 16 vs 7.6 ms).
+# `.slots`: name -> flat float64 tensor.
+_scratch = threading.local()
+
+
+def _scratch_of(name: str, shape: "tuple[int, ...]") -> torch.Tensor:
+    """A float64 CPU tensor of `shape` from this thread's reusable slot `name` (its contents left over)."""
+    slots = getattr(_scratch, "slots", None)
+    if slots is None:
+        slots = _scratch.slots = {}
+    need = int(np.prod(shape))
+    buf = slots.get(name)
+    if buf is None or buf.numel() < need:
+        buf = slots[name] = torch.empty(max(need, 1), dtype=torch.float64)
+    return buf[:need].view(shape)
 
 
 def _view_key(t: torch.Tensor) -> tuple:
@@ -88,13 +105,13 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         out = _sparse_euclidean(a, b, entry)
         if out is not None:
             return out
-    ah, aa = _wide(a, dtype, fast)
+    ah, aa = _wide(a, dtype, fast, "a")  # ah, bh: valid until the next call (scratch)
     if b is a:  # a population against itself (novelty's first call): the same values, computed once
         bh, bb = ah, aa
     elif dtype == torch.float64 and entry is not None and entry[0] == _view_key(b):
         bh, bb = entry[1], entry[2]  # the novelty archive's kept float64 rows and norms
     else:
-        bh, bb = _wide(b, dtype, fast)
+        bh, bb = _wide(b, dtype, fast, "b")
     d2 = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
     if fast:
         out = torch.empty(d2.shape, dtype=torch.float32)
@@ -160,9 +177,10 @@ def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -
     return out
 
 
-def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str = "") -> tuple[torch.Tensor, torch.Tensor]:
     """(x in `dtype`, its squared row norms `.square().sum(-1)`); with `fast` (float64 on the CPU) in one
-    compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order)."""
+    compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order), the float64
+    copy in this thread's scratch slot `slot` if one is named (valid until the next use of that slot)."""
     rows = x.shape[0] * x.shape[1]
     if (
         not fast
@@ -173,7 +191,7 @@ def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool) -> tuple[torch.Tensor
     ):
         xh = x.to(dtype)
         return xh, xh.square().sum(-1)
-    xh = torch.empty(x.shape, dtype=torch.float64)
+    xh = _scratch_of(slot, tuple(x.shape)) if slot else torch.empty(x.shape, dtype=torch.float64)
     sq = torch.empty(x.shape[:2], dtype=torch.float64)
     flat = x.reshape(-1, x.shape[2])
     kernels.sq_norms(
