@@ -239,34 +239,37 @@ def _world_tables_py(g, xmin, ymin, gx, gy, compass, base, wall, tree, sense, st
     seen[state] is set for every state sensed at a free cell (World.state_sets).
     """
     h, w = g.shape
-    hv = ((0, 1), (1, 0), (0, -1), (-1, 0))  # sensors.HEADING_VECTORS
+    hvx = np.array([0, 1, 0, -1], np.int64)  # sensors.HEADING_VECTORS
+    hvy = np.array([1, 0, -1, 0], np.int64)
+    # The range sensors' cells, as indices into a cell's 3 × 3 neighbourhood (dx + 1) + 3 (dy + 1), per
+    # heading: left, front-left, front, front-right, right, back (lx, ly = -dy, dx).
+    at = np.empty((4, 6), np.int64)
+    for hd in range(4):
+        dx, dy = hvx[hd], hvy[hd]
+        lx, ly = -dy, dx
+        ox = (lx, dx + lx, dx, dx - lx, -lx, -dx)
+        oy = (ly, dy + ly, dy, dy - ly, -ly, -dy)
+        for i in range(6):
+            at[hd, i] = (ox[i] + 1) + 3 * (oy[i] + 1)
+    wall_of = np.zeros(9, np.int64)  # this cell's neighbourhood: 1 where a wall, 2 where a tree
     gcx, gcy = gx - xmin, gy - ymin
     for y in range(h):
         for x in range(w):
             cell = y * w + x
             vx, vy = gx - (xmin + x), gy - (ymin + y)
+            for oy_ in range(3):
+                for ox_ in range(3):
+                    nx, ny = x + ox_ - 1, y + oy_ - 1
+                    nb = g[ny, nx] if 0 <= nx < w and 0 <= ny < h else 0
+                    wall_of[ox_ + 3 * oy_] = (1 if nb == wall else 0) | (2 if nb == tree else 0)
             for hd in range(4):
-                dx, dy = hv[hd]
-                lx, ly = -dy, dx
+                dx, dy = hvx[hd], hvy[hd]
                 state = 0
                 for i in range(6):
-                    if i == 0:
-                        ox, oy = lx, ly
-                    elif i == 1:
-                        ox, oy = dx + lx, dy + ly
-                    elif i == 2:
-                        ox, oy = dx, dy
-                    elif i == 3:
-                        ox, oy = dx - lx, dy - ly
-                    elif i == 4:
-                        ox, oy = -lx, -ly
-                    else:
-                        ox, oy = -dx, -dy
-                    nx, ny = x + ox, y + oy
-                    nb = g[ny, nx] if 0 <= nx < w and 0 <= ny < h else 0
-                    if nb == wall:
+                    k = wall_of[at[hd, i]]
+                    if k & 1:
                         state |= 1 << i  # WALL_BIT0 = 0
-                    if nb == tree:
+                    if k & 2:
                         state |= 1 << (10 + i)  # TREE_BIT0 = 10
                 fx, fy = (0, 1) if compass else (dx, dy)
                 f = vx * fx + vy * fy
