@@ -4,9 +4,12 @@ A search's time goes to a few loops of small tensor ops (the DNN step: ~17 ops p
 simulator step, each over a few thousand values), so most of it is per-op cost and
 memory traffic. A kernel does such a loop in one pass. Each one computes the same
 IEEE float32 operations, in the same order, as the eager code it replaces, and
-leaves to torch what it cannot reproduce (the DNN step still calls `torch.tanh`:
-ATen's vectorized tanh is not libm's), so search results do not depend on whether
-kernels are used (`tests/test_policy.py`, `tests/test_kernels.py` run both).
+calls torch's own function where it cannot reproduce one: a float32 `torch.tanh` is
+MKL's vmsTanh (neither libm's nor Sleef's; its floats change with MKL_CBWR), which the
+rollout kernel calls inside libtorch (`tanh`: found and checked against torch.tanh once
+per process, else the step-by-step path with torch.tanh runs). So search results do
+not depend on whether kernels are used (`tests/test_policy.py`, `tests/test_kernels.py`
+run both).
 
 Sums of three or more terms are the one place where order matters. `row_sum`
 reproduces `torch.sum` over the rows of a contiguous float32 [n, m] tensor (m up to
@@ -23,8 +26,10 @@ and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager cod
 (the same results, slower). numba compiles each kernel on first use (a few seconds,
 cached on disk next to this file when the folder is writable).
 
-The kernels live in submodules by what they compute (base: the summation model and the
-checks; rollout, spirit, evolve, novelty, streams, world); this package names them all.
+The kernels live in submodules by what they compute (base: the summation model, the
+checks and the cache stamp; rollout, tanh, spirit, evolve, novelty, streams, world); this
+package names them all. A kernel's cache is stamped with the sources of the whole package
+(`base.package_stamp`), as kernels are compiled together with the kernels they call.
 """
 
 from __future__ import annotations

@@ -259,7 +259,10 @@ def gemm_block(d: int) -> int:
             kc = 0
             if numba is not None and d > 0:
                 half = -(-d // 2)
-                tried = dict.fromkeys((256, -(-half // 8) * 8, half // 8 * 8, 128, d))  # in order, no repeats
+                # Two balanced blocks, rounded up to 4 (measured: 300 -> 152, 327 -> 164, 329 -> 164,
+                # 340 -> 172, 500 -> 252), then the roundings to 8 of earlier measurements: in order,
+                # no repeats; each is checked against baddbmm before it is used.
+                tried = dict.fromkeys((256, -(-(d // 2) // 4) * 4, -(-half // 8) * 8, half // 8 * 8, 128, d))
                 try:
                     kc = next((c for c in tried if c > 0 and _gemm_check(d, c, 2468 + d)), 0)
                 except Exception as e:  # pragma: no cover - a numba that cannot compile here
