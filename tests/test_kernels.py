@@ -536,7 +536,9 @@ torch.set_num_threads(1)
 from torchbc.core import distance, kernels
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
-blocks = {d: kernels.gemm_block(d) for d in (318, 4149, 300, 100)}
+# 318 / 4149 / 300 / 100: widths of the first measurements; 327 ... 1443: the SPIRIT widths of the
+# domains (complex, complex_open, simple_open, simple, simple_open_forest, complex_open_forest)
+blocks = {d: kernels.gemm_block(d) for d in (318, 4149, 300, 100, 327, 342, 348, 354, 1413, 1443)}
 print("blocks", blocks)
 if 0 in blocks.values():
     print("UNREPRODUCED")
@@ -544,7 +546,8 @@ if 0 in blocks.values():
 sparse = distance._sparse_euclidean
 dense = lambda *a: None
 rng = np.random.default_rng(7)
-cases = ((4149, 100, 300, 0.03), (318, 100, 100, 0.1), (318, 8, 4, 0.05), (4149, 7, 40, 0.01), (1000, 30, 3, 0.02))
+cases = ((4149, 100, 300, 0.03), (318, 100, 100, 0.1), (318, 8, 4, 0.05), (4149, 7, 40, 0.01), (1000, 30, 3, 0.02),
+         (327, 100, 100, 0.1), (354, 100, 60, 0.05), (342, 9, 5, 0.1), (318, 17, 8, 0.1), (1443, 13, 9, 0.1))
 for d, n, m, dens in cases:
     shape = (3, n + m + 5, d)
     x = torch.from_numpy((rng.standard_normal(shape) * (rng.random(shape) < dens)).astype(np.float32))

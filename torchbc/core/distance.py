@@ -150,6 +150,7 @@ def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -
         or (b.stride(2) != 1 or b.stride(1) != d)  # rows of a contiguous [R, cap, D] store (the archive's) or a itself
         or n < kernels.GEMM_MIN_ROWS
         or m < kernels.GEMM_MIN_COLS
+        or (b is a and n % 2)  # a·aᵀ of an odd row count: MKL sums the last diagonal entry otherwise (measured)
     ):
         return None
     kc = kernels.gemm_block(d)
