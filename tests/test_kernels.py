@@ -558,6 +558,17 @@ for d, n, m, dens in cases:
         distance._sparse_euclidean = sparse
         got = distance.pairwise_euclidean(a, b)
         assert torch.equal(got.view(torch.int32), want.view(torch.int32)), (d, n, m)
+for d, n, m in ((1443, 100, 60), (327, 64, 30)):  # many repeated rows on both sides (identical behaviours)
+    base = torch.from_numpy((rng.standard_normal((2, 12, d)) * (rng.random((2, 12, d)) < 0.05)).astype(np.float32))
+    pick = torch.from_numpy(rng.integers(0, 12, n + m))
+    x = base[:, pick].contiguous()
+    a, b = x[:, :n].contiguous(), x[:, n:].contiguous()
+    for other in (a, b):
+        distance._sparse_euclidean = dense
+        want = distance.pairwise_euclidean(a, other)
+        distance._sparse_euclidean = sparse
+        got = distance.pairwise_euclidean(a, other)
+        assert torch.equal(got.view(torch.int32), want.view(torch.int32)), ("repeated", d, n, m)
 for step in range(6):  # fresh tensors of one shape, each freed before the next (its memory is reused)
     x = torch.rand(2, 50, 4149, generator=torch.Generator().manual_seed(step))
     x = x * (x < 0.02)  # torch's allocator hands the same memory to consecutive tensors of one size

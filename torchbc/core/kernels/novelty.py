@@ -132,6 +132,38 @@ def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
 sparse_rows = _jit(_sparse_rows_py)
 
 
+def _same_rows_py(ptr, idx, val, first, count, rep, key):
+    """rep[i] = the first of rows first .. first + count - 1 (CSR, local index) with row i's exact contents.
+
+    Identical behaviours are common (agents that spin in place, or push into one wall): ~40 % of a
+    population's rows repeat an earlier row (measured on complex and complex_open_forest searches).
+    """
+    for i in range(count):
+        s, e = ptr[first + i], ptr[first + i + 1]
+        h = e - s
+        for t in range(s, e):
+            h = h * 1000003 + idx[t]
+        key[i] = h
+        rep[i] = i
+        for j in range(i):
+            if rep[j] != j or key[j] != h:
+                continue
+            s2, e2 = ptr[first + j], ptr[first + j + 1]
+            if e2 - s2 != e - s:
+                continue
+            same = True
+            for q in range(e - s):
+                if idx[s + q] != idx[s2 + q] or val[s + q] != val[s2 + q]:
+                    same = False
+                    break
+            if same:
+                rep[i] = j
+                break
+
+
+_same_rows = _jit(_same_rows_py)
+
+
 def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, kc, out):
     """out[r, i, j] = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64ᵀ, alpha=-2) for features given as
     CSR rows (sparse_rows; run r's rows r·n ... of a, r·m ... of b) with squared norms aa [R·n], bb [R·m], as
@@ -141,7 +173,9 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
     Only products of two nonzero features are formed: a float32 product is exact in float64 and adding a
     zero product (or a block of them) leaves a sum unchanged, so skipping them changes no bit. Each row of
     a meets, feature by feature, the rows of b nonzero there (b's columns, built per run in row order), so
-    the work is the number of common nonzero features.
+    the work is the number of common nonzero features. Rows repeated within a run (_same_rows) are
+    computed once and copied: an output depends only on its two rows' contents (their norms follow from
+    them) and the fixed order of operations, so a copy has the same bits.
     """
     n_runs = out.shape[0]
     most = 1
@@ -154,16 +188,23 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
     acc = np.zeros(m, np.float64)
     touched = np.zeros(m, np.bool_)
     hit = np.empty(m, np.int32)
+    rep_a, rep_b = np.empty(n, np.int64), np.empty(m, np.int64)
+    key = np.empty(max(n, m), np.int64)
     for r in range(n_runs):
-        lo, hi_b = b_ptr[r * m], b_ptr[(r + 1) * m]
+        _same_rows(a_ptr, a_idx, a_val, r * n, n, rep_a, key)
+        _same_rows(b_ptr, b_idx, b_val, r * m, m, rep_b, key)
         for k in range(d + 1):
             col_start[k] = 0
-        for t in range(lo, hi_b):
-            col_start[b_idx[t] + 1] += 1
+        for j in range(m):
+            if rep_b[j] == j:
+                for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
+                    col_start[b_idx[t] + 1] += 1
         for k in range(d):
             col_start[k + 1] += col_start[k]
             col_pos[k] = col_start[k]
-        for j in range(m):  # each column lists its rows in ascending order
+        for j in range(m):  # each column lists its (distinct) rows in ascending order
+            if rep_b[j] != j:
+                continue
             for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
                 k = b_idx[t]
                 p = col_pos[k]
@@ -171,6 +212,8 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                 col_vals[p] = b_val[t]
                 col_pos[k] = p + 1
         for i in range(n):
+            if rep_a[i] != i:
+                continue
             ai = aa[r * n + i]
             for j in range(m):
                 out[r, i, j] = ai + bb[r * m + j]
@@ -195,6 +238,13 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                     out[r, i, j] = out[r, i, j] + (-2.0) * acc[j]
                     acc[j] = 0.0
                     touched[j] = False
+            for j in range(m):
+                if rep_b[j] != j:
+                    out[r, i, j] = out[r, i, rep_b[j]]
+        for i in range(n):
+            if rep_a[i] != i:
+                for j in range(m):
+                    out[r, i, j] = out[r, rep_a[i], j]
 
 
 sparse_sq_dists = _jit(_sparse_sq_dists_py)
