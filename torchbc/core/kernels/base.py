@@ -50,7 +50,10 @@ def _use_package_stamp() -> bool:
     if impl is None or mixin is None or not isinstance(getattr(impl, "_locator_classes", None), list):
         return False
 
-    stamp = package_stamp()
+    try:
+        stamp = package_stamp()
+    except OSError:  # sources not readable as files (e.g. a zip import): compile in each process
+        return False
 
     def variant(base: type) -> type:
         class PackageStamped(base):  # type: ignore[misc, valid-type]
