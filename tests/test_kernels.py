@@ -737,8 +737,11 @@ def test_cached_kernels_are_stamped_with_the_whole_package(tmp_path) -> None:
 
     if not base._CACHE:
         pytest.skip("numba's caching is not laid out as known: kernels are not cached")
-    kernels.knn  # noqa: B018 - a kernel defined in another module than base
-    assert kernels.knn._cache._impl.locator.get_source_stamp() == base.package_stamp()
+    locator = getattr(getattr(getattr(kernels.knn, "_cache", None), "_impl", None), "locator", None)
+    if locator is None:
+        pytest.skip("numba's dispatcher does not expose its cache locator here")
+    assert type(locator).__name__.startswith("TorchbcKernels")  # a kernel defined in another module than base
+    assert locator.get_source_stamp() == base.package_stamp()
     for name in os.listdir(base._DIR):
         if name.endswith(".py"):
             (tmp_path / name).write_bytes(open(os.path.join(base._DIR, name), "rb").read())
