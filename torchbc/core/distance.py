@@ -178,10 +178,10 @@ def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -
     return out
 
 
-def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str = "") -> tuple[torch.Tensor, torch.Tensor]:
+def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(x in `dtype`, its squared row norms `.square().sum(-1)`); with `fast` (float64 on the CPU) in one
     compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order), the float64
-    copy in this thread's scratch slot `slot` if one is named (valid until the next use of that slot)."""
+    copy in this thread's scratch slot `slot` (valid until the next use of that slot)."""
     rows = x.shape[0] * x.shape[1]
     if (
         not fast
@@ -192,7 +192,7 @@ def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str = "") -> tu
     ):
         xh = x.to(dtype)
         return xh, xh.square().sum(-1)
-    xh = _scratch_of(slot, tuple(x.shape)) if slot else torch.empty(x.shape, dtype=torch.float64)
+    xh = _scratch_of(slot, tuple(x.shape))
     sq = torch.empty(x.shape[:2], dtype=torch.float64)
     flat = x.reshape(-1, x.shape[2])
     kernels.sq_norms(

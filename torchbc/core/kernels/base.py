@@ -110,6 +110,32 @@ def _add_group_py(x, start, stride, lanes, acc):
 _add_group = _jit(_add_group_py)
 
 
+def _flush_py(acc, i, level_power, lanes):
+    """`_cascade`'s level flush after its i-th group (i a multiple of its level step)."""
+    level_mask = (1 << level_power) - 1
+    for j in range(1, 4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
+                acc[j - 1, k, ln] = 0
+        if (i & (level_mask << (j * level_power))) != 0:
+            break
+
+
+_flush = _jit(_flush_py)
+
+
+def _join_levels_py(acc, lanes):
+    """`_cascade`'s last step before the leftover items: each partial sum's levels added into its first."""
+    for j in range(1, 4):
+        for k in range(4):
+            for ln in range(lanes):
+                acc[0, k, ln] = acc[0, k, ln] + acc[j, k, ln]
+
+
+_join_levels = _jit(_join_levels_py)
+
+
 def _cascade_py(x, base, stride, size, lanes, acc, out):
     """ATen's `row_sum` (SumKernel.cpp) of `size` items of `lanes` values at x[base + i * stride], into out[:lanes].
 
@@ -122,26 +148,16 @@ def _cascade_py(x, base, stride, size, lanes, acc, out):
     size_ilp = size // 4
     level_power = max(4, _ceil_log2_j(size_ilp) // 4)
     level_step = 1 << level_power
-    level_mask = level_step - 1
     i = 0
     while i + level_step <= size_ilp:
         for _ in range(level_step):
             _add_group(x, base + i * 4 * stride, stride, lanes, acc)
             i += 1
-        for j in range(1, 4):
-            for k in range(4):
-                for ln in range(lanes):
-                    acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
-                    acc[j - 1, k, ln] = 0
-            if (i & (level_mask << (j * level_power))) != 0:
-                break
+        _flush(acc, i, level_power, lanes)
     while i < size_ilp:
         _add_group(x, base + i * 4 * stride, stride, lanes, acc)
         i += 1
-    for j in range(1, 4):
-        for k in range(4):
-            for ln in range(lanes):
-                acc[0, k, ln] = acc[0, k, ln] + acc[j, k, ln]
+    _join_levels(acc, lanes)
     for i in range(size_ilp * 4, size):
         off = base + i * stride
         for ln in range(lanes):
@@ -183,6 +199,14 @@ _lane4 = _jit(_lane4_py, inline=True)
 SMALL_ITEMS = 64  # below this many items (vectors, or values), `_cascade` never flushes a level
 
 
+def _is_small_py(n, width):
+    """Whether a row of n values has fewer than SMALL_ITEMS items (vectors of `width`, or values)."""
+    return (n // width if n >= width else n) < SMALL_ITEMS
+
+
+_is_small = _jit(_is_small_py, inline=True)
+
+
 def _small_sum_py(x, base, n, width, z):
     """`_sum_row` of a row with fewer than SMALL_ITEMS items, without scratch: the same additions in
     the same order (lanes of vectors are independent sums; then the tail, then the lanes)."""
@@ -207,7 +231,7 @@ def _sum_row_py(x, base, n, width, acc, out):
     tail, then the lanes in order (vectorized_inner_sum). Shorter rows: `_cascade` over values.
     Rows of fewer than SMALL_ITEMS items go through `_small_sum` (no scratch, the same order).
     """
-    if (n // width if n >= width else n) < SMALL_ITEMS:
+    if _is_small(n, width):
         out[width] = 0
         return _small_sum(x, base, n, width, out[width])
     if n >= width:
@@ -226,21 +250,6 @@ def _sum_row_py(x, base, n, width, acc, out):
 _sum_row = _jit(_sum_row_py)
 
 
-def _flush_py(acc, i, level_power, lanes):
-    """`_cascade`'s level flush after its i-th group (i a multiple of its level step)."""
-    level_mask = (1 << level_power) - 1
-    for j in range(1, 4):
-        for k in range(4):
-            for ln in range(lanes):
-                acc[j, k, ln] = acc[j, k, ln] + acc[j - 1, k, ln]
-                acc[j - 1, k, ln] = 0
-        if (i & (level_mask << (j * level_power))) != 0:
-            break
-
-
-_flush = _jit(_flush_py)
-
-
 def _sparse_sum_row_py(pos, val, count, n, width, acc, out):
     """`_sum_row` of a row of n values that are +0 except val[:count] at the increasing positions
     pos[:count], all >= +0 or NaN (squares): adding a +0 to such a sum changes no bit, so only the
@@ -256,7 +265,7 @@ def _sparse_sum_row_py(pos, val, count, n, width, acc, out):
     level_step = 1 << level_power
     flushes = 0  # level flushes done; the f-th comes after group f * level_step
     last = size_ilp // level_step
-    phase_c = False
+    joined = False
     out[width] = 0
     tail = out[width]
     for q in range(count):
@@ -270,26 +279,19 @@ def _sparse_sum_row_py(pos, val, count, n, width, acc, out):
             while flushes < last and (flushes + 1) * level_step <= g:
                 flushes += 1
                 _flush(acc, flushes * level_step, level_power, lanes)
-            acc[0, item % 4, ln] = acc[0, item % 4, ln] + val[q]
-        else:  # a leftover item: after every flush and the levels' sum
-            if not phase_c:
-                while flushes < last:
-                    flushes += 1
-                    _flush(acc, flushes * level_step, level_power, lanes)
-                for j in range(1, 4):
-                    for k in range(4):
-                        for c in range(lanes):
-                            acc[0, k, c] = acc[0, k, c] + acc[j, k, c]
-                phase_c = True
-            acc[0, 0, ln] = acc[0, 0, ln] + val[q]
-    if not phase_c:
+        elif not joined:  # the first leftover item: after every flush and the levels' sum
+            while flushes < last:
+                flushes += 1
+                _flush(acc, flushes * level_step, level_power, lanes)
+            _join_levels(acc, lanes)
+            joined = True
+        k = item % 4 if g < size_ilp else 0
+        acc[0, k, ln] = acc[0, k, ln] + val[q]
+    if not joined:
         while flushes < last:
             flushes += 1
             _flush(acc, flushes * level_step, level_power, lanes)
-        for j in range(1, 4):
-            for k in range(4):
-                for c in range(lanes):
-                    acc[0, k, c] = acc[0, k, c] + acc[j, k, c]
+        _join_levels(acc, lanes)
     for k in range(1, 4):
         for c in range(lanes):
             acc[0, 0, c] = acc[0, 0, c] + acc[0, k, c]
@@ -308,7 +310,7 @@ _sparse_sum_row = _jit(_sparse_sum_row_py)
 
 def _row_sum_py(x, base, m, width):
     """torch.sum of the float32 values x[base : base + m] (float32 accumulation, as torch's)."""
-    if (m // width if m >= width else m) < SMALL_ITEMS:
+    if _is_small(m, width):
         return _small_sum(x, base, m, width, np.float32(0.0))
     return _sum_row(x, base, m, width, np.empty((4, 4, width), np.float32), np.empty(width + 1, np.float32))
 
