@@ -151,3 +151,34 @@ def test_every_registry_names_the_known_entries_on_a_typo() -> None:
         with pytest.raises(UsageError) as e:
             call()
         assert all(name in str(e.value) for name in known), str(e.value)
+
+
+def test_a_learner_registered_by_reference_is_imported_when_first_used() -> None:
+    entry = register_learner(f"{__name__}:SuccessVisits", name="visits_ref", method="ns_visits_ref")
+    try:
+        assert "cls" not in entry.__dict__  # nothing resolved at registration
+        assert entry.cls is SuccessVisits and entry.settings == ("bonus",)
+        assert make_learner("visits_ref", bonus=2.0).bonus == 2.0
+        assert entry.settings_class().bonus == 3.0  # the constructor's default
+    finally:
+        LEARNERS.pop("visits_ref")
+    for bad in ("no_colon", "mod:", ":Cls", "a:b:c"):
+        with pytest.raises(UsageError, match="package.module:ClassName"):
+            register_learner(bad, name="bad_ref", method="ns_bad_ref")
+    assert "bad_ref" not in LEARNERS
+
+
+def test_a_cli_that_fits_no_learner_imports_neither_scikit_learn_nor_scipy_stats() -> None:
+    """evaluate.py without --bcs needs only the learners' names (≈ 1.5 s of start-up otherwise, measured)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torchbc.cli.evaluate, torchbc.cli.train, torchbc.learners as L\n"
+        "from torchbc.cli.common import versions\n"
+        "v = versions()\n"
+        "print(sorted(m for m in ('sklearn', 'scipy.stats') if m in sys.modules), sorted(L.LEARNERS))\n"
+        "print(L.I2S.__module__, v['scikit-learn'] != '')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out == ["[] ['autoencoder', 'i2s', 'xs']", "torchbc.learners.weights True"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import binomtest
 
 from torchbc.errors import UsageError
 
@@ -65,6 +64,8 @@ def mcnemar(a: np.ndarray, b: np.ndarray) -> dict:
     if a.shape != b.shape or a.size == 0:
         raise UsageError(f"paired test needs two equal-length, non-empty solved vectors, got {a.shape} and {b.shape}")
     only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
+    from scipy.stats import binomtest  # here: scipy.stats is ≈ 0.6 s of a CLI's start-up (measured)
+
     p = 1.0 if only_a + only_b == 0 else float(binomtest(only_a, only_a + only_b, 0.5).pvalue)
     d = a.astype(float) - b.astype(float)
     se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else float("nan")

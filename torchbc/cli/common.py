@@ -169,7 +169,9 @@ def _lock(path: str) -> None:
 
 
 def versions() -> dict:
-    import sklearn
+    """The versions a result was made with (summary.json's "versions"). scikit-learn's is read from its
+    installed metadata: importing it only for its version would cost a run that never fits a learner ≈ 1 s."""
+    from importlib.metadata import version
 
     from torchbc import __version__
 
@@ -178,7 +180,7 @@ def versions() -> dict:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": np.__version__,
-        "scikit-learn": sklearn.__version__,
+        "scikit-learn": version("scikit-learn"),
         "platform": platform.platform(),
     }
 

@@ -15,14 +15,36 @@ names them for train.py, evaluate.py and configs.
 
 from __future__ import annotations
 
-from torchbc.learners.autoencoder import EncoderBC, SpiritAutoencoder
+import importlib
+from typing import Any
+
 from torchbc.learners.registry import LEARNERS, LearnerEntry, get_learner, learner_name, make_learner, register_learner
 from torchbc.learners.store import load_learner, save_learner
-from torchbc.learners.weights import I2S, XS
 
-register_learner(I2S, name="i2s", method="ns_spirit_i2s", settings=("lam",), default=True)
-register_learner(XS, name="xs", method="ns_spirit_xs", settings=("lam",), default=True)
-register_learner(SpiritAutoencoder, name="autoencoder", method="ns_autoencoder", default=True)
+# By reference: the classes (and scikit-learn) are imported when first used, not by every CLI that
+# only needs the learners' names (evaluate.py without --bcs never does).
+register_learner("torchbc.learners.weights:I2S", name="i2s", method="ns_spirit_i2s", settings=("lam",), default=True)
+register_learner("torchbc.learners.weights:XS", name="xs", method="ns_spirit_xs", settings=("lam",), default=True)
+register_learner(
+    "torchbc.learners.autoencoder:SpiritAutoencoder", name="autoencoder", method="ns_autoencoder", default=True
+)
+
+_LAZY = {
+    "I2S": "torchbc.learners.weights",
+    "XS": "torchbc.learners.weights",
+    "SpiritAutoencoder": "torchbc.learners.autoencoder",
+    "EncoderBC": "torchbc.learners.autoencoder",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """The learner classes, imported on first access (PEP 562)."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "EncoderBC",

@@ -15,12 +15,16 @@ A learner class provides, besides scikit-learn's `fit`/`transform`:
 - optionally `fit_summary() -> dict` (facts for train.py's summary) and
   `check_settings()` (checks beyond `_parameter_constraints`).
 
-Register a new one with `register_learner(MyLearner, name="mine", method="ns_mine")`.
+Register a new one with `register_learner(MyLearner, name="mine", method="ns_mine")`, or by
+reference, `register_learner("mypackage.mine:MyLearner", ...)`: the class is then imported the
+first time it is needed (fitting, loading, its settings), so a run that never uses a learner
+never imports it, nor scikit-learn (≈ 1 s of a CLI's start-up, measured; design §3.3).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import inspect
 from dataclasses import dataclass
 from functools import cached_property
@@ -37,10 +41,23 @@ class LearnerEntry:
     """One registered learner (see the module docstring)."""
 
     name: str
-    cls: type
+    source: "type | str"  # the class, or "module:QualName", imported on first use (`cls`)
     method: str
-    settings: tuple[str, ...]
+    declared: "tuple[str, ...] | None" = None  # the settings; None: every non-runtime constructor parameter
     default: bool = True
+
+    @cached_property
+    def cls(self) -> type:
+        """The learner class (imported here the first time when registered by reference)."""
+        return _resolve(self.source)
+
+    @cached_property
+    def settings(self) -> tuple[str, ...]:
+        """The constructor parameters that are settings (`[learners.<name>]` keys)."""
+        if self.declared is not None:
+            return self.declared
+        params = inspect.signature(self.cls.__init__).parameters
+        return tuple(p for p in params if p != "self" and p not in RUNTIME_PARAMS)
 
     @cached_property
     def settings_class(self) -> type:
@@ -82,8 +99,18 @@ class LearnerEntry:
 LEARNERS: dict[str, LearnerEntry] = {}
 
 
+def _resolve(source: "type | str") -> type:
+    if not isinstance(source, str):
+        return source
+    module, _, qualname = source.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
 def register_learner(
-    cls: type,
+    cls: "type | str",
     *,
     name: str,
     method: str,
@@ -91,14 +118,14 @@ def register_learner(
     default: bool = False,
     replace: bool = False,
 ) -> LearnerEntry:
-    """Add a learner class to the registry; `settings` defaults to every non-runtime constructor parameter."""
+    """Add a learner class, or a "module:QualName" reference to one, to the registry; `settings` defaults
+    to every non-runtime constructor parameter."""
     if name in LEARNERS and not replace:
         raise UsageError(f"learner {name!r} is already registered")
-    if settings is None:
-        settings = tuple(
-            p for p in inspect.signature(cls.__init__).parameters if p != "self" and p not in RUNTIME_PARAMS
-        )
-    entry = LearnerEntry(name=name, cls=cls, method=method, settings=tuple(settings), default=default)
+    if isinstance(cls, str) and (cls.count(":") != 1 or not all(cls.split(":"))):
+        raise UsageError(f"learner {name!r}: reference {cls!r} is not of the form 'package.module:ClassName'")
+    declared = None if settings is None else tuple(settings)
+    entry = LearnerEntry(name=name, source=cls, method=method, declared=declared, default=default)
     LEARNERS[name] = entry
     return entry
 
