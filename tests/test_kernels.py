@@ -769,3 +769,29 @@ def test_reused_float64_scratch_never_leaks_between_calls() -> None:
         c = ah.square().sum(-1)[:, :, None] + bh.square().sum(-1)[:, None, :]
         want = torch.baddbmm(c, ah, bh.transpose(1, 2), alpha=-2.0).clamp_min_(0.0).sqrt_().float()
         assert torch.equal(d, want)
+
+
+def test_a_population_kept_between_distance_calls_is_reread_after_any_change() -> None:
+    """The dense path keeps a population's float64 copy for its next call (novelty: itself, then the
+    archive); an in-place change, another tensor in between or a new tensor at the same place is seen."""
+    g = torch.Generator().manual_seed(4)
+
+    def feats(r: int, n: int, d: int) -> torch.Tensor:
+        x = torch.rand(r, n, d, generator=g)
+        return torch.where(torch.rand(r, n, d, generator=g) < 0.3, x, torch.zeros(()))
+
+    def eager(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ah, bh = a.double(), b.double()
+        c = ah.square().sum(-1)[:, :, None] + bh.square().sum(-1)[:, None, :]
+        return torch.baddbmm(c, ah, bh.transpose(1, 2), alpha=-2.0).clamp_min_(0.0).sqrt_().float()
+
+    pop, arc, other = feats(2, 40, 300), feats(2, 25, 300), feats(2, 40, 300)
+    assert torch.equal(pairwise_euclidean(pop, pop), eager(pop, pop))
+    assert torch.equal(pairwise_euclidean(pop, arc), eager(pop, arc))
+    pop[1, 3] = torch.rand(300, generator=g)  # in place: a new version
+    assert torch.equal(pairwise_euclidean(pop, arc), eager(pop, arc))
+    assert torch.equal(pairwise_euclidean(other, arc), eager(other, arc))
+    assert torch.equal(pairwise_euclidean(pop, arc), eager(pop, arc))
+    del pop
+    fresh = feats(2, 40, 300)  # may reuse the freed tensor's memory and id
+    assert torch.equal(pairwise_euclidean(fresh, arc), eager(fresh, arc))

@@ -41,7 +41,9 @@ _sparse_cache = threading.local()
 # The float64 copies of the dense path, reused from call to call: a copy of a forest population (3,200 ×
 # 1,443 doubles, 37 MB) is above glibc's largest mmap threshold, so a fresh one is new memory from the
 # system each time and its first touch (page faults) costs more than the copy (measured: 16 vs 7.6 ms).
-# `.slots`: name -> flat float64 tensor.
+# `.slots`: name -> flat float64 tensor; `.kept`: name -> (a weak reference to the tensor the slot holds
+# now, its version, its float64 view, its squared norms), so that novelty's second call with the same
+# population (against the archive, after itself) reuses them.
 _scratch = threading.local()
 
 
@@ -182,6 +184,12 @@ def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str) -> tuple[t
     """(x in `dtype`, its squared row norms `.square().sum(-1)`); with `fast` (float64 on the CPU) in one
     compiled pass that gives the same values (kernels.sq_norms reproduces torch.sum's order), the float64
     copy in this thread's scratch slot `slot` (valid until the next use of that slot)."""
+    kept = getattr(_scratch, "kept", None)
+    if kept is None:
+        kept = _scratch.kept = {}
+    last = kept.get(slot)
+    if last is not None and last[0]() is x and last[1] == x._version:  # the same live tensor, unchanged
+        return last[2], last[3]
     rows = x.shape[0] * x.shape[1]
     if (
         not fast
@@ -198,6 +206,7 @@ def _wide(x: torch.Tensor, dtype: torch.dtype, fast: bool, slot: str) -> tuple[t
     kernels.sq_norms(
         flat.contiguous().numpy(), xh.view(-1, x.shape[2]).numpy(), sq.view(-1).numpy(), kernels.sum64_width()
     )
+    kept[slot] = (weakref.ref(x), x._version, xh, sq)
     return xh, sq
 
 
