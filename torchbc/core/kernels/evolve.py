@@ -9,9 +9,10 @@ from torchbc.core.kernels.base import _jit
 
 def _pick_py(flags, base, k_len, u):
     """`controllers._pick` for one row flags[base : base + k_len]: (index, row has one) from uniform u."""
+    row = flags[base : base + k_len]  # a view from 0 (faster loops: no index wraparound)
     count = 0
     for i in range(k_len):
-        if flags[base + i]:
+        if row[i]:
             count += 1
     if count == 0:
         return k_len - 1, False  # searchsorted past the end, clamped (unused: ok is False)
@@ -20,7 +21,7 @@ def _pick_py(flags, base, k_len, u):
         k = count - 1
     seen = 0
     for i in range(k_len):
-        if flags[base + i]:
+        if row[i]:
             if seen == k:
                 return i, True
             seen += 1
