@@ -7,52 +7,62 @@ import numpy as np
 from torchbc.core.kernels.base import _jit
 
 
-def _pick_py(flags, base, k_len, u):
-    """`controllers._pick` for one row flags[base : base + k_len]: (index, row has one) from uniform u."""
-    row = flags[base : base + k_len]  # a view from 0 (faster loops: no index wraparound)
-    count = 0
-    for i in range(k_len):
-        if row[i]:
-            count += 1
-    if count == 0:
-        return k_len - 1, False  # searchsorted past the end, clamped (unused: ok is False)
-    k = np.int32(np.float32(u * np.float32(count)))
-    if k > count - 1:
-        k = count - 1
-    seen = 0
-    for i in range(k_len):
-        if row[i]:
-            if seen == k:
-                return i, True
-            seen += 1
-    return k_len - 1, True  # unreachable
-
-
-_pick = _jit(_pick_py)
-
-
-def _perturb_py(weight, mask, uw, g, mn, p_weight, step, limit):
-    """`controllers._perturb` for genome g, in place: the i-th connection uses uw[g, :, i]; 0 elsewhere."""
-    c_max = uw.shape[2] - 1
-    rank = 0
+def _connections_py(mrow, mn, conn):
+    """conn[:k] = the indices of mrow's connections in storage order; returns k (branch-free)."""
+    k = 0
     for c in range(mn):
-        if mask[g, c]:
-            r = rank if rank < c_max else c_max
-            w = weight[g, c]
-            if uw[g, 0, r] < p_weight:
-                d = np.float32(np.float32(np.float32(np.float32(2.0) * uw[g, 1, r]) - np.float32(1.0)) * step)
-                w = np.float32(w + d)
-            if w < -limit:
-                w = -limit
-            if w > limit:
-                w = limit
-            weight[g, c] = w
-            rank += 1
-        else:
-            weight[g, c] = np.float32(0.0)
+        conn[k] = c
+        k += 1 if mrow[c] else 0
+    return k
 
 
-_perturb = _jit(_perturb_py)
+_connections = _jit(_connections_py, inline=True)
+
+
+def _clip_py(wrow, mrow, mn, limit):
+    """Each weight clipped to [-limit, limit] on the connections, 0 elsewhere."""
+    for c in range(mn):
+        w = wrow[c]
+        w = -limit if w < -limit else w
+        w = limit if w > limit else w
+        wrow[c] = w if mrow[c] else np.float32(0.0)
+
+
+_clip = _jit(_clip_py, inline=True)
+
+
+def _perturb_py(wrow, mrow, uwg, mn, conn, p_weight, step, limit):
+    """`controllers._perturb` for one genome, in place: its i-th connection uses uwg[:, i]; 0 elsewhere.
+    Returns the number of connections, listed in conn in storage order."""
+    c_max = uwg.shape[1] - 1
+    nc = _connections(mrow, mn, conn)
+    for c in range(mn):
+        wrow[c] = wrow[c] if mrow[c] else np.float32(0.0)
+    for q in range(nc):
+        c = conn[q]
+        r = q if q < c_max else c_max
+        w = wrow[c]
+        if uwg[0, r] < p_weight:
+            d = np.float32(np.float32(np.float32(np.float32(2.0) * uwg[1, r]) - np.float32(1.0)) * step)
+            w = np.float32(w + d)
+        if w < -limit:
+            w = -limit
+        if w > limit:
+            w = limit
+        wrow[c] = w
+    return nc
+
+
+_perturb = _jit(_perturb_py, inline=True)
+
+
+def _kth_py(count, u):
+    """`controllers._pick`'s choice among `count` items from uniform u (count > 0)."""
+    k = np.int32(np.float32(u * np.float32(count)))
+    return count - 1 if k > count - 1 else k
+
+
+_kth = _jit(_kth_py, inline=True)
 
 
 def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, limit, init, weights_first):
@@ -60,74 +70,112 @@ def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, l
 
     probs: float32 [5] = p_weight, p_add_conn, p_del_conn, p_add_node, p_del_node. The same
     float32 operations, in the same order, as the eager mutation (scalars as float32, as torch
-    casts them).
+    casts them), and the same choices: the k-th candidate in storage order (`controllers._pick`), found from the
+    genome's list of connections and its live neurons instead of a scan of the whole matrix.
     """
     g_n, mn = weight.shape
     h = hidden.shape[1]
     n = n_sensors + 1 + h
     ni = n_sensors + 1
     m = mn // n
-    cand = np.empty(mn, np.bool_)
+    conn = np.empty(mn + 1, np.int64)
+    tgts = np.empty(m, np.int64)
+    srcs = np.empty(n, np.int64)
     two = np.float32(2.0)
     one = np.float32(1.0)
     for g in range(g_n):
+        wrow, mrow, hrow, ug = weight[g], mask[g], hidden[g], u[g]
         if weights_first:
-            _perturb(weight, mask, uw, g, mn, probs[0], step, limit)
-        # add a connection between existing neurons not yet connected
+            nc = _perturb(wrow, mrow, uw[g], mn, conn, probs[0], step, limit)
+        else:
+            nc = _connections(mrow, mn, conn)
+        # add a connection between existing neurons not yet connected (candidates in storage order)
+        n_t = 0
         for t in range(m):
-            t_alive = t >= h or hidden[g, t]
-            for s in range(n):
-                s_alive = s < ni or hidden[g, s - ni]
-                cand[t * n + s] = t_alive and s_alive and not mask[g, t * n + s]
-        idx, ok = _pick(cand, 0, mn, u[g, 1])
-        if ok and u[g, 0] < probs[1]:
-            mask[g, idx] = True
-            weight[g, idx] = np.float32(np.float32(np.float32(two * u[g, 2]) - one) * init)
+            if t >= h or hrow[t]:
+                tgts[n_t] = t
+                n_t += 1
+        n_s = 0
+        for s in range(n):
+            if s < ni or hrow[s - ni]:
+                srcs[n_s] = s
+                n_s += 1
+        count = 0
+        for a in range(n_t):
+            base = tgts[a] * n
+            for b in range(n_s):
+                count += 0 if mrow[base + srcs[b]] else 1
+        if count > 0 and ug[0] < probs[1]:
+            k = _kth(count, ug[1])
+            seen = 0
+            idx = -1
+            for a in range(n_t):
+                base = tgts[a] * n
+                for b in range(n_s):
+                    if not mrow[base + srcs[b]]:
+                        if seen == k:
+                            idx = base + srcs[b]
+                            break
+                        seen += 1
+                if idx >= 0:
+                    break
+            mrow[idx] = True
+            wrow[idx] = np.float32(np.float32(np.float32(two * ug[2]) - one) * init)
+            q = nc  # into the list, in order
+            while q > 0 and conn[q - 1] > idx:
+                conn[q] = conn[q - 1]
+                q -= 1
+            conn[q] = idx
+            nc += 1
         # remove a connection
-        idx, ok = _pick(mask[g], 0, mn, u[g, 4])
-        if ok and u[g, 3] < probs[2]:
-            mask[g, idx] = False
-            weight[g, idx] = np.float32(0.0)
+        if nc > 0 and ug[3] < probs[2]:
+            q = _kth(nc, ug[4])
+            idx = conn[q]
+            mrow[idx] = False
+            wrow[idx] = np.float32(0.0)
+            nc -= 1
+            for r in range(q, nc):
+                conn[r] = conn[r + 1]
         if h > 0:
             # add a neuron: split a connection src -> tgt into src -> new -> tgt
-            idx, ok = _pick(mask[g], 0, mn, u[g, 6])
             slot = -1
             for j in range(h):
-                if not hidden[g, j]:
+                if not hrow[j]:
                     slot = j
                     break
-            if ok and slot >= 0 and u[g, 5] < probs[3]:
-                w = weight[g, idx]
+            if nc > 0 and slot >= 0 and ug[5] < probs[3]:
+                idx = conn[_kth(nc, ug[6])]
+                w = wrow[idx]
                 tgt = idx // n
                 src = idx % n
-                mask[g, idx] = False
-                weight[g, idx] = np.float32(0.0)
-                mask[g, slot * n + src] = True
-                weight[g, slot * n + src] = w
-                mask[g, tgt * n + ni + slot] = True
-                weight[g, tgt * n + ni + slot] = w
-                hidden[g, slot] = True
+                mrow[idx] = False
+                wrow[idx] = np.float32(0.0)
+                mrow[slot * n + src] = True
+                wrow[slot * n + src] = w
+                mrow[tgt * n + ni + slot] = True
+                wrow[tgt * n + ni + slot] = w
+                hrow[slot] = True
             # remove a hidden neuron and every link to or from it
-            j, ok = _pick(hidden[g], 0, h, u[g, 8])
-            if ok and u[g, 7] < probs[4]:
-                hidden[g, j] = False
-                for s in range(n):
-                    mask[g, j * n + s] = False
-                for t in range(m):
-                    mask[g, t * n + ni + j] = False
+            n_alive = 0
+            for j in range(h):
+                n_alive += 1 if hrow[j] else 0
+            if n_alive > 0 and ug[7] < probs[4]:
+                k = _kth(n_alive, ug[8])
+                seen = 0
+                for j in range(h):
+                    if hrow[j]:
+                        if seen == k:
+                            hrow[j] = False
+                            for s in range(n):
+                                mrow[j * n + s] = False
+                            for t in range(m):
+                                mrow[t * n + ni + j] = False
+                            break
+                        seen += 1
         if weights_first:
-            for c in range(mn):
-                if mask[g, c]:
-                    w = weight[g, c]
-                    if w < -limit:
-                        w = -limit
-                    if w > limit:
-                        w = limit
-                    weight[g, c] = w
-                else:
-                    weight[g, c] = np.float32(0.0)
+            _clip(wrow, mrow, mn, limit)
         else:
-            _perturb(weight, mask, uw, g, mn, probs[0], step, limit)
+            _perturb(wrow, mrow, uw[g], mn, conn, probs[0], step, limit)
 
 
 mutate = _jit(_mutate_py)
