@@ -230,6 +230,35 @@ def test_mutation_equals_the_eager_mutation(
         genomes = got
 
 
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    agents=st.integers(0, 40),
+    h=st.integers(0, 16),
+    hmax_of_h=st.floats(0, 1),
+    density=st.sampled_from([0.0, 0.1, 0.5, 1.0]),
+)
+def test_recurrent_edges_are_the_eager_nonzeros(
+    seed: int, agents: int, h: int, hmax_of_h: float, density: float
+) -> None:
+    """DNNPolicy's recurrent connections from one pass over the genomes: the eager `nonzero()` lists, in
+    their order, NaN weights counted as connections and -0.0 as none."""
+    g = torch.Generator().manual_seed(seed)
+    hmax, ni = round(hmax_of_h * h), 11
+    m, n = h + 3, ni + h
+    w = torch.randn(agents, m, n, generator=g)
+    w[torch.rand(agents, m, n, generator=g) >= density] = 0.0
+    if agents and hmax:
+        w[0, -1, ni] = float("nan")
+        w[-1, 0, ni + hmax - 1] = -0.0
+    edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
+    edges[1][:, 1] += h
+    want = torch.cat(edges).unbind(1)
+    got = [torch.from_numpy(x) for x in kernels.recurrent_edges(w.numpy(), hmax, ni, h)]
+    assert all(torch.equal(x, y) for x, y in zip(got[:3], want))
+    assert same_bits(got[3], w[want[0], want[1], ni + want[2]])
+
+
 # --------------------------------------------------------------------------- novelty
 
 

@@ -240,10 +240,13 @@ class DNNPolicy:
         ks = torch.arange(na, device=dev)
 
         # The recurrent connections (agent, target row of w, source slot), sorted, and their weights.
-        edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
-        edges[1][:, 1] += h
-        e_agent, e_row, e_slot = torch.cat(edges).unbind(1)
-        e_w = w[e_agent, e_row, ni + e_slot]
+        if kernels.enabled() and w.dtype == torch.float32:
+            e_agent, e_row, e_slot, e_w = map(torch.from_numpy, kernels.recurrent_edges(w.numpy(), hmax, ni, h))
+        else:
+            edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
+            edges[1][:, 1] += h
+            e_agent, e_row, e_slot = torch.cat(edges).unbind(1)
+            e_w = w[e_agent, e_row, ni + e_slot]
         e_src = e_agent * hm + e_slot  # the source neuron, as agent * hm + slot
 
         # Hidden neurons that reach an output, through any chain of hidden neurons.

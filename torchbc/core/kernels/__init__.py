@@ -55,7 +55,7 @@ from torchbc.core.kernels.novelty import (
     sq_norms,
     sqrt_to32,
 )
-from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, table_rollout
+from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, recurrent_edges, table_rollout
 from torchbc.core.kernels.spirit import spirit
 from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
 from torchbc.core.kernels.tanh import tanh_into, vml_tanh
@@ -79,6 +79,7 @@ __all__ = [
     "mt_rand",
     "mutate",
     "numba",
+    "recurrent_edges",
     "row_sum",
     "row_sums",
     "spirit",
