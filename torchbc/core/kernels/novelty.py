@@ -8,6 +8,19 @@ import torch
 from torchbc.core.kernels.base import _jit, _lock, _sparse_sum_row, _state, numba, row_sum, sum64_width
 
 
+def _insert_py(best, kk, v):
+    """v into the ascending list best[:kk] of the kk smallest so far (kept when smaller than the last)."""
+    if v < best[kk - 1]:
+        m = kk - 1
+        while m > 0 and best[m - 1] > v:
+            best[m] = best[m - 1]
+            m -= 1
+        best[m] = v
+
+
+_insert = _jit(_insert_py, inline=True)
+
+
 def _knn_py(d, d_arc, sizes, kk, width, out):
     """`novelty.knn_novelty` from its distance matrices: the mean of each individual's kk smallest distances.
 
@@ -24,19 +37,13 @@ def _knn_py(d, d_arc, sizes, kk, width, out):
         for i in range(d.shape[1]):
             for m in range(kk):
                 best[m] = inf
-            for j in range(d.shape[2] + n_arc):
-                if j < d.shape[2]:
-                    if j == i:
-                        continue
-                    v = d[r, i, j]
-                else:
-                    v = d_arc[r, i, j - d.shape[2]]
-                if v < best[kk - 1]:
-                    m = kk - 1
-                    while m > 0 and best[m - 1] > v:
-                        best[m] = best[m - 1]
-                        m -= 1
-                    best[m] = v
+            row = d[r, i]
+            for j in range(row.shape[0]):  # the population (not itself), then the archive: one order
+                if j != i:
+                    _insert(best, kk, row[j])
+            arc = d_arc[r, i]
+            for j in range(n_arc):
+                _insert(best, kk, arc[j])
             cnt = 0
             for m in range(kk):
                 if np.isfinite(best[m]):
