@@ -21,7 +21,8 @@ AVX path. Measured on an AVX-512 VM: MKL's native path changed 3 of the 950 defa
 MKL_CBWR=AVX2 still changed some of those; MKL_CBWR=AVX reproduced all of them. On the rows
 that differed, nothing else mattered: batch size (1, 16, 64 runs), 1 or 2 torch threads, Ray,
 the methods run before in the same process, and nine committed code versions from ba986c2 to
-23fb3ae all gave the same (native) value.
+23fb3ae all gave the same (native) value. On an AMD EPYC (Zen 2) VM, where MKL_CBWR=AVX is not
+Intel's AVX path, 949 of the 950 rows were reproduced (README "Determinism").
 
 Only the command line is used (`python evaluate.py ...`, `python train.py ...` as
 subprocesses, run from the repository that holds this script) and plain file reading;
