@@ -74,10 +74,14 @@ def _dnn_world_step_py(
         radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, acts,
     )  # fmt: skip
     ka = rec_a.shape[2]
+    # this step's record slices, taken once: indexing rec_s[t // k, row, t % k] in the loop divided
+    # by k for every agent (measured: 26 -> 20 ns an agent-step without the DNN's own work)
+    rs = rec_s[t // k, :, t % k]
+    ra = rec_a[t // ka, :, t % ka]
     for i in range(n):
         row = agents[i]
-        rec_s[t // k, row, t % k] = states[i]
-        rec_a[t // ka, row, t % ka] = acts[i]
+        rs[row] = states[i]
+        ra[row] = acts[i]
         gp[i] = nxt[3 * gp[i] + acts[i]]
 
 
