@@ -22,7 +22,7 @@ from torchbc.core.bcs import SpiritBC
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.distance import pairwise_euclidean
 from torchbc.core.novelty import knn_novelty
-from torchbc.core.policy import DNNPolicy
+from torchbc.core.policy import DNNPolicy, _recurrent_edges
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
@@ -251,12 +251,10 @@ def test_recurrent_edges_are_the_eager_nonzeros(
     if agents and hmax:
         w[0, -1, ni] = float("nan")
         w[-1, 0, ni + hmax - 1] = -0.0
-    edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
-    edges[1][:, 1] += h
-    want = torch.cat(edges).unbind(1)
+    want = _recurrent_edges(w, hmax, ni, h)
     got = [torch.from_numpy(x) for x in kernels.recurrent_edges(w.numpy(), hmax, ni, h)]
-    assert all(torch.equal(x, y) for x, y in zip(got[:3], want))
-    assert same_bits(got[3], w[want[0], want[1], ni + want[2]])
+    assert all(torch.equal(x, y) for x, y in zip(got[:3], want[:3]))
+    assert same_bits(got[3], want[3])
 
 
 # --------------------------------------------------------------------------- novelty

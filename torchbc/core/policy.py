@@ -82,6 +82,16 @@ def _bounded(w_in: torch.Tensor, w_rec: torch.Tensor, n_sources: int) -> bool:
     return bool(torch.as_tensor(top) * n_sources < _SAFE_BOUND)
 
 
+def _recurrent_edges(w: torch.Tensor, hmax: int, ni: int, h: int) -> tuple[torch.Tensor, ...]:
+    """(agent, target row, source slot, weight) of the recurrent connections of genomes w [B, M, N]: the
+    nonzero w[b, t, ni + s], s < hmax, of the hidden targets t < hmax, then of the outputs t >= h, each
+    group in (agent, row, slot) order (kernels.recurrent_edges computes the same in one pass)."""
+    edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
+    edges[1][:, 1] += h
+    agent, row, slot = torch.cat(edges).unbind(1)
+    return agent, row, slot, w[agent, row, ni + slot]
+
+
 def _first_argmax(out: torch.Tensor, into: "torch.Tensor | None" = None) -> torch.Tensor:
     """int64 [...]: the index of the largest of out[0], out[1], ... (first on ties), for finite values.
 
@@ -243,10 +253,7 @@ class DNNPolicy:
         if kernels.enabled() and w.dtype == torch.float32:
             e_agent, e_row, e_slot, e_w = map(torch.from_numpy, kernels.recurrent_edges(w.numpy(), hmax, ni, h))
         else:
-            edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
-            edges[1][:, 1] += h
-            e_agent, e_row, e_slot = torch.cat(edges).unbind(1)
-            e_w = w[e_agent, e_row, ni + e_slot]
+            e_agent, e_row, e_slot, e_w = _recurrent_edges(w, hmax, ni, h)
         e_src = e_agent * hm + e_slot  # the source neuron, as agent * hm + slot
 
         # Hidden neurons that reach an output, through any chain of hidden neurons.

@@ -110,46 +110,33 @@ dnn_world_steps = _jit(_dnn_world_steps_py)
 
 
 def _recurrent_edges_py(w, hmax, ni, h):
-    """The recurrent connections of DNN genomes w [B, M, N] (DNNPolicy): (agent, target row, source slot,
-    weight) of every nonzero w[b, t, ni + s] with s < hmax, first the hidden targets t < hmax, then the
-    outputs t >= h, each group in (agent, row, slot) order: `nonzero()` of the two `!= 0` slices, as
-    the eager construction concatenates them. One pass over w (it is read from memory once)."""
+    """policy._recurrent_edges of DNN genomes w [B, M, N] in one pass over w (read from memory once):
+    (agent, target row, source slot, weight) of every nonzero w[b, t, ni + s] with s < hmax, the hidden
+    targets t < hmax first, then the outputs t >= h, each group in (agent, row, slot) order."""
     b_n, m = w.shape[0], w.shape[1]
-    n_out = m - h
-    cap = b_n * (hmax + n_out) * hmax
+    start = b_n * hmax * hmax  # the outputs' edges are written from here, then moved after the hidden ones
+    cap = b_n * (hmax + m - h) * hmax
     agent = np.empty(cap, np.int64)
     row = np.empty(cap, np.int64)
     slot = np.empty(cap, np.int64)
     weight = np.empty(cap, w.dtype)
-    later = np.empty((max(b_n * n_out * hmax, 1), 3), np.int64)  # the outputs' edges, after the hidden ones
-    later_w = np.empty(max(b_n * n_out * hmax, 1), w.dtype)
-    q = 0
-    q2 = 0
+    n_hid, n_out = 0, start  # the next place of each group
     for b in range(b_n):
         for t in range(m):
-            if t >= hmax and t < h:
+            if hmax <= t < h:
                 continue
             for s in range(hmax):
                 v = w[b, t, ni + s]
                 if v != 0.0:
                     if t < hmax:
-                        agent[q] = b
-                        row[q] = t
-                        slot[q] = s
-                        weight[q] = v
-                        q += 1
+                        p, n_hid = n_hid, n_hid + 1
                     else:
-                        later[q2, 0] = b
-                        later[q2, 1] = t
-                        later[q2, 2] = s
-                        later_w[q2] = v
-                        q2 += 1
-    for p in range(q2):
-        agent[q + p] = later[p, 0]
-        row[q + p] = later[p, 1]
-        slot[q + p] = later[p, 2]
-        weight[q + p] = later_w[p]
-    k = q + q2
+                        p, n_out = n_out, n_out + 1
+                    agent[p], row[p], slot[p], weight[p] = b, t, s, v
+    k = n_hid
+    for p in range(start, n_out):
+        agent[k], row[k], slot[k], weight[k] = agent[p], row[p], slot[p], weight[p]
+        k += 1
     return agent[:k], row[:k], slot[:k], weight[:k]
 
 
