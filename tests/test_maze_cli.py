@@ -8,7 +8,9 @@ import subprocess
 import sys
 
 import pytest
+from cli_helpers import run_here
 
+from torchbc.cli.maze import main as maze_main
 from torchbc.maze import get_domain
 from torchbc.sensors import HEADING_VECTORS, HEADINGS
 
@@ -22,8 +24,10 @@ def cli(*args: str, cwd) -> subprocess.CompletedProcess:
     )
 
 
-def ok(*args: str, cwd) -> subprocess.CompletedProcess:
-    r = cli(*args, cwd=cwd)
+def ok(*args: str, cwd, capsys=None) -> subprocess.CompletedProcess:
+    """A successful command: in a fresh interpreter, or with `capsys` through the same entry point in this
+    process (~3 s less a call; the determinism tests keep fresh interpreters)."""
+    r = cli(*args, cwd=cwd) if capsys is None else run_here(maze_main, *args, cwd=cwd, capsys=capsys)
     assert r.returncode == 0, r.stderr
     assert r.stderr == ""
     return r
@@ -33,8 +37,18 @@ def ok(*args: str, cwd) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize("domain,seeds", [("complex", (0, 4)), ("simple_open_forest", (7, 9))])
-def test_export_round_trip(tmp_path, domain, seeds):
-    ok("export", "--domain", domain, "--seeds", f"{seeds[0]}:{seeds[1]}", "--out", "tasks.jsonl", cwd=tmp_path)
+def test_export_round_trip(tmp_path, domain, seeds, capsys):
+    ok(
+        "export",
+        "--domain",
+        domain,
+        "--seeds",
+        f"{seeds[0]}:{seeds[1]}",
+        "--out",
+        "tasks.jsonl",
+        cwd=tmp_path,
+        capsys=capsys,
+    )
     lines = (tmp_path / "tasks.jsonl").read_text().splitlines()
     assert len(lines) == seeds[1] - seeds[0]
     d = get_domain(domain)
@@ -92,9 +106,9 @@ def replay_check(trace: dict, max_steps: int) -> None:
 
 
 @pytest.mark.parametrize("domain,seed,max_steps", [("simple", 3, 200), ("simple_open_forest", 5, 150)])
-def test_trace_follows_the_rules(tmp_path, domain, seed, max_steps):
+def test_trace_follows_the_rules(tmp_path, domain, seed, max_steps, capsys):
     args = ("trace", "--domain", domain, "--seed", str(seed), "--policy", "random", "--policy-seed", "11")
-    ok(*args, "--max-steps", str(max_steps), "--out", "t.json", cwd=tmp_path)
+    ok(*args, "--max-steps", str(max_steps), "--out", "t.json", cwd=tmp_path, capsys=capsys)
     trace = json.loads((tmp_path / "t.json").read_text())
     assert {"maze", "steps", "final", "success"} <= set(trace)
     assert trace["maze"] == get_domain(domain).task(seed, max_steps=max_steps).to_json()
@@ -125,9 +139,9 @@ def test_trace_success_and_determinism(tmp_path):
 
 
 @pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_open_forest"])
-def test_render_png(tmp_path, domain):
-    ok("trace", "--domain", domain, "--seed", "1", "--policy-seed", "3", "--out", "t.json", cwd=tmp_path)
-    ok("render", "--domain", domain, "--seed", "1", "--trace", "t.json", "--out", "m.png", cwd=tmp_path)
+def test_render_png(tmp_path, domain, capsys):
+    ok("trace", "--domain", domain, "--seed", "1", "--policy-seed", "3", "--out", "t.json", cwd=tmp_path, capsys=capsys)
+    ok("render", "--domain", domain, "--seed", "1", "--trace", "t.json", "--out", "m.png", cwd=tmp_path, capsys=capsys)
     data = (tmp_path / "m.png").read_bytes()
     assert data[:8] == PNG_MAGIC and len(data) > 5000
 
@@ -189,15 +203,20 @@ BAD = {
 }
 
 
+# These few run in a fresh interpreter, as users run the command; the rest call the same entry point in this
+# process (a new interpreter per case cost ~3 s, mostly importing torch).
+FRESH = {"unknown domain", "missing subcommand", "render binary trace"}
+
+
 @pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
-def test_bad_input(tmp_path, trace_file, case):
+def test_bad_input(tmp_path, trace_file, case, capsys):
     args, needle = BAD[case]
     args = [a.format(d=trace_file) for a in args]
     out = "out.png" if args and args[0] == "render" else "out.json"
     if "--out" not in args and args and args[0] in ("export", "trace", "render") and len(args) > 3:
         args += ["--out", out]
     before = set(os.listdir(trace_file))
-    r = cli(*args, cwd=tmp_path)
+    r = cli(*args, cwd=tmp_path) if case in FRESH else run_here(maze_main, *args, cwd=tmp_path, capsys=capsys)
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -41,7 +42,12 @@ def worktrees() -> str:
 
 
 def vs_commit(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    # Both trees run eagerly (TORCHBC_KERNELS=0, the same results): the old worktree has no compiled-kernel
+    # cache, and compiling every kernel there (~25 s) would test nothing the script does.
+    env = dict(os.environ, TORCHBC_KERNELS="0")
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env
+    )
 
 
 @pytest.mark.skipif(head_commit() is None, reason="not a git checkout with a HEAD commit")
