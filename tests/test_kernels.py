@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from torchbc.core import kernels
 from torchbc.core.bcs import SpiritBC
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
-from torchbc.core.distance import pairwise_euclidean
+from torchbc.core.distance import pairwise_euclidean, pairwise_hamming
 from torchbc.core.novelty import knn_novelty
 from torchbc.core.policy import DNNPolicy, _recurrent_edges
 from torchbc.core.rollout import rollout
@@ -341,6 +341,78 @@ def test_float64_distances_equal_the_eager_distances(
             mp.setattr(kernels, "enabled", lambda: False)
             want = pairwise_euclidean(x, y)
         assert same_bits(got, want)
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    runs=st.integers(1, 3),
+    n=st.integers(0, 9),
+    m=st.integers(0, 12),
+    dim=st.integers(1, 16),
+    scale=st.sampled_from([1e-20, 1.0, 1e3, 1e20]),
+)
+def test_few_feature_distances_equal_the_eager_slices(
+    seed: int, runs: int, n: int, m: int, dim: int, scale: float
+) -> None:
+    """The direct form (xy, autoencoder codes): same bits as the eager per-feature slices, also for a strided
+    archive view, a population against itself, identical rows, tiny and huge values (underflow, overflow)."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(runs, n, dim, generator=g) * scale
+    buf = torch.randn(runs, m + 3, dim, generator=g) * scale
+    if n and m:
+        buf[:, :1] = a[:, :1]
+    b = buf[:, :m]  # as the novelty archive: the used rows of a larger buffer
+    for x, y in ((a, b), (a, a), (a.to(torch.float64), b.to(torch.float64))):
+        got = pairwise_euclidean(x, y)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(kernels, "enabled", lambda: False)
+            want = pairwise_euclidean(x, y)
+        assert same_bits(got, want)
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    runs=st.integers(1, 3),
+    n=st.integers(0, 9),
+    m=st.integers(0, 12),
+    steps=st.sampled_from([1, 31, 32, 33, 64, 200, 257]),
+    n_symbols=st.integers(1, 4),
+    stray=st.sampled_from([None, 1.5, -1.0, 4.0, float("nan"), float("inf")]),
+)
+def test_hamming_distances_equal_the_one_hot_products(
+    seed: int, runs: int, n: int, m: int, steps: int, n_symbols: int, stray: "float | None"
+) -> None:
+    """The packed 2-bit fields and popcounts give the one-hot products' counts, for every symbol count up to 4,
+    any length (word boundaries), padded tails, repeated rows; a value that is no symbol (which the one-hot
+    form counts as differing even from itself) sends the call back to the one-hot form."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randint(0, n_symbols, (runs, n, steps), generator=g).float()
+    b = torch.randint(0, n_symbols, (runs, m, steps), generator=g).float()
+    if n and m:
+        b[:, :1] = a[:, :1]  # identical behaviours: distance 0
+        a[:, :, steps // 2 :] = n_symbols - 1  # an early end: the pad symbol to the end
+    if stray is not None and n:
+        a[0, 0, steps // 3] = stray
+    for x, y in ((a, b), (a, a)):
+        got = pairwise_hamming(x, y, n_symbols)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(kernels, "enabled", lambda: False)
+            want = pairwise_hamming(x, y, n_symbols)
+        assert got.dtype == torch.float32 and torch.equal(got, want)
+
+
+def test_hamming_distances_use_the_packed_kernel_only_for_symbols(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = kernels.hamming_packed
+    monkeypatch.setattr(kernels, "hamming_packed", lambda *a: calls.append(1) or real(*a))
+    a = torch.tensor([[[0.0, 1.0, 2.0, 3.0], [3.0, 3.0, 3.0, 3.0]]])
+    assert pairwise_hamming(a, a).tolist() == [[[0.0, 3.0], [3.0, 0.0]]] and calls == [1]
+    stray = a.clone()
+    stray[0, 0, 0] = 0.5  # no symbol: differs from itself in the one-hot form
+    assert pairwise_hamming(stray, stray).tolist() == [[[1.0, 3.0], [3.0, 0.0]]] and calls == [1]
+    assert pairwise_hamming(a, a, n_symbols=5).tolist() == [[[0.0, 3.0], [3.0, 0.0]]] and calls == [1]
 
 
 def test_float64_row_sums_follow_torch_for_every_checked_length() -> None:

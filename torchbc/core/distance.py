@@ -97,6 +97,10 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     dtype = PRECISIONS[check_choice("precision", precision, tuple(PRECISIONS))]
     if a.shape[2] <= _DIRECT_MAX_DIM:
         a32, b32 = a.to(torch.float32), b.to(torch.float32)
+        if a.device.type == "cpu" and b.device.type == "cpu" and kernels.enabled():  # the same floats, one pass
+            out = torch.empty(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32)
+            kernels.direct_dists(a32.numpy(), b32.transpose(1, 2).contiguous().numpy(), out.numpy())
+            return out.sqrt_()
         d2 = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
         for j in range(a.shape[2]):  # one [R, n, m] difference per feature
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
@@ -219,9 +223,35 @@ def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = PAD_ACTI
     never an [R, n, m, S] intermediate. Exact (integer counts in float32).
     """
     _check_pair(a, b)
+    if a.device.type == "cpu" and b.device.type == "cpu" and n_symbols <= 4 and kernels.enabled():
+        packed = _hamming_packed(a, b, n_symbols)
+        if packed is not None:
+            return packed
     agree = torch.zeros(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32, device=a.device)
     for k in range(n_symbols):
         ak = (a == k).to(torch.float32)
         bk = ak if b is a else (b == k).to(torch.float32)
         agree.baddbmm_(ak, bk.transpose(1, 2))
     return a.shape[2] - agree
+
+
+def _packed(x: torch.Tensor, n_symbols: int) -> "np.ndarray | None":
+    """x [R, n, S] as `kernels.pack_symbols` words [R, n, ceil(S / 32)]; None unless every value is a symbol."""
+    words = max(1, -(-x.shape[2] // 32))
+    rows = x.to(torch.float32).reshape(x.shape[0] * x.shape[1], x.shape[2]).contiguous().numpy()
+    out = np.empty((rows.shape[0], words), np.uint64)
+    if not kernels.pack_symbols(rows, n_symbols, out):
+        return None
+    return out.reshape(x.shape[0], x.shape[1], words)
+
+
+def _hamming_packed(a: torch.Tensor, b: torch.Tensor, n_symbols: int) -> "torch.Tensor | None":
+    """pairwise_hamming by 2-bit fields and popcounts (integer counts: the same floats as the one-hot
+    products); None where a value is not a symbol 0 .. n_symbols - 1, which the one-hot form handles."""
+    pa = _packed(a, n_symbols)
+    pb = pa if b is a else _packed(b, n_symbols)
+    if pa is None or pb is None:
+        return None
+    out = torch.empty(a.shape[0], a.shape[1], b.shape[1], dtype=torch.float32)
+    kernels.hamming_packed(pa, pb, out.numpy())
+    return out

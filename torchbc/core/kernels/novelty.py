@@ -257,6 +257,112 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
 sparse_sq_dists = _jit(_sparse_sq_dists_py)
 
 
+# ---------------------------------------------------------------- Euclidean distances of a few features
+
+
+def _direct_dists_py(a, bt, out):
+    """The squared distances of pairwise_euclidean's direct form (D <= 16, float32) for a [R, n, D] and
+    b [R, m, D], given as bt = b transposed, [R, D, m]: for each pair the same float32 operations in the
+    same order as the eager slices (d2 = 0, d2 += (a_k - b_k)² for k = 0 .. D - 1, each square rounded
+    before its addition), in one pass over each output row (vectorised over b's rows) instead of three
+    per feature. The caller takes torch.sqrt of them: torch's float32 sqrt on the CPU is not the
+    correctly rounded one (28.433014 for sqrt(808.43634), not 28.433016)."""
+    m = bt.shape[2]
+    for r in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            row = out[r, i]
+            for j in range(m):
+                row[j] = np.float32(0.0)
+            for k in range(a.shape[2]):
+                x = a[r, i, k]
+                col = bt[r, k]
+                for j in range(m):
+                    d = np.float32(x - col[j])
+                    row[j] = np.float32(row[j] + np.float32(d * d))
+
+
+direct_dists = _jit(_direct_dists_py)
+
+
+# ---------------------------------------------------------------- Hamming distances of symbol sequences
+
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_H01 = np.uint64(0x0101010101010101)
+
+
+def _popcount_py(x):
+    """The number of set bits of a uint64 (LLVM turns this form into one popcnt where the CPU has it)."""
+    x = x - ((x >> np.uint64(1)) & _M1)
+    x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
+    x = (x + (x >> np.uint64(4))) & _M4
+    return (x * _H01) >> np.uint64(56)
+
+
+if numba is not None:
+    from numba import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _ctpop(typingctx, x):
+        """LLVM's ctpop on an unsigned integer: one popcnt instruction where the CPU has it (LLVM does not
+        recognise `_popcount_py`'s form here: measured, no popcnt in the machine code)."""
+        if not isinstance(x, types.Integer) or x.signed:
+            return None
+
+        def codegen(context, builder, signature, args):
+            return builder.ctpop(args[0])
+
+        return x(x), codegen
+
+    _popcount = _ctpop
+else:
+    _popcount = _popcount_py
+
+
+def _pack_symbols_py(x, n_symbols, out):
+    """Rows of symbols (float32 [N, S], each one of 0 .. n_symbols - 1 <= 3) as 2-bit fields, 32 a word:
+    out uint64 [N, ceil(S / 32)], unused fields 0. False (out unfinished) if any value is not such a
+    symbol: the one-hot form counts those as differing even from themselves, which fields cannot."""
+    steps = x.shape[1]
+    top = np.float32(n_symbols)
+    good = True
+    for i in range(x.shape[0]):
+        for w in range(out.shape[1]):
+            word = np.uint64(0)
+            for t in range(32 * w, min(steps, 32 * w + 32)):  # branch-free: one flag for the whole input
+                v = x[i, t]
+                ok = (v >= np.float32(0.0)) & (v < top)  # NaN fails too
+                v = v if ok else np.float32(0.0)
+                c = np.uint64(v)
+                good &= ok & (np.float32(c) == v)
+                word |= c << np.uint64(2 * (t - 32 * w))
+            out[i, w] = word
+        if not good:
+            return False
+    return True
+
+
+pack_symbols = _jit(_pack_symbols_py)
+
+
+def _hamming_packed_py(pa, pb, out):
+    """out[r, i, j] = the number of positions where rows pa[r, i] and pb[r, j] (`pack_symbols` words,
+    uint64 [R, n, W] and [R, m, W]) hold different symbols: fields that differ in either bit."""
+    for r in range(pa.shape[0]):
+        for i in range(pa.shape[1]):
+            for j in range(pb.shape[1]):
+                c = np.uint64(0)
+                for w in range(pa.shape[2]):
+                    x = pa[r, i, w] ^ pb[r, j, w]
+                    c += _popcount((x | (x >> np.uint64(1))) & _M1)
+                out[r, i, j] = np.float32(c)
+
+
+hamming_packed = _jit(_hamming_packed_py)
+
+
 def _gemm_check(d: int, kc: int, seed: int) -> bool:
     """Whether sparse_sq_dists with blocks of `kc` equals torch.baddbmm bit for bit on random features of width d:
     sparse and dense rows, wide magnitudes, repeated and zero rows, b a batch-strided view or a itself."""
