@@ -1,0 +1,137 @@
+"""Evaluations per second of every method, measured, and the full experiment's time from them.
+
+For each measured target and each method, one `evaluate.py` process (--tasks N, one
+thread, --quiet, the learned-BC folders the committed evaluation in RESULTS used) is
+timed by its own `search_s` (summary.json: the search, without start-up and outputs,
+which 5,000 tasks make negligible); its rate is the sum of per_task.csv's
+'evaluations' over that time. Methods differ: fitness computes no novelty, ns_xy's
+distances are two-dimensional, SPIRIT's and the learned BCs' are sparse vectors of
+hundreds to thousands of features, the autoencoder adds an encoder.
+
+The estimate: every committed row of RESULTS/<target>/per_task.csv (all six targets,
+all methods) stands for 5000 / (its task count) rows of the paper's experiment, at
+the measured rate of its method on the measured target that stands for its target
+(simple, complex -> complex; simple_open, complex_open -> simple_open; the forests ->
+complex_open_forest). Printed: the rates, core-seconds per target, and hours on
+--cores cores for all 5,000 tasks and for those not yet committed.
+
+Run it as the replication runs (`MKL_CBWR=AVX`, one thread per process, the other
+cores idle):
+
+    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STANDS_FOR = {
+    "simple": "complex",
+    "complex": "complex",
+    "simple_open": "simple_open",
+    "complex_open": "simple_open",
+    "simple_open_forest": "complex_open_forest",
+    "complex_open_forest": "complex_open_forest",
+}
+
+
+def base_method(name: str) -> str:
+    """ns_spirit_i2s@simple_forest -> ns_spirit_i2s."""
+    return name.split("@", 1)[0]
+
+
+def committed(results: Path, target: str) -> "tuple[dict[str, int], int, list[str]]":
+    """Evaluations per base method, the task count, and the BC folders of RESULTS/<target>."""
+    rows = list(csv.DictReader((results / target / "per_task.csv").open()))
+    evals: "dict[str, int]" = defaultdict(int)
+    for r in rows:
+        evals[base_method(r["method"])] += int(r["evaluations"])
+    summary = json.loads((results / target / "summary.json").read_text())
+    bcs = [str(ROOT / b) for b in summary["settings"].get("bcs") or []]
+    return dict(evals), int(summary["tasks"]), bcs
+
+
+def measure(target: str, method: str, tasks: int, bcs: "list[str]", threads: int) -> "tuple[int, float]":
+    """(evaluations, search seconds) of one evaluate.py process."""
+    with tempfile.TemporaryDirectory(prefix="method_rates_") as tmp:
+        out = Path(tmp) / "out"
+        cmd = [sys.executable, str(ROOT / "evaluate.py"), "--target", target, "--tasks", str(tasks)]
+        cmd += ["--methods", method, "--threads", str(threads), "--quiet", "--out", str(out)]
+        if method not in ("fitness", "ns_xy", "ns_action_history", "ns_spirit"):
+            cmd += ["--bcs", *bcs, "--pairing", "paper"]
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if r.returncode != 0:
+            tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+            raise SystemExit(f"error: {' '.join(cmd[1:])} failed (exit {r.returncode}): {tail}")
+        evals = sum(int(row["evaluations"]) for row in csv.DictReader((out / "per_task.csv").open()))
+        return evals, float(json.loads((out / "summary.json").read_text())["search_s"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", type=Path, default=ROOT / "results" / "paper", help="the committed evaluation")
+    ap.add_argument("--targets", nargs="+", default=sorted(set(STANDS_FOR.values())), help="targets measured")
+    ap.add_argument("--tasks", type=int, default=32, help="test tasks per measured run (default 32)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores for the time in hours")
+    ap.add_argument("--full", type=int, default=5000, help="test tasks per target of the full experiment")
+    args = ap.parse_args()
+    unknown = [t for t in args.targets if t not in STANDS_FOR.values()]
+    if unknown:
+        raise SystemExit(f"error: --targets {unknown[0]!r} is not one of {sorted(set(STANDS_FOR.values()))}")
+    print(f"MKL_CBWR={os.environ.get('MKL_CBWR', '(unset)')}, {args.tasks} tasks per run, {args.threads} thread(s)")
+
+    rate: "dict[tuple[str, str], float]" = {}
+    for target in args.targets:
+        evals, _, bcs = committed(args.results, target)
+        for method in evals:
+            n, s = measure(target, method, args.tasks, bcs, args.threads)
+            rate[target, method] = n / s
+            print(f"{target:>20} {method:>18}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s", flush=True)
+
+    print(f"\nthe full experiment ({args.full:,} tasks per target) at these rates:")
+    total = remaining = 0.0
+    rows = estimate(args.results, rate, args.full)
+    for target, row in rows.items():
+        if isinstance(row, str):
+            print(f"{target:>20}: not estimated ({row})")
+            continue
+        n_full, core_s, left_s = row
+        total, remaining = total + core_s, remaining + left_s
+        print(f"{target:>20}: {n_full / 1e6:8.1f} M evaluations, {core_s:9,.0f} core-s (rates of {STANDS_FOR[target]})")
+    some = " of the estimated targets" if any(isinstance(r, str) for r in rows.values()) else ""
+    print(
+        f"total{some} {total:,.0f} core-s = {total / 3600:.1f} core-h: {total / 3600 / args.cores:.1f} h on "
+        f"{args.cores} cores; {remaining / 3600 / args.cores:.1f} h for the tasks not yet committed"
+    )
+
+
+def estimate(
+    results: Path, rate: "dict[tuple[str, str], float]", full: int
+) -> "dict[str, tuple[float, float, float] | str]":
+    """Per target of RESULTS: (evaluations at `full` tasks, core-seconds for them, core-seconds for the tasks
+    beyond those committed), each committed row scaled by full / tasks at its method's rate on the target
+    standing for its own; or why it cannot be estimated (a rate missing)."""
+    out: "dict[str, tuple[float, float, float] | str]" = {}
+    for target, stand in STANDS_FOR.items():
+        evals, tasks, _ = committed(results, target)
+        missing = [m for m in evals if (stand, m) not in rate]
+        if missing:
+            out[target] = f"{stand} not measured for {', '.join(missing)}"
+            continue
+        core_s = sum(e * full / tasks / rate[stand, m] for m, e in evals.items())
+        out[target] = (sum(evals.values()) * full / tasks, core_s, core_s * max(0, full - tasks) / full)
+    return out
+
+
+if __name__ == "__main__":
+    main()
