@@ -84,7 +84,8 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     a: [R, n, D], b: [R, m, D] -> float32 [R, n, m].
 
     For a few features (D ≤ 16) the differences are formed explicitly, one
-    [R, n, m] slice per feature. Otherwise the distance is
+    [R, n, m] slice per feature (on the CPU with the kernels, the same floats in one
+    pass). Otherwise the distance is
     `sqrt(max(|a|² + |b|² − 2 a·b, 0))` from one batched matrix product, done in
     `precision`. In float64 (the default) it matches brute force to ~1e-6. In
     float32 the cancellation leaves identical behaviours, which are common (a
@@ -220,7 +221,8 @@ def pairwise_hamming(a: torch.Tensor, b: torch.Tensor, n_symbols: int = PAD_ACTI
     a: [R, n, S], b: [R, m, S], integer-valued symbols in [0, n_symbols) -> float32 [R, n, m].
 
     Computed as `S − Σ_k onehot_k(a) · onehot_k(b)ᵀ`: one matrix product per symbol,
-    never an [R, n, m, S] intermediate. Exact (integer counts in float32).
+    never an [R, n, m, S] intermediate. Exact (integer counts in float32). On the CPU with the
+    kernels, up to 4 symbols: the same counts from 2-bit fields and popcounts (design §3.3).
     """
     _check_pair(a, b)
     if a.device.type == "cpu" and b.device.type == "cpu" and n_symbols <= 4 and kernels.enabled():
