@@ -293,7 +293,7 @@ _H01 = np.uint64(0x0101010101010101)
 
 
 def _popcount_py(x):
-    """The number of set bits of a uint64 (LLVM turns this form into one popcnt where the CPU has it)."""
+    """The number of set bits of a uint64, portably (the kernels use `_ctpop` where numba is installed)."""
     x = x - ((x >> np.uint64(1)) & _M1)
     x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
     x = (x + (x >> np.uint64(4))) & _M4
