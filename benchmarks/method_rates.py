@@ -33,6 +33,8 @@ import tempfile
 from collections import defaultdict
 from pathlib import Path
 
+from torchbc.experiment.methods import BASELINES
+
 ROOT = Path(__file__).resolve().parents[1]
 STANDS_FOR = {
     "simple": "complex",
@@ -66,7 +68,7 @@ def measure(target: str, method: str, tasks: int, bcs: "list[str]", threads: int
         out = Path(tmp) / "out"
         cmd = [sys.executable, str(ROOT / "evaluate.py"), "--target", target, "--tasks", str(tasks)]
         cmd += ["--methods", method, "--threads", str(threads), "--quiet", "--out", str(out)]
-        if method not in ("fitness", "ns_xy", "ns_action_history", "ns_spirit"):
+        if method not in BASELINES:  # a learned BC: the committed evaluation's folders
             cmd += ["--bcs", *bcs, "--pairing", "paper"]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         if r.returncode != 0:

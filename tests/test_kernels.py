@@ -39,9 +39,9 @@ def same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
     return a.shape == b.shape and a.dtype == b.dtype and torch.equal(a.view(torch.int32), b.view(torch.int32))
 
 
-def eager(monkeypatch: pytest.MonkeyPatch, fn):
-    """fn() with the kernels switched off."""
-    with monkeypatch.context() as m:
+def eager(fn):
+    """fn() with the kernels switched off (a context of its own: usable inside hypothesis tests too)."""
+    with pytest.MonkeyPatch.context() as m:
         m.setattr(kernels, "enabled", lambda: False)
         return fn()
 
@@ -124,14 +124,11 @@ def test_spirit_features_equal_the_eager_features(
     ctx = bc.context(world_of(domain), torch.tensor(run_tasks))
     ep = traces(domain, seed, p, max_steps, run_tasks)
     got = bc.features(ep, ctx, len(run_tasks))
-    with pytest.MonkeyPatch.context() as m:
-        m.setattr(kernels, "enabled", lambda: False)
-        want = bc.features(ep, ctx, len(run_tasks))
-    assert same_bits(got, want)
+    assert same_bits(got, eager(lambda: bc.features(ep, ctx, len(run_tasks))))
 
 
 @pytest.mark.parametrize("domain", ["complex", "complex_open_forest"])
-def test_spirit_features_of_real_rollouts(domain: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_spirit_features_of_real_rollouts(domain: str) -> None:
     world = world_of(domain)
     task = torch.tensor([2, 0, 2]).repeat_interleave(50)
     table = torch.randint(
@@ -141,11 +138,11 @@ def test_spirit_features_of_real_rollouts(domain: str, monkeypatch: pytest.Monke
     bc = SpiritBC()
     ctx = bc.context(world, torch.tensor([2, 0, 2]))
     got = bc.features(ep, ctx, 3)
-    assert same_bits(got, eager(monkeypatch, lambda: bc.features(ep, ctx, 3)))
+    assert same_bits(got, eager(lambda: bc.features(ep, ctx, 3)))
     assert bool((got != 0).any())
     sub = bc.context(world, torch.tensor([0, 2, 2, 0])).select(torch.tensor([1, 3]))  # a selected context
     ep2 = rollout(world, torch.tensor([2, 0]).repeat_interleave(7), TablePolicy(table[:14]), max_steps=200)
-    assert same_bits(bc.features(ep2, sub, 2), eager(monkeypatch, lambda: bc.features(ep2, sub, 2)))
+    assert same_bits(bc.features(ep2, sub, 2), eager(lambda: bc.features(ep2, sub, 2)))
 
 
 def test_spirit_kernel_rejects_states_a_task_cannot_produce() -> None:
@@ -172,15 +169,13 @@ WILD = DNNConfig(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1
         ("simple", DNNConfig(init_weight=1.0)),
     ],
 )
-def test_searches_are_identical_with_and_without_kernels(
-    domain: str, dnn: DNNConfig, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_searches_are_identical_with_and_without_kernels(domain: str, dnn: DNNConfig) -> None:
     config = SearchConfig(pop_size=40, n_parents=10, children_per_parent=4, max_evals=400)
 
     def search():
         return run_search(domain, range(4), method="novelty", bc="spirit", config=config, dnn=dnn)
 
-    fast, slow = search(), eager(monkeypatch, search)
+    fast, slow = search(), eager(search)
     assert any(int(r.n_hidden.max()) > 0 for r in fast)
     for a, b in zip(fast, slow):
         for f in ("task_seed", "solved", "evaluations", "best_fitness"):
@@ -221,10 +216,8 @@ def test_mutation_equals_the_eager_mutation(
         uw = torch.rand(pop, 2, c, generator=g)
         rows = torch.randint(0, pop, (pop,), generator=g)  # parents picked with repeats, as selection does
         got = mutate(cfg, genomes, u, uw, rows=rows)
-        with pytest.MonkeyPatch.context() as m:
-            m.setattr(kernels, "enabled", lambda: False)
-            want = mutate(cfg, genomes, u, uw, rows=rows)
-            assert same_bits(mutate(cfg, genomes[rows], u, uw).weight, want.weight)
+        want = eager(lambda: mutate(cfg, genomes, u, uw, rows=rows))
+        assert same_bits(eager(lambda: mutate(cfg, genomes[rows], u, uw)).weight, want.weight)
         assert same_bits(got.weight, want.weight)
         assert torch.equal(got.mask, want.mask) and torch.equal(got.hidden, want.hidden)
         genomes = got
@@ -281,15 +274,12 @@ def test_knn_novelty_equals_the_eager_novelty(
     archive = torch.randn(runs, cap, dim, generator=g)
     sizes = torch.randint(0, cap + 1, (runs,), generator=g)
     got = knn_novelty(pop, archive, sizes, k, pairwise_euclidean)
-    with pytest.MonkeyPatch.context() as m:
-        m.setattr(kernels, "enabled", lambda: False)
-        want = knn_novelty(pop, archive, sizes, k, pairwise_euclidean)
-    assert same_bits(got, want)
+    assert same_bits(got, eager(lambda: knn_novelty(pop, archive, sizes, k, pairwise_euclidean)))
 
 
-def test_run_streams_fill_each_runs_row_from_its_own_generator(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_run_streams_fill_each_runs_row_from_its_own_generator() -> None:
     """RunRandom.rand writes each run's draws into its row: the same numbers as a fresh tensor per run."""
-    a, b = RunRandom([5, 6, 7]), eager(monkeypatch, lambda: RunRandom([5, 6, 7]))
+    a, b = RunRandom([5, 6, 7]), eager(lambda: RunRandom([5, 6, 7]))
     assert all(isinstance(g, torch.Generator) for g in b.generators)
     for shape in ((4,), (10, 2, 33), (0,), (2, 0)):
         want = torch.stack([torch.rand(shape, generator=g) for g in b.generators])
@@ -336,11 +326,7 @@ def test_float64_distances_equal_the_eager_distances(
         a[torch.rand(a.shape, generator=g) < 0.9] = 0.0
         b[:, :1] = a[:, :1]
     for x, y in ((a, b), (a, a), (a[:, ::2], b)):  # also a population against itself, and a strided view
-        got = pairwise_euclidean(x, y)
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(kernels, "enabled", lambda: False)
-            want = pairwise_euclidean(x, y)
-        assert same_bits(got, want)
+        assert same_bits(pairwise_euclidean(x, y), eager(lambda: pairwise_euclidean(x, y)))
 
 
 @PROPS
@@ -364,11 +350,7 @@ def test_few_feature_distances_equal_the_eager_slices(
         buf[:, :1] = a[:, :1]
     b = buf[:, :m]  # as the novelty archive: the used rows of a larger buffer
     for x, y in ((a, b), (a, a), (a.to(torch.float64), b.to(torch.float64))):
-        got = pairwise_euclidean(x, y)
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(kernels, "enabled", lambda: False)
-            want = pairwise_euclidean(x, y)
-        assert same_bits(got, want)
+        assert same_bits(pairwise_euclidean(x, y), eager(lambda: pairwise_euclidean(x, y)))
 
 
 @PROPS
@@ -397,10 +379,7 @@ def test_hamming_distances_equal_the_one_hot_products(
         a[0, 0, steps // 3] = stray
     for x, y in ((a, b), (a, a)):
         got = pairwise_hamming(x, y, n_symbols)
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(kernels, "enabled", lambda: False)
-            want = pairwise_hamming(x, y, n_symbols)
-        assert got.dtype == torch.float32 and torch.equal(got, want)
+        assert got.dtype == torch.float32 and torch.equal(got, eager(lambda: pairwise_hamming(x, y, n_symbols)))
 
 
 def test_hamming_distances_use_the_packed_kernel_only_for_symbols(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -453,9 +432,7 @@ def test_table_rollouts_equal_the_eager_table_path(
     torch.set_num_threads(threads)
     try:
         got = rollout(world, task, TablePolicy(table), max_steps=max_steps)
-        with pytest.MonkeyPatch.context() as m:
-            m.setattr(kernels, "enabled", lambda: False)
-            want = rollout(world, task, TablePolicy(table), max_steps=max_steps)
+        want = eager(lambda: rollout(world, task, TablePolicy(table), max_steps=max_steps))
     finally:
         torch.set_num_threads(old)
     for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
@@ -714,11 +691,11 @@ def test_sparse_distances_equal_the_dense_product_under_mkl_cbwr_avx(tmp_path) -
 
 @pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_forest", "complex_open_forest"])
 @pytest.mark.parametrize("frame", ["egocentric", "compass"])
-def test_world_tables_equal_the_eager_tables(domain: str, frame: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_world_tables_equal_the_eager_tables(domain: str, frame: str) -> None:
     mazes = get_domain(domain).with_goal_frame(frame).tasks(range(3, 6))
     assert {m.goal_frame for m in mazes} == {frame}
     fast = World.from_mazes(mazes)
-    slow = eager(monkeypatch, lambda: World.from_mazes(mazes))
+    slow = eager(lambda: World.from_mazes(mazes))
     assert torch.equal(fast.sense, slow.sense) and torch.equal(fast.step, slow.step)
     assert len(fast.state_sets) == len(slow.state_sets) == 3
     for a, b in zip(fast.state_sets, slow.state_sets):
@@ -743,10 +720,10 @@ def test_maze_complexity_equals_the_python_draw(seed: int, attempt: int) -> None
             assert kernels.maze_complexity(key, dom.size, dom.n_walls, dom.forest) == complexity, (dom.name, seed, a)
 
 
-def test_mazes_are_the_same_with_and_without_the_compiled_rejection(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_mazes_are_the_same_with_and_without_the_compiled_rejection() -> None:
     for name in ("complex", "simple_open", "complex_open_forest"):
         fast = get_domain(name).tasks(range(7))
-        slow = eager(monkeypatch, lambda: get_domain(name).tasks(range(7)))
+        slow = eager(lambda: get_domain(name).tasks(range(7)))
         for a, b in zip(fast, slow):
             assert a.attempt == b.attempt and a.goal == b.goal and a.complexity == b.complexity
             assert np.array_equal(a.box, b.box) and a.tree_key == b.tree_key
