@@ -320,6 +320,27 @@ def test_result_hash():
     assert result_hash(Train(scale=1.0), ()) != result_hash(Train(scale=None), ())
 
 
+def test_a_setting_added_later_leaves_earlier_checkpoints_resumable():
+    # search.distances came after checkpoints were written: at "exact" (what they computed) it is not
+    # hashed, so their hash still matches; "fast" changes results, so it changes the hash. The committed
+    # evaluation's summary carries the hash of its saved settings, which lack the key.
+    from torchbc.core.search import SearchConfig
+    from torchbc.experiment import evaluate
+    from torchbc.experiment.checkpoint import result_settings
+    from torchbc.experiment.settings import EvalConfig
+
+    exact, fast = EvalConfig(), EvalConfig(search=SearchConfig(distances="fast"))
+    assert "search.distances" not in result_settings(exact, evaluate.NOT_RESULTS)
+    assert result_settings(fast, evaluate.NOT_RESULTS)["search.distances"] == "fast"
+    assert evaluate.result_hash(fast) != evaluate.result_hash(exact)
+    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "complex")
+    with open(os.path.join(folder, "config.toml"), encoding="utf-8") as f:
+        assert "distances" not in f.read()
+    with open(os.path.join(folder, "summary.json"), encoding="utf-8") as f:
+        committed = json.load(f)["result_hash"]
+    assert evaluate.result_hash(load_config(EvalConfig, os.path.join(folder, "config.toml"))) == committed
+
+
 ints = st.integers(-(2**63), 2**63 - 1)
 floats = st.floats(allow_nan=False)
 searches = st.builds(

@@ -545,21 +545,17 @@ def test_mutation_with_float64_uniforms_fails_as_the_eager_path_does(monkeypatch
 
 def blocked_model(a: np.ndarray, b: np.ndarray, kc: int) -> np.ndarray:
     """The order sparse_sq_dists reproduces, dense and in plain numpy: c = |a|² + |b|², then per block of kc
-    features c = c + (-2)·(the block's products summed in feature order from 0). Norms as torch sums them."""
+    features c = c + (-2)·(the block's products summed in feature order from 0). Norms as torch sums them.
+    Each numpy op below is one IEEE float64 operation per element, so every pair gets exactly these roundings."""
     a64, b64 = a.astype(np.float64), b.astype(np.float64)
     aa = torch.from_numpy(a64).square().sum(-1).numpy()
     bb = torch.from_numpy(b64).square().sum(-1).numpy()
     out = aa[:, :, None] + bb[:, None, :]
-    for r in range(a.shape[0]):
-        for i in range(a.shape[1]):
-            for j in range(b.shape[1]):
-                c = out[r, i, j]
-                for k0 in range(0, a.shape[2], kc):
-                    acc = 0.0
-                    for k in range(k0, min(a.shape[2], k0 + kc)):
-                        acc = acc + a64[r, i, k] * b64[r, j, k]
-                    c = c + (-2.0) * acc
-                out[r, i, j] = c
+    for k0 in range(0, a.shape[2], kc):
+        acc = np.zeros_like(out)
+        for k in range(k0, min(a.shape[2], k0 + kc)):
+            acc = acc + a64[:, :, None, k] * b64[:, None, :, k]
+        out = out + (-2.0) * acc
     return out
 
 
@@ -576,7 +572,7 @@ def csr(x: np.ndarray) -> tuple:
     d=st.integers(1, 700),
     n=st.integers(1, 9),
     m=st.integers(1, 9),
-    kc=st.sampled_from([8, 16, 128, 160, 256]),
+    kc=st.sampled_from([1, 8, 16, 128, 160, 256]),
     density=st.floats(0.0, 1.0),
     seed=st.integers(0, 2**31),
 )
@@ -594,6 +590,80 @@ def test_sparse_distances_sum_in_the_blocked_order(d: int, n: int, m: int, kc: i
     ptr, idx, val, norms = csr(a)
     assert np.array_equal(norms, torch.from_numpy(a.astype(np.float64)).square().sum(-1).numpy().reshape(-1))
     assert np.array_equal(idx[: ptr[-1]], np.nonzero(a.reshape(-1, d))[1])
+
+
+def test_fixed_block_is_mkls_avx_block_as_measured() -> None:
+    # gemm_block's measurements under MKL_CBWR=AVX on an Intel CPU (design §3.3); the AVX test below checks
+    # the formula on the domains' widths wherever that path is reproduced.
+    measured = {17: 256, 100: 256, 256: 256, 300: 152, 318: 160, 327: 164, 329: 164, 340: 172, 342: 172}
+    measured |= {354: 180, 500: 252, 510: 256, 511: 256, 1383: 256, 1443: 256, 4149: 256}
+    assert {d: kernels.fixed_block(d) for d in measured} == measured
+    with pytest.raises(ValueError, match="0"):
+        kernels.fixed_block(0)
+
+
+@pytest.mark.skipif(not kernels.enabled(), reason="the fast distances are the compiled kernel")
+@PROPS
+@given(
+    runs=st.integers(1, 3),
+    n=st.integers(1, 13),
+    m=st.integers(1, 13),
+    d=st.sampled_from([17, 40, 300, 327, 600]),
+    density=st.floats(0.0, 1.0),
+    itself=st.booleans(),
+    strided=st.booleans(),
+    seed=st.integers(0, 2**31),
+)
+def test_fast_distances_sum_in_the_fixed_order_on_any_shape(
+    runs: int, n: int, m: int, d: int, density: float, itself: bool, strided: bool, seed: int
+) -> None:
+    # "fast": the sparse kernel for every shape, density and layout (odd self-products, a few rows, dense
+    # rows, an archive-like view), in MKL's AVX order (fixed_block), so the same bits on every CPU.
+    from torchbc.core.distance import distance_mode
+
+    rng = np.random.default_rng(seed)
+    x = (rng.standard_normal((runs, n + m + 2, d)) * np.exp(2 * rng.standard_normal((runs, n + m + 2, 1)))).astype(
+        np.float32
+    )
+    x[rng.random(x.shape) > density] = 0.0
+    x[:, n - 1] = x[:, 0]  # identical behaviours (computed once, copied)
+    store = torch.from_numpy(x)
+    a = store[:, :n].contiguous()
+    b = a if itself else (store[:, n : n + m] if strided else store[:, n : n + m].contiguous())
+    with distance_mode("fast"):
+        got = pairwise_euclidean(a, b)
+    want = torch.from_numpy(blocked_model(a.numpy(), b.contiguous().numpy(), kernels.fixed_block(d)))
+    assert torch.equal(got, want.clamp_min_(0.0).sqrt_().to(torch.float32))
+    exact = pairwise_euclidean(a, b).double()  # the default: this CPU's dense product; roundings apart
+    a64, b64 = a.double(), b.double()
+    scale = a64.square().sum(-1)[:, :, None] + b64.square().sum(-1)[:, None, :]  # the cancellation's size
+    assert ((got.double().square() - exact.square()).abs() <= 1e-6 * exact.square() + 1e-13 * scale).all()
+
+
+@pytest.mark.skipif(not kernels.enabled(), reason="the fast distances are the compiled kernel")
+def test_a_fast_search_equals_one_with_the_reference_distances() -> None:
+    # The batched search with distances="fast" against the same search whose BC computes its distances with
+    # the plain-numpy model of the fixed order (the oracle): the same runs, move for move.
+    class ModelSpirit(SpiritBC):
+        def distance(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+            d2 = torch.from_numpy(blocked_model(a.numpy(), b.contiguous().numpy(), kernels.fixed_block(a.shape[2])))
+            return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
+
+    def outcome(bc, distances: str) -> list:
+        cfg = SearchConfig(max_evals=900, distances=distances)
+        res = run_search("complex", range(3), method="novelty", bc=bc, config=cfg)
+        return [(r.solved, r.evaluations, r.best_fitness, r.n_connections.tolist()) for r in res]
+
+    assert outcome("spirit", "fast") == outcome(ModelSpirit(), "exact")
+
+
+def test_bad_distance_mode_is_a_clear_error() -> None:
+    from torchbc.core.distance import distance_mode
+
+    with pytest.raises(UsageError, match="'sloppy'.*exact, fast"):
+        SearchConfig(distances="sloppy")
+    with pytest.raises(UsageError, match="'sloppy'"), distance_mode("sloppy"):
+        pass
 
 
 def test_sparse_rows_report_non_finite_and_dense_inputs() -> None:
@@ -616,6 +686,9 @@ from torchbc.core.search import SearchConfig
 # domains (complex, complex_open, simple_open, simple, simple_open_forest, complex_open_forest)
 blocks = {d: kernels.gemm_block(d) for d in (318, 4149, 300, 100, 327, 342, 348, 354, 1413, 1443)}
 print("blocks", blocks)
+fixed = {d: kernels.fixed_block(d) for d in blocks}
+if 0 not in blocks.values():  # the "fast" distances' order is this path's, on every width measured
+    assert fixed == blocks, (fixed, blocks)
 if 0 in blocks.values():
     print("UNREPRODUCED")
     raise SystemExit(0)

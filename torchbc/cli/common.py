@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchbc.core.distance import DISTANCE_MODES
 from torchbc.errors import UsageError
 from torchbc.sensors import GOAL_FRAMES
 
@@ -278,6 +279,16 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         choices=("weights_first", "structure_first"),
         help="perturb the weights before changing the structure (weights_first: nn2's order, the default) or "
         "after (structure_first: torchbc's order before 0.2)",
+    )
+    add_setting(
+        p,
+        "--distances",
+        cls,
+        "search.distances",
+        choices=DISTANCE_MODES,
+        help="how the CPU sums the float64 SPIRIT distances: exact (as this CPU's BLAS does, the default: the "
+        "results of earlier versions on this machine) or fast (sparse, one fixed order on every CPU: 1.2-1.4x "
+        "faster novelty searches; a rounding apart from exact off MKL's AVX path, design 6.4)",
     )
     add_threads_flag(p)
     p.add_argument(

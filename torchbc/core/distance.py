@@ -33,6 +33,15 @@ def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
 
 PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
 
+DISTANCE_MODES = ("exact", "fast")
+"""How float64 Euclidean distances of many features are summed on the CPU (design §6.4). "exact": as this
+CPU's BLAS sums its dense product (reproduced by the sparse kernel where that order is known), so results
+equal the dense code's on this machine. "fast": the sparse kernel everywhere, in the order of MKL's AVX path
+(`kernels.fixed_block`): the same bits on every CPU, equal to "exact" where MKL takes that path, and a
+rounding apart (last bits of a few distances) elsewhere."""
+
+_mode = threading.local()  # .value: this thread's distance mode, set by distance_mode
+
 _prepared = threading.local()  # .entry: (key of a tensor view, its float64 values, their squared row norms)
 # Novelty compares a population with itself, then with the archive: a sparse product keeps the population's
 # nonzeros for the second call. `.entry`: (a weak reference to it, as a freed tensor's memory is reused at
@@ -78,6 +87,18 @@ def prepared_rows(view: torch.Tensor, wide: torch.Tensor, sq: torch.Tensor) -> I
         _prepared.entry = old
 
 
+@contextlib.contextmanager
+def distance_mode(mode: str) -> Iterator[None]:
+    """Within the block, float64 `pairwise_euclidean` calls in this thread sum in `mode` (DISTANCE_MODES)."""
+    check_choice("distances", mode, DISTANCE_MODES)
+    old = getattr(_mode, "value", "exact")
+    _mode.value = mode
+    try:
+        yield
+    finally:
+        _mode.value = old
+
+
 def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float64") -> torch.Tensor:
     """Euclidean distances between the rows of `a` and `b` within each run.
 
@@ -109,7 +130,8 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     fast = dtype == torch.float64 and a.device.type == "cpu" and kernels.enabled() and kernels.sum64_width() > 0
     entry = getattr(_prepared, "entry", None)
     if fast:
-        out = _sparse_euclidean(a, b, entry)
+        fixed = getattr(_mode, "value", "exact") == "fast"
+        out = _sparse_euclidean(a, b, entry, fixed)
         if out is not None:
             return out
     ah, aa = _wide(a, dtype, fast, "a")  # ah, bh: valid until the next call (scratch)
@@ -127,13 +149,13 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
 
 
-def _csr(x: torch.Tensor, norms: "np.ndarray | None") -> "tuple | None":
+def _csr(x: torch.Tensor, norms: "np.ndarray | None", dense_too: bool = False) -> "tuple | None":
     """(ptr, idx, val, norms) of x's rows [R·n, D] (kernels.sparse_rows), `norms` if given; None if x is not
-    finite or more than 1/8 of it is nonzero (the dense product is cheaper then)."""
+    finite or, unless `dense_too`, more than 1/8 of it is nonzero (the dense product is cheaper then)."""
     flat = x.reshape(-1, x.shape[2]).numpy()
     n = flat.shape[0]
     ptr = np.empty(n + 1, np.int64)
-    cap = max(1, flat.size // 8)
+    cap = max(1, flat.size if dense_too else flat.size // 8)
     idx, val = np.empty(cap, np.int32), np.empty(cap, np.float64)
     want = norms is None
     norms = np.empty(n, np.float64) if want else np.ascontiguousarray(norms.reshape(-1))
@@ -142,40 +164,43 @@ def _csr(x: torch.Tensor, norms: "np.ndarray | None") -> "tuple | None":
     return ptr, idx, val, norms
 
 
-def _sparse_euclidean(a: torch.Tensor, b: torch.Tensor, entry: "tuple | None") -> "torch.Tensor | None":
-    """The float64 distances of sparse float32 features from their common nonzero features only (kernels.
-    sparse_sq_dists), bit for bit the dense product's; None where that product's order is not reproduced
-    here (kernels.gemm_block), the inputs do not fit or are not sparse: the dense product is taken then.
-    A population's rows are kept from one call to the next (novelty compares it with itself, then with
-    the archive)."""
+def _sparse_euclidean(
+    a: torch.Tensor, b: torch.Tensor, entry: "tuple | None", fixed: bool = False
+) -> "torch.Tensor | None":
+    """The float64 distances of float32 features from their common nonzero features only (kernels.
+    sparse_sq_dists). Unless `fixed`, bit for bit the dense product's: None where that product's order is not
+    reproduced here (kernels.gemm_block), the inputs do not fit or are not sparse, and the dense product is
+    taken then. With `fixed` ("fast" distances), in MKL's AVX order (kernels.fixed_block) for any shape and
+    density; None only for features that are not finite float32. A population's rows are kept from one call
+    to the next (novelty compares it with itself, then with the archive)."""
     n_runs, n, d = a.shape
     m = b.shape[1]
-    if (
-        a.dtype != torch.float32
-        or b.dtype != torch.float32
-        or not a.is_contiguous()
+    if a.dtype != torch.float32 or b.dtype != torch.float32 or n == 0 or m == 0:
+        return None
+    if not fixed and (
+        not a.is_contiguous()
         or (b.stride(2) != 1 or b.stride(1) != d)  # rows of a contiguous [R, cap, D] store (the archive's) or a itself
         or n < kernels.GEMM_MIN_ROWS
         or m < kernels.GEMM_MIN_COLS
         or (b is a and n % 2)  # a·aᵀ of an odd row count: MKL sums the last diagonal entry otherwise (measured)
     ):
         return None
-    kc = kernels.gemm_block(d)
+    kc = kernels.fixed_block(d) if fixed else kernels.gemm_block(d)
     if kc == 0:
         return None
     last = getattr(_sparse_cache, "entry", None)
-    if last is not None and last[0]() is a and last[1] == a._version:  # the same live tensor, unchanged
+    if last is not None and last[0]() is a and last[1] == a._version and last[3] == fixed:  # the same, unchanged
         ca = last[2]
     else:
-        ca = _csr(a, None)
-        _sparse_cache.entry = (weakref.ref(a), a._version, ca)
+        ca = _csr(a if a.is_contiguous() else a.contiguous(), None, fixed)
+        _sparse_cache.entry = (weakref.ref(a), a._version, ca, fixed)
     if ca is None:
         return None
     if b is a:
         cb = ca
     else:
         kept = entry is not None and entry[0] == _view_key(b)
-        cb = _csr(b if b.is_contiguous() else b.contiguous(), entry[2].numpy() if kept else None)
+        cb = _csr(b if b.is_contiguous() else b.contiguous(), entry[2].numpy() if kept else None, fixed)
         if cb is None:
             return None
     d2 = np.empty((n_runs, n, m), np.float64)

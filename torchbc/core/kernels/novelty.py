@@ -117,19 +117,28 @@ def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
     for i in range(n):
         ptr[i] = nnz
         c = 0
-        for k in range(d):
-            v = np.float64(x[i, k])
-            if v != 0.0:
-                if not np.isfinite(v):
-                    return 1
-                if nnz == cap:
-                    return 2
-                idx[nnz] = k
-                val[nnz] = v
-                nnz += 1
-                pos[c] = k
-                sq[c] = v * v
-                c += 1
+        row = x[i]
+        for k0 in range(0, d, 16):  # skip all-zero chunks with one vectorised test (SPIRIT rows are ~95 % zeros)
+            k1 = min(k0 + 16, d)
+            chunk = row[k0:k1]
+            hit = False
+            for q in range(k1 - k0):
+                hit |= chunk[q] != 0.0  # NaN too, so a non-finite value is seen
+            if not hit:
+                continue
+            for k in range(k0, k1):
+                v = np.float64(row[k])
+                if v != 0.0:
+                    if not np.isfinite(v):
+                        return 1
+                    if nnz == cap:
+                        return 2
+                    idx[nnz] = k
+                    val[nnz] = v
+                    nnz += 1
+                    pos[c] = k
+                    sq[c] = v * v
+                    c += 1
         if want_norms:
             norms[i] = _sparse_sum_row(pos, sq, c, d, width, acc4, tmp)
     ptr[n] = nnz
@@ -175,83 +184,95 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
     """out[r, i, j] = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64ᵀ, alpha=-2) for features given as
     CSR rows (sparse_rows; run r's rows r·n ... of a, r·m ... of b) with squared norms aa [R·n], bb [R·m], as
     MKL's dgemm computes it under MKL_CBWR=AVX: per output, the dot product in blocks of `kc` features, each
-    block summed in feature order from 0, then c = c + (-2)·block, block after block.
+    block summed in feature order from 0, then c = c + (-2)·block, block after block (kc = 1: each product
+    added onto c in turn).
 
-    Only products of two nonzero features are formed: a float32 product is exact in float64 and adding a
-    zero product (or a block of them) leaves a sum unchanged, so skipping them changes no bit. Each row of
-    a meets, feature by feature, the rows of b nonzero there (b's columns, built per run in row order), so
-    the work is the number of common nonzero features. Rows repeated within a run (_same_rows) are
-    computed once and copied: an output depends only on its two rows' contents (their norms follow from
-    them) and the fixed order of operations, so a copy has the same bits.
+    Only products with a nonzero feature of a row of a are formed, against the features that are nonzero in
+    some row of b: a float32 product is exact in float64 and adding a zero product (or a block of them)
+    leaves a sum unchanged, so skipping them changes no bit. Per run, b's distinct rows are laid out densely
+    over the features any of them uses (`cols`: [used feature, distinct row]), so each nonzero of a row of a
+    updates all its outputs in one contiguous (vectorised) pass, element by element in the model's order.
+    Rows repeated within a run (_same_rows: ~40 % of a population's) are computed once and copied: an output
+    depends only on its two rows' contents (their norms follow from them) and the fixed order of operations,
+    so a copy has the same bits.
     """
     n_runs = out.shape[0]
-    most = 1
-    for r in range(n_runs):
-        most = max(most, b_ptr[(r + 1) * m] - b_ptr[r * m])
-    col_start = np.empty(d + 1, np.int64)
-    col_pos = np.empty(d, np.int64)
-    col_rows = np.empty(most, np.int32)
-    col_vals = np.empty(most, np.float64)
-    acc = np.zeros(m, np.float64)
-    touched = np.zeros(m, np.bool_)
-    hit = np.empty(m, np.int32)
+    fmap = np.full(d, -1, np.int64)  # feature -> its row in cols, for the run's used features
+    cols = np.empty(0, np.float64)
+    c = np.empty(m, np.float64)
+    acc = np.empty(m, np.float64)
+    slot = np.empty(m, np.int64)  # b's row j -> its distinct row's column
+    first = np.empty(m, np.int64)  # distinct column -> its first row of b
     rep_a, rep_b = np.empty(n, np.int64), np.empty(m, np.int64)
     key = np.empty(max(n, m), np.int64)
     for r in range(n_runs):
         _same_rows(a_ptr, a_idx, a_val, r * n, n, rep_a, key)
         _same_rows(b_ptr, b_idx, b_val, r * m, m, rep_b, key)
-        for k in range(d + 1):
-            col_start[k] = 0
+        mu = 0
+        n_used = 0
         for j in range(m):
-            if rep_b[j] == j:
-                for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
-                    col_start[b_idx[t] + 1] += 1
-        for k in range(d):
-            col_start[k + 1] += col_start[k]
-            col_pos[k] = col_start[k]
-        for j in range(m):  # each column lists its (distinct) rows in ascending order
             if rep_b[j] != j:
+                slot[j] = slot[rep_b[j]]
                 continue
+            slot[j] = mu
+            first[mu] = j
+            mu += 1
             for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
                 k = b_idx[t]
-                p = col_pos[k]
-                col_rows[p] = j
-                col_vals[p] = b_val[t]
-                col_pos[k] = p + 1
+                if fmap[k] < 0:
+                    fmap[k] = n_used
+                    n_used += 1
+        if cols.shape[0] < n_used * mu:
+            cols = np.empty(n_used * mu, np.float64)
+        cv = cols[: n_used * mu]
+        cv[:] = 0.0
+        for u in range(mu):
+            j = first[u]
+            for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
+                cv[fmap[b_idx[t]] * mu + u] = b_val[t]
+        cu = c[:mu]
+        au = acc[:mu]
         for i in range(n):
             if rep_a[i] != i:
                 continue
             ai = aa[r * n + i]
-            for j in range(m):
-                out[r, i, j] = ai + bb[r * m + j]
+            for u in range(mu):
+                cu[u] = ai + bb[r * m + first[u]]
             t = a_ptr[r * n + i]
             end = a_ptr[r * n + i + 1]
             while t < end:
                 hi = (a_idx[t] // kc + 1) * kc  # the end of this feature's block
-                n_hit = 0
+                started = False
                 while t < end and a_idx[t] < hi:
-                    k = a_idx[t]
-                    x = a_val[t]
-                    for p in range(col_start[k], col_start[k + 1]):
-                        j = col_rows[p]
-                        if not touched[j]:
-                            touched[j] = True
-                            hit[n_hit] = j
-                            n_hit += 1
-                        acc[j] = acc[j] + x * col_vals[p]
+                    f = fmap[a_idx[t]]
+                    if f >= 0:
+                        x = a_val[t]
+                        row = cv[f * mu : f * mu + mu]
+                        if kc == 1:
+                            y = -2.0 * x  # exact; then one rounding, as c + (-2)·(x·b)
+                            for u in range(mu):
+                                cu[u] = cu[u] + y * row[u]
+                        elif started:
+                            for u in range(mu):
+                                au[u] = au[u] + x * row[u]
+                        else:  # 0 + p is p for every product that matters (a -0 block adds nothing either way)
+                            for u in range(mu):
+                                au[u] = x * row[u]
+                            started = True
                     t += 1
-                for q in range(n_hit):
-                    j = hit[q]
-                    out[r, i, j] = out[r, i, j] + (-2.0) * acc[j]
-                    acc[j] = 0.0
-                    touched[j] = False
+                if started:
+                    for u in range(mu):
+                        cu[u] = cu[u] + (-2.0) * au[u]
             for j in range(m):
-                if rep_b[j] != j:
-                    out[r, i, j] = out[r, i, rep_b[j]]
+                out[r, i, j] = cu[slot[j]]
         for i in range(n):
             if rep_a[i] != i:
                 for j in range(m):
                     out[r, i, j] = out[r, rep_a[i], j]
+        for u in range(mu):  # reset the run's feature map
+            j = first[u]
+            for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
+                fmap[b_idx[t]] = -1
 
 
 sparse_sq_dists = _jit(_sparse_sq_dists_py)
@@ -407,6 +428,18 @@ def _gemm_check(d: int, kc: int, seed: int) -> bool:
 GEMM_MIN_ROWS, GEMM_MIN_COLS = 8, 4
 """The smallest [n, m] products sparse_sq_dists is used for: MKL takes other paths for fewer rows or columns
 (measured under MKL_CBWR=AVX: some products with n < 8 or m < 4 differ; none from there to 200 × 1,100)."""
+
+
+def fixed_block(d: int) -> int:
+    """The block of features (kc) in which MKL's AVX path (`MKL_CBWR=AVX` on an Intel CPU) sums a float64
+    product of width `d`, as `gemm_block` measured it there (design §3.3): one block up to 256 features, two
+    balanced blocks rounded up to 4 below 511 (300 -> 152, 327 -> 164, 329 -> 164, 340 -> 172, 354 -> 180,
+    500 -> 252), blocks of 256 from there. The "fast" distances sum in this order on every CPU."""
+    if d < 1:
+        raise ValueError(f"fixed_block needs a width of at least 1, got {d}")
+    if d <= 256 or d >= 511:
+        return 256
+    return -(-(d // 2) // 4) * 4
 
 
 def gemm_block(d: int) -> int:
