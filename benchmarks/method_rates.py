@@ -15,10 +15,16 @@ the measured rate of its method on the measured target that stands for its targe
 complex_open_forest). Printed: the rates, core-seconds per target, and hours on
 --cores cores for all 5,000 tasks and for those not yet committed.
 
+--distances exact fast: each (target, method) is measured in both distance modes, one after
+the other in the order given (`evaluate.py --distances`, design §6.4), and the estimate is
+printed for each mode, so the two are side by side from one sitting. The second process of a
+pair ran faster here even for methods the mode cannot change (fitness), so a fair comparison
+also runs `--distances fast exact` and pools the two runs.
+
 Run it as the replication runs (`MKL_CBWR=AVX`, one thread per process, the other
 cores idle):
 
-    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32
+    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32 [--distances exact fast]
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import tempfile
 from collections import defaultdict
 from pathlib import Path
 
+from torchbc.core.distance import DISTANCE_MODES
 from torchbc.experiment.methods import BASELINES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,12 +69,14 @@ def committed(results: Path, target: str) -> "tuple[dict[str, int], int, list[st
     return dict(evals), int(summary["tasks"]), bcs
 
 
-def measure(target: str, method: str, tasks: int, bcs: "list[str]", threads: int) -> "tuple[int, float]":
+def measure(
+    target: str, method: str, tasks: int, bcs: "list[str]", threads: int, distances: str = "exact"
+) -> "tuple[int, float]":
     """(evaluations, search seconds) of one evaluate.py process."""
     with tempfile.TemporaryDirectory(prefix="method_rates_") as tmp:
         out = Path(tmp) / "out"
         cmd = [sys.executable, str(ROOT / "evaluate.py"), "--target", target, "--tasks", str(tasks)]
-        cmd += ["--methods", method, "--threads", str(threads), "--quiet", "--out", str(out)]
+        cmd += ["--methods", method, "--threads", str(threads), "--quiet", "--out", str(out), "--distances", distances]
         if method not in BASELINES:  # a learned BC: the committed evaluation's folders
             cmd += ["--bcs", *bcs, "--pairing", "paper"]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -86,21 +95,33 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores for the time in hours")
     ap.add_argument("--full", type=int, default=5000, help="test tasks per target of the full experiment")
+    ap.add_argument(
+        "--distances", nargs="+", default=["exact"], choices=DISTANCE_MODES, help="distance modes measured, in turn"
+    )
     args = ap.parse_args()
     unknown = [t for t in args.targets if t not in STANDS_FOR.values()]
     if unknown:
         raise SystemExit(f"error: --targets {unknown[0]!r} is not one of {sorted(set(STANDS_FOR.values()))}")
     print(f"MKL_CBWR={os.environ.get('MKL_CBWR', '(unset)')}, {args.tasks} tasks per run, {args.threads} thread(s)")
 
-    rate: "dict[tuple[str, str], float]" = {}
+    rates: "dict[str, dict[tuple[str, str], float]]" = {mode: {} for mode in args.distances}
     for target in args.targets:
         evals, _, bcs = committed(args.results, target)
         for method in evals:
-            n, s = measure(target, method, args.tasks, bcs, args.threads)
-            rate[target, method] = n / s
-            print(f"{target:>20} {method:>18}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s", flush=True)
+            for mode in args.distances:
+                n, s = measure(target, method, args.tasks, bcs, args.threads, mode)
+                rates[mode][target, method] = n / s
+                print(
+                    f"{target:>20} {method:>18} {mode:>5}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s",
+                    flush=True,
+                )
+    for mode, rate in rates.items():
+        report(args, rate, mode)
 
-    print(f"\nthe full experiment ({args.full:,} tasks per target) at these rates:")
+
+def report(args: argparse.Namespace, rate: "dict[tuple[str, str], float]", mode: str) -> None:
+    """The full experiment's time at one distance mode's measured rates."""
+    print(f"\nthe full experiment ({args.full:,} tasks per target) at these rates, distances {mode}:")
     total = remaining = 0.0
     rows = estimate(args.results, rate, args.full)
     for target, row in rows.items():

@@ -592,6 +592,13 @@ def test_sparse_distances_sum_in_the_blocked_order(d: int, n: int, m: int, kc: i
     assert np.array_equal(idx[: ptr[-1]], np.nonzero(a.reshape(-1, d))[1])
 
 
+# The "fast" distances are the compiled kernel; the references below take torch.sum's squared norms, which
+# equal the fixed-width ones where torch sums float64 at that width.
+FAST_REFERENCE = pytest.mark.skipif(
+    not kernels.enabled() or kernels.sum64_width() != 4, reason="no kernels, or torch.sum's float64 width is not 4"
+)
+
+
 def test_fixed_block_is_mkls_avx_block_as_measured() -> None:
     # gemm_block's measurements under MKL_CBWR=AVX on an Intel CPU (design §3.3); the AVX test below checks
     # the formula on the domains' widths wherever that path is reproduced.
@@ -602,7 +609,7 @@ def test_fixed_block_is_mkls_avx_block_as_measured() -> None:
         kernels.fixed_block(0)
 
 
-@pytest.mark.skipif(not kernels.enabled(), reason="the fast distances are the compiled kernel")
+@FAST_REFERENCE
 @PROPS
 @given(
     runs=st.integers(1, 3),
@@ -640,7 +647,7 @@ def test_fast_distances_sum_in_the_fixed_order_on_any_shape(
     assert ((got.double().square() - exact.square()).abs() <= 1e-6 * exact.square() + 1e-13 * scale).all()
 
 
-@pytest.mark.skipif(not kernels.enabled(), reason="the fast distances are the compiled kernel")
+@FAST_REFERENCE
 def test_a_fast_search_equals_one_with_the_reference_distances() -> None:
     # The batched search with distances="fast" against the same search whose BC computes its distances with
     # the plain-numpy model of the fixed order (the oracle): the same runs, move for move.
@@ -654,16 +661,52 @@ def test_a_fast_search_equals_one_with_the_reference_distances() -> None:
         res = run_search("complex", range(3), method="novelty", bc=bc, config=cfg)
         return [(r.solved, r.evaluations, r.best_fitness, r.n_connections.tolist()) for r in res]
 
-    assert outcome("spirit", "fast") == outcome(ModelSpirit(), "exact")
+    from torchbc.core import distance
+
+    sparse, calls = distance._sparse_euclidean, []
+
+    def spy(a, b, entry, fixed=False):  # every distance of the fast search takes the fixed-order kernel
+        out = sparse(a, b, entry, fixed)
+        calls.append((fixed, out is not None))
+        return out
+
+    distance._sparse_euclidean = spy
+    try:
+        fast = outcome("spirit", "fast")
+    finally:
+        distance._sparse_euclidean = sparse
+    assert len(calls) >= 10 and set(calls) == {(True, True)}, calls
+    assert fast == outcome(ModelSpirit(), "exact")
 
 
-def test_bad_distance_mode_is_a_clear_error() -> None:
-    from torchbc.core.distance import distance_mode
+def test_bad_distance_mode_is_a_clear_error(monkeypatch) -> None:
+    from torchbc.core.distance import distance_mode, require_mode
 
     with pytest.raises(UsageError, match="'sloppy'.*exact, fast"):
         SearchConfig(distances="sloppy")
     with pytest.raises(UsageError, match="'sloppy'"), distance_mode("sloppy"):
         pass
+    # a run recorded as "fast" never computes "exact" silently: where fast cannot run, it is refused
+    with pytest.raises(UsageError, match="device 'cuda'.*'exact'"):
+        require_mode("fast", "cuda")
+    require_mode("exact", "cuda")
+    monkeypatch.setenv("TORCHBC_KERNELS", "0")
+    with pytest.raises(UsageError, match="needs the compiled kernels.*TORCHBC_KERNELS=0.*'exact'"):
+        run_search(
+            "simple", range(1), method="novelty", bc="spirit", config=SearchConfig(max_evals=100, distances="fast")
+        )
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("where", [0, 17, 38])  # the first chunk of 16, the second, the short last one
+def test_sparse_rows_find_a_non_finite_value_in_any_chunk(bad: float, where: int) -> None:
+    x = np.zeros((2, 39), np.float32)
+    x[0, 3], x[1, where] = -0.0, bad  # -0.0 is a zero, as before
+    ptr, idx, val, norms = np.empty(3, np.int64), np.empty(78, np.int32), np.empty(78), np.empty(2)
+    assert kernels.sparse_rows(x, kernels.sum64_width(), True, ptr, idx, val, norms) == 1
+    x[1, where] = 2.0
+    assert kernels.sparse_rows(x, kernels.sum64_width(), True, ptr, idx, val, norms) == 0
+    assert list(ptr) == [0, 0, 1] and idx[0] == where and val[0] == 2.0 and list(norms) == [0.0, 4.0]
 
 
 def test_sparse_rows_report_non_finite_and_dense_inputs() -> None:

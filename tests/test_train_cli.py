@@ -264,22 +264,23 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(tmp_path: Path, trained: Pa
     assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
 
 
-def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path) -> None:
-    """Run i always uses training task i, so a training extended on resume equals a longer one from the start."""
+def test_resume_may_change_the_number_of_runs(tmp_path: Path, trained: Path, capsys) -> None:
+    """Run i always uses training task i, so a training extended on resume equals a longer one from the start.
+    In-process (four trainings; the resume and kill tests run train.py as a script)."""
     cfg = tiny_config(tmp_path, "")
-    r = train("--config", str(cfg), "--runs", "2", "--out", "out", "--quiet", cwd=tmp_path)
+    r = _train_here("--config", str(cfg), "--runs", "2", "--out", "out", "--quiet", cwd=tmp_path, capsys=capsys)
     assert r.returncode == 2 and "none of the 2 source runs" in r.stderr  # its checkpoint stays
-    r = train("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path)
+    r = _train_here("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path, capsys=capsys)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["settings"]["runs"] == 6
     # a finished training extends too (runs.csv and dataset.npz are read back), and shrinks to a prefix
-    r = train("--out", "out", "--resume", "--runs", "3", "--quiet", cwd=tmp_path)
+    r = _train_here("--out", "out", "--resume", "--runs", "3", "--quiet", cwd=tmp_path, capsys=capsys)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "runs.csv").read_text().splitlines() == (trained / "runs.csv").read_text().splitlines()[
         :4
     ]
-    r = train("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path)
+    r = _train_here("--out", "out", "--resume", "--runs", "6", "--quiet", cwd=tmp_path, capsys=capsys)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "runs.csv").read_text() == (trained / "runs.csv").read_text()
     np.testing.assert_array_equal(

@@ -36,11 +36,31 @@ PRECISIONS = {"float64": torch.float64, "float32": torch.float32}
 DISTANCE_MODES = ("exact", "fast")
 """How float64 Euclidean distances of many features are summed on the CPU (design §6.4). "exact": as this
 CPU's BLAS sums its dense product (reproduced by the sparse kernel where that order is known), so results
-equal the dense code's on this machine. "fast": the sparse kernel everywhere, in the order of MKL's AVX path
-(`kernels.fixed_block`): the same bits on every CPU, equal to "exact" where MKL takes that path, and a
-rounding apart (last bits of a few distances) elsewhere."""
+equal the dense code's on this machine. "fast": the sparse kernel for every float32 input, in the order of
+MKL's AVX path (`kernels.fixed_block`, norms at FIXED_SUM64_WIDTH): the same bits on every CPU with the
+kernels, equal to "exact" where MKL takes that path and torch.sum that width, and roundings apart (the last
+bits of some distances) elsewhere. It needs the kernels on the CPU (require_mode)."""
 
 _mode = threading.local()  # .value: this thread's distance mode, set by distance_mode
+# The cascade width of the "fast" mode's squared norms: torch.sum's float64 width on AVX2 builds (the machines
+# measured: an Intel AVX-512 VM and an AMD AVX2 one), fixed so that the norms too are the same on every CPU.
+FIXED_SUM64_WIDTH = 4
+
+
+def require_mode(mode: str, device: "str | torch.device" = "cpu") -> None:
+    """Raise a UsageError unless distance mode `mode` can be honoured on `device` (fast: the compiled
+    kernels on the CPU), so that a run recorded as "fast" never silently computes "exact"."""
+    check_choice("distances", mode, DISTANCE_MODES)
+    if mode != "fast":
+        return
+    if torch.device(device).type != "cpu":
+        raise UsageError(f"distances 'fast' sums on the CPU; device {str(device)!r} allowed only with 'exact'")
+    if not kernels.enabled():
+        raise UsageError(
+            f"distances 'fast' needs the compiled kernels, which are off here ({kernels.why_disabled()}); "
+            "allowed: distances 'exact'"
+        )
+
 
 _prepared = threading.local()  # .entry: (key of a tensor view, its float64 values, their squared row norms)
 # Novelty compares a population with itself, then with the archive: a sparse product keeps the population's
@@ -127,10 +147,11 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
         for j in range(a.shape[2]):  # one [R, n, m] difference per feature
             d2.add_((a32[:, :, j, None] - b32[:, None, :, j]).square_())
         return d2.sqrt_()
-    fast = dtype == torch.float64 and a.device.type == "cpu" and kernels.enabled() and kernels.sum64_width() > 0
+    cpu64 = dtype == torch.float64 and a.device.type == "cpu" and kernels.enabled()
+    fast = cpu64 and kernels.sum64_width() > 0
+    fixed = cpu64 and getattr(_mode, "value", "exact") == "fast"
     entry = getattr(_prepared, "entry", None)
-    if fast:
-        fixed = getattr(_mode, "value", "exact") == "fast"
+    if fast or fixed:
         out = _sparse_euclidean(a, b, entry, fixed)
         if out is not None:
             return out
@@ -149,17 +170,19 @@ def pairwise_euclidean(a: torch.Tensor, b: torch.Tensor, precision: str = "float
     return d2.clamp_min_(0.0).sqrt_().to(torch.float32)
 
 
-def _csr(x: torch.Tensor, norms: "np.ndarray | None", dense_too: bool = False) -> "tuple | None":
-    """(ptr, idx, val, norms) of x's rows [R·n, D] (kernels.sparse_rows), `norms` if given; None if x is not
-    finite or, unless `dense_too`, more than 1/8 of it is nonzero (the dense product is cheaper then)."""
+def _csr(x: torch.Tensor, norms: "np.ndarray | None", fixed: bool = False) -> "tuple | None":
+    """(ptr, idx, val, norms) of x's rows [R·n, D] (kernels.sparse_rows), `norms` if given, else summed as
+    torch.sum does here (with `fixed`: at FIXED_SUM64_WIDTH); None if x is not finite or, unless `fixed`,
+    more than 1/8 of it is nonzero (the dense product is cheaper then)."""
     flat = x.reshape(-1, x.shape[2]).numpy()
     n = flat.shape[0]
     ptr = np.empty(n + 1, np.int64)
-    cap = max(1, flat.size if dense_too else flat.size // 8)
+    cap = max(1, flat.size if fixed else flat.size // 8)
     idx, val = np.empty(cap, np.int32), np.empty(cap, np.float64)
     want = norms is None
     norms = np.empty(n, np.float64) if want else np.ascontiguousarray(norms.reshape(-1))
-    if kernels.sparse_rows(flat, kernels.sum64_width(), want, ptr, idx, val, norms) != 0:
+    width = FIXED_SUM64_WIDTH if fixed else kernels.sum64_width()
+    if kernels.sparse_rows(flat, width, want, ptr, idx, val, norms) != 0:
         return None
     return ptr, idx, val, norms
 
@@ -171,8 +194,9 @@ def _sparse_euclidean(
     sparse_sq_dists). Unless `fixed`, bit for bit the dense product's: None where that product's order is not
     reproduced here (kernels.gemm_block), the inputs do not fit or are not sparse, and the dense product is
     taken then. With `fixed` ("fast" distances), in MKL's AVX order (kernels.fixed_block) for any shape and
-    density; None only for features that are not finite float32. A population's rows are kept from one call
-    to the next (novelty compares it with itself, then with the archive)."""
+    density, the norms at FIXED_SUM64_WIDTH; None only for features that are not finite float32. A
+    population's rows are kept from one call to the next (novelty compares it with itself, then with the
+    archive)."""
     n_runs, n, d = a.shape
     m = b.shape[1]
     if a.dtype != torch.float32 or b.dtype != torch.float32 or n == 0 or m == 0:
@@ -199,7 +223,8 @@ def _sparse_euclidean(
     if b is a:
         cb = ca
     else:
-        kept = entry is not None and entry[0] == _view_key(b)
+        kept = entry is not None and entry[0] == _view_key(b)  # the archive's norms, summed as torch.sum does
+        kept = kept and (not fixed or kernels.sum64_width() == FIXED_SUM64_WIDTH)
         cb = _csr(b if b.is_contiguous() else b.contiguous(), entry[2].numpy() if kept else None, fixed)
         if cb is None:
             return None

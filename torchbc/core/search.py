@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
-from torchbc.core.distance import DISTANCE_MODES, distance_mode
+from torchbc.core.distance import DISTANCE_MODES, distance_mode, require_mode
 from torchbc.core.novelty import Archive
 from torchbc.core.scorers import Scorer, get_scorer
 from torchbc.core.sim import Episodes
@@ -210,6 +210,7 @@ class Search:
         if len(set(keys)) != len(keys):
             raise UsageError("every run needs its own key")
         self.device = torch.device(self.device)
+        require_mode(self.config.distances, self.device)
         self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
         self._rand = RunRandom(list(self.streams), self.device)
         self._u_scalar: "torch.Tensor | None" = None  # [R, P, N_SCALAR_DRAWS] of the last tell

@@ -432,9 +432,10 @@ GEMM_MIN_ROWS, GEMM_MIN_COLS = 8, 4
 
 def fixed_block(d: int) -> int:
     """The block of features (kc) in which MKL's AVX path (`MKL_CBWR=AVX` on an Intel CPU) sums a float64
-    product of width `d`, as `gemm_block` measured it there (design §3.3): one block up to 256 features, two
-    balanced blocks rounded up to 4 below 511 (300 -> 152, 327 -> 164, 329 -> 164, 340 -> 172, 354 -> 180,
-    500 -> 252), blocks of 256 from there. The "fast" distances sum in this order on every CPU."""
+    product of width `d`, as `gemm_block` measured it there (design §3.3): one block up to 256 features; below
+    511, blocks of half of d (rounded down) rounded up to 4 (300 -> 152, 327 -> 164, 329 -> 164 and a third
+    block of one feature, 340 -> 172, 354 -> 180, 500 -> 252); blocks of 256 from there. The "fast" distances
+    sum in this order on every CPU."""
     if d < 1:
         raise ValueError(f"fixed_block needs a width of at least 1, got {d}")
     if d <= 256 or d >= 511:
