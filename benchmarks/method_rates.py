@@ -17,14 +17,15 @@ complex_open_forest). Printed: the rates, core-seconds per target, and hours on
 
 --distances exact fast: each (target, method) is measured in both distance modes, one after
 the other in the order given (`evaluate.py --distances`, design §6.4), and the estimate is
-printed for each mode, so the two are side by side from one sitting. The second process of a
-pair ran faster here even for methods the mode cannot change (fitness), so a fair comparison
-also runs `--distances fast exact` and pools the two runs.
+printed for each mode, so the two are side by side from one sitting. --repeats 2 runs each pair
+in ABBA order (exact fast fast exact) and pools the evaluations and seconds of each mode: the
+second process of a pair ran faster here even for methods the mode cannot change (fitness), so a
+comparison needs both orders.
 
 Run it as the replication runs (`MKL_CBWR=AVX`, one thread per process, the other
 cores idle):
 
-    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32 [--distances exact fast]
+    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32 [--distances exact fast --repeats 2]
 """
 
 from __future__ import annotations
@@ -98,6 +99,9 @@ def main() -> None:
     ap.add_argument(
         "--distances", nargs="+", default=["exact"], choices=DISTANCE_MODES, help="distance modes measured, in turn"
     )
+    ap.add_argument(
+        "--repeats", type=int, default=1, help="processes per (target, method, mode), in ABBA order (default 1)"
+    )
     args = ap.parse_args()
     unknown = [t for t in args.targets if t not in STANDS_FOR.values()]
     if unknown:
@@ -108,15 +112,30 @@ def main() -> None:
     for target in args.targets:
         evals, _, bcs = committed(args.results, target)
         for method in evals:
-            for mode in args.distances:
+            done: "dict[str, list[float]]" = {mode: [0, 0.0] for mode in args.distances}
+            for mode in run_order(args.distances, args.repeats):
                 n, s = measure(target, method, args.tasks, bcs, args.threads, mode)
-                rates[mode][target, method] = n / s
+                done[mode][0] += n
+                done[mode][1] += s
                 print(
                     f"{target:>20} {method:>18} {mode:>5}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s",
                     flush=True,
                 )
+            for mode, (n, s) in done.items():
+                rates[mode][target, method] = n / s
     for mode, rate in rates.items():
         report(args, rate, mode)
+
+
+def run_order(modes: "list[str]", repeats: int) -> "list[str]":
+    """The modes of one (target, method) in measuring order: the given order, then reversed, and so on
+    (exact fast fast exact for two modes and two repeats), so that no mode always runs first."""
+    if repeats < 1:
+        raise SystemExit(f"error: --repeats {repeats} must be at least 1")
+    order: "list[str]" = []
+    for r in range(repeats):
+        order += list(modes) if r % 2 == 0 else list(reversed(modes))
+    return order
 
 
 def report(args: argparse.Namespace, rate: "dict[tuple[str, str], float]", mode: str) -> None:
