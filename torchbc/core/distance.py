@@ -177,14 +177,15 @@ def _csr(x: torch.Tensor, norms: "np.ndarray | None", fixed: bool = False) -> "t
     flat = x.reshape(-1, x.shape[2]).numpy()
     n = flat.shape[0]
     ptr = np.empty(n + 1, np.int64)
-    cap = max(1, flat.size if fixed else flat.size // 8)
-    idx, val = np.empty(cap, np.int32), np.empty(cap, np.float64)
     want = norms is None
     norms = np.empty(n, np.float64) if want else np.ascontiguousarray(norms.reshape(-1))
     width = FIXED_SUM64_WIDTH if fixed else kernels.sum64_width()
-    if kernels.sparse_rows(flat, width, want, ptr, idx, val, norms) != 0:
-        return None
-    return ptr, idx, val, norms
+    for cap in (max(1, flat.size // 8), flat.size) if fixed else (max(1, flat.size // 8),):
+        idx, val = np.empty(cap, np.int32), np.empty(cap, np.float64)
+        code = kernels.sparse_rows(flat, width, want, ptr, idx, val, norms)
+        if code != 2:  # 2: more nonzeros than cap (fixed: try again with room for all)
+            break
+    return (ptr, idx, val, norms) if code == 0 else None
 
 
 def _sparse_euclidean(
