@@ -80,7 +80,7 @@ def run(args) -> int:
         if t not in PAPER_SOURCES:
             raise UsageError(f"unknown target {t!r}; allowed: {', '.join(TARGETS)}")
     sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_TRAIN_RUNS).index)
-    dnn = []  # the DNN and sensor settings every step starts with (a resumed step keeps its own)
+    dnn = []  # the DNN, sensor and distance settings every step starts with (a resumed step keeps its own)
     for flag, value in (
         ("--init-weight", args.init_weight),
         ("--mutation-order", args.mutation_order),
