@@ -587,6 +587,11 @@ def test_sparse_distances_sum_in_the_blocked_order(d: int, n: int, m: int, kc: i
     kernels.sparse_sq_dists(*csr(a), *csr(b), n, m, d, kc, got)
     want = blocked_model(a, b, kc)
     assert np.array_equal(got, want)
+    a[:, -1] = a[:, 0]  # a against itself, with a repeated row: the upper triangle computed, the lower mirrored
+    ca = csr(a)
+    itself = np.empty((2, n, n))
+    kernels.sparse_sq_dists(*ca, *ca, n, n, d, kc, itself, True)
+    assert np.array_equal(itself, blocked_model(a, a, kc))
     ptr, idx, val, norms = csr(a)
     assert np.array_equal(norms, torch.from_numpy(a.astype(np.float64)).square().sum(-1).numpy().reshape(-1))
     assert np.array_equal(idx[: ptr[-1]], np.nonzero(a.reshape(-1, d))[1])

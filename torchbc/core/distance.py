@@ -230,7 +230,7 @@ def _sparse_euclidean(
         if cb is None:
             return None
     d2 = np.empty((n_runs, n, m), np.float64)
-    kernels.sparse_sq_dists(*ca, *cb, n, m, d, kc, d2)
+    kernels.sparse_sq_dists(*ca, *cb, n, m, d, kc, d2, cb is ca)
     out = torch.empty((n_runs, n, m), dtype=torch.float32)
     kernels.sqrt_to32(d2.reshape(-1), out.view(-1).numpy())
     return out

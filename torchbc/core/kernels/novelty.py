@@ -180,7 +180,7 @@ def _same_rows_py(ptr, idx, val, first, count, rep, key):
 _same_rows = _jit(_same_rows_py)
 
 
-def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, kc, out):
+def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, kc, out, same=False):
     """out[r, i, j] = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64ᵀ, alpha=-2) for features given as
     CSR rows (sparse_rows; run r's rows r·n ... of a, r·m ... of b) with squared norms aa [R·n], bb [R·m], as
     MKL's dgemm computes it under MKL_CBWR=AVX: per output, the dot product in blocks of `kc` features, each
@@ -194,7 +194,10 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
     updates all its outputs in one contiguous (vectorised) pass, element by element in the model's order.
     Rows repeated within a run (_same_rows: ~40 % of a population's) are computed once and copied: an output
     depends only on its two rows' contents (their norms follow from them) and the fixed order of operations,
-    so a copy has the same bits.
+    so a copy has the same bits. With `same` (b is a: the same CSR rows and norms) only the outputs on and
+    above the diagonal of the distinct rows are computed and the rest mirrored: out[i, j] and out[j, i] add
+    the same norms (in either order: one addition) and the same nonzero products in the same feature order
+    (a zero product adds nothing wherever it falls), so they have the same bits.
     """
     n_runs = out.shape[0]
     fmap = np.full(d, -1, np.int64)  # feature -> its row in cols, for the run's used features
@@ -235,9 +238,13 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
         for i in range(n):
             if rep_a[i] != i:
                 continue
+            lo = slot[i] if same else 0  # b is a: this row's distinct index; the columns before it are mirrored
+            w = mu - lo
+            cw = cu[lo:mu]
+            aw = au[lo:mu]
             ai = aa[r * n + i]
-            for u in range(mu):
-                cu[u] = ai + bb[r * m + first[u]]
+            for u in range(w):
+                cw[u] = ai + bb[r * m + first[lo + u]]
             t = a_ptr[r * n + i]
             end = a_ptr[r * n + i + 1]
             while t < end:
@@ -247,24 +254,25 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                     f = fmap[a_idx[t]]
                     if f >= 0:
                         x = a_val[t]
-                        row = cv[f * mu : f * mu + mu]
+                        row = cv[f * mu + lo : f * mu + mu]
                         if kc == 1:
                             y = -2.0 * x  # exact; then one rounding, as c + (-2)·(x·b)
-                            for u in range(mu):
-                                cu[u] = cu[u] + y * row[u]
+                            for u in range(w):
+                                cw[u] = cw[u] + y * row[u]
                         elif started:
-                            for u in range(mu):
-                                au[u] = au[u] + x * row[u]
+                            for u in range(w):
+                                aw[u] = aw[u] + x * row[u]
                         else:  # 0 + p is p for every product that matters (a -0 block adds nothing either way)
-                            for u in range(mu):
-                                au[u] = x * row[u]
+                            for u in range(w):
+                                aw[u] = x * row[u]
                             started = True
                     t += 1
                 if started:
-                    for u in range(mu):
-                        cu[u] = cu[u] + (-2.0) * au[u]
+                    for u in range(w):
+                        cw[u] = cw[u] + (-2.0) * aw[u]
             for j in range(m):
-                out[r, i, j] = cu[slot[j]]
+                u = slot[j]
+                out[r, i, j] = cu[u] if u >= lo else out[r, first[u], i]
         for i in range(n):
             if rep_a[i] != i:
                 for j in range(m):
