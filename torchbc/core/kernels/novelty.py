@@ -255,11 +255,7 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                     if f >= 0:
                         x = a_val[t]
                         row = cv[f * mu + lo : f * mu + mu]
-                        if kc == 1:
-                            y = -2.0 * x  # exact; then one rounding, as c + (-2)·(x·b)
-                            for u in range(w):
-                                cw[u] = cw[u] + y * row[u]
-                        elif started:
+                        if started:
                             for u in range(w):
                                 aw[u] = aw[u] + x * row[u]
                         else:  # 0 + p is p for every product that matters (a -0 block adds nothing either way)
