@@ -22,7 +22,7 @@ from torchbc.core.bcs import SpiritBC
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.distance import pairwise_euclidean, pairwise_hamming
 from torchbc.core.novelty import knn_novelty
-from torchbc.core.policy import DNNPolicy, _recurrent_edges
+from torchbc.core.policy import DNNPolicy, _Structure, _structure
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
@@ -230,24 +230,32 @@ def test_mutation_equals_the_eager_mutation(
     h=st.integers(0, 16),
     hmax_of_h=st.floats(0, 1),
     density=st.sampled_from([0.0, 0.1, 0.5, 1.0]),
+    tasks=st.integers(1, 4),
 )
-def test_recurrent_edges_are_the_eager_nonzeros(
-    seed: int, agents: int, h: int, hmax_of_h: float, density: float
+def test_policy_structure_is_the_eager_one(
+    seed: int, agents: int, h: int, hmax_of_h: float, density: float, tasks: int
 ) -> None:
-    """DNNPolicy's recurrent connections from one pass over the genomes: the eager `nonzero()` lists, in
-    their order, NaN weights counted as connections and -0.0 as none."""
+    """DNNPolicy's structure from one pass over the genomes (kernels.dnn_structure) is the eager one
+    (policy._structure), array for array and bit for bit: the neurons that reach an output through any
+    chain, the recurrent rows, the table columns, the largest weight read; NaN weights count as
+    connections (and make `top` NaN), -0.0 as none."""
     g = torch.Generator().manual_seed(seed)
     hmax, ni = round(hmax_of_h * h), 11
     m, n = h + 3, ni + h
     w = torch.randn(agents, m, n, generator=g)
     w[torch.rand(agents, m, n, generator=g) >= density] = 0.0
-    if agents and hmax:
+    if agents and hmax and seed % 3 == 0:
         w[0, -1, ni] = float("nan")
+    if agents and hmax:
         w[-1, 0, ni + hmax - 1] = -0.0
-    want = _recurrent_edges(w, hmax, ni, h)
-    got = [torch.from_numpy(x) for x in kernels.recurrent_edges(w.numpy(), hmax, ni, h)]
-    assert all(torch.equal(x, y) for x, y in zip(got[:3], want[:3]))
-    assert same_bits(got[3], want[3])
+        w[-1, h, ni] = -0.0
+    inverse = torch.randint(0, tasks, (agents,), generator=g)
+    s_task = torch.randint(1, 50, (tasks,), generator=g)
+    want = _structure(w, hmax, ni, h, inverse, s_task)
+    *arrays, top = kernels.dnn_structure(w.numpy(), hmax, ni, h, inverse.numpy(), s_task.numpy())
+    got = _Structure(*map(torch.from_numpy, arrays), torch.tensor(top, dtype=torch.float32))
+    for name, x, y in zip(_Structure._fields, got, want):
+        assert x.dtype == y.dtype and x.shape == y.shape and same_bits(x, y), name
 
 
 # --------------------------------------------------------------------------- novelty

@@ -19,7 +19,10 @@ that matters is rounded:
 - Hidden neurons without a path to an output cannot change an action: they
   are dropped (their weights into the targets that remain are all 0). An agent
   left without hidden neurons costs a table read and its outputs' comparisons.
-- A target with at most two incoming recurrent connections gets its sum from
+- A target without incoming recurrent connections (about half of them) gets
+  no sum: its pre-activation is its input part (adding the zero sum could only
+  change the sign of a zero).
+- A target with one or two incoming recurrent connections gets its sum from
   those two products, `a + b`: a sum of one or two nonzero terms and any zeros
   is the same float in every association order (zeros are exact, `a + b` is
   commutative), so torch's reduction order does not matter for it.
@@ -50,7 +53,7 @@ from __future__ import annotations
 import threading
 import weakref
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
@@ -70,22 +73,10 @@ _SAFE_BOUND = 1e30
 _I32_MAX = 2**31 - 1
 
 
-def _bounded(w_in: torch.Tensor, w_rec: torch.Tensor, n_sources: int) -> bool:
-    """Whether every |pre-activation| the fast path computes is surely below _SAFE_BOUND (so
-    finite), from the weights it reads: inputs and activations are at most 1 in size, so
-    |pre| <= max |w| * n_sources. False on NaN."""
-    top = 0.0
-    for x in (w_in, w_rec):
-        if x.numel():
-            lo, hi = torch.aminmax(x)
-            top = torch.maximum(torch.maximum(-lo, hi), torch.as_tensor(top))
-    return bool(torch.as_tensor(top) * n_sources < _SAFE_BOUND)
-
-
 def _recurrent_edges(w: torch.Tensor, hmax: int, ni: int, h: int) -> tuple[torch.Tensor, ...]:
     """(agent, target row, source slot, weight) of the recurrent connections of genomes w [B, M, N]: the
     nonzero w[b, t, ni + s], s < hmax, of the hidden targets t < hmax, then of the outputs t >= h, each
-    group in (agent, row, slot) order (kernels.recurrent_edges computes the same in one pass)."""
+    group in (agent, row, slot) order."""
     edges = [(w[:, :hmax, ni : ni + hmax] != 0).nonzero(), (w[:, h:, ni : ni + hmax] != 0).nonzero()]
     edges[1][:, 1] += h
     agent, row, slot = torch.cat(edges).unbind(1)
@@ -110,6 +101,117 @@ def _first_argmax(out: torch.Tensor, into: "torch.Tensor | None" = None) -> torc
         if k + 1 < out.shape[0]:
             best = torch.maximum(best, out[k])
     return into if into is not None else idx
+
+
+class _Structure(NamedTuple):
+    """What a batch of policies computes with (see DNNPolicy): its neurons, recurrent rows and table columns.
+
+    neuron_agent, neuron_slot: int64 [nh] the hidden neurons that reach an output, in (agent, slot) order;
+    rec_agents: int64 [n1] the agents that have one. Recurrent rows: the nh neurons, then output k of the
+    i-th recurrent agent at nh + k·n1 + i (nrr rows); src int64 [2·nrr] and w2 float32 [2, nrr] the sources
+    (neuron ids) and weights of rows with at most two connections, in slot order, source-major (0 where
+    unused); rows3 int64 [n3] the rows with more, w3 float32 [n3, hmax] their slot-ordered weights, src3
+    int64 [n3·max(hmax, 1)] the neuron id of each slot (0 for none). Table columns: the neurons, then output
+    k of agent a at nh + k·B + a; w_in float32 [C, ni] their input weights in table order (per task, its
+    agents in order, each its neurons then its outputs), tbase int64 [C] each column's offset in the tables
+    (task u's [S_u, C_u] block, state-major), per_task int64 [U] the C_u. top: float32 [] the largest
+    |weight| a step reads (NaN if one is NaN).
+    """
+
+    neuron_agent: torch.Tensor
+    neuron_slot: torch.Tensor
+    rec_agents: torch.Tensor
+    src: torch.Tensor
+    w2: torch.Tensor
+    rows3: torch.Tensor
+    w3: torch.Tensor
+    src3: torch.Tensor
+    w_in: torch.Tensor
+    tbase: torch.Tensor
+    per_task: torch.Tensor
+    top: torch.Tensor
+
+
+def _structure(w: torch.Tensor, hmax: int, ni: int, h: int, inverse: torch.Tensor, s_task: torch.Tensor) -> _Structure:
+    """The `_Structure` of genomes w [B, M, N] whose agents run in tasks `inverse` (int64 [B], into s_task,
+    the states per task), by tensor ops (kernels.dnn_structure computes the same in one pass)."""
+    dev = w.device
+    b, na = w.shape[0], w.shape[1] - h
+    # What the dense version reads: targets 0..hmax-1 (rows of w) and the outputs (rows h..),
+    # from the inputs (sources :ni) and hidden slots 0..hmax-1 (sources ni..).
+    hm, m = max(hmax, 1), w.shape[1]
+    ks = torch.arange(na, device=dev)
+    i64 = torch.int64
+
+    # The recurrent connections (agent, target row of w, source slot), sorted, and their weights.
+    e_agent, e_row, e_slot, e_w = _recurrent_edges(w, hmax, ni, h)
+    e_src = e_agent * hm + e_slot  # the source neuron, as agent * hm + slot
+
+    # Hidden neurons that reach an output, through any chain of hidden neurons.
+    reach = torch.zeros(b * hm, dtype=torch.bool, device=dev)
+    to_out = e_row >= h
+    reach[e_src[to_out]] = True
+    hid_tgt, hid_src = (e_agent * hm + e_row)[~to_out], e_src[~to_out]
+    for _ in range(hmax):
+        new = reach[hid_tgt] & ~reach[hid_src]
+        if not bool(new.any()):
+            break
+        reach[hid_src[new]] = True
+    rec_agents = reach.view(b, hm).any(1).nonzero().squeeze(1)  # agents with a recurrent step
+    n1 = rec_agents.numel()
+    neuron = reach.nonzero().squeeze(1)  # (agent, slot) flat, in that order
+    nh = neuron.numel()
+    nid = torch.zeros(b * hm, dtype=i64, device=dev)
+    nid[neuron] = torch.arange(nh, device=dev)  # neuron id of agent * hm + slot; 0 if none
+    neuron_agent, neuron_slot = neuron // hm, neuron % hm
+
+    # Recurrent rows: the hidden neurons, then output k of the i-th recurrent agent at nh + k * n1 + i.
+    nrr = nh + na * n1
+    rr_of = torch.full((b * m,), -1, dtype=i64, device=dev)
+    rr_agent = torch.cat([neuron_agent, rec_agents.repeat(na)])
+    rr_w = torch.cat([neuron_slot, (h + ks).repeat_interleave(n1)])  # its row of w
+    rr_of[rr_agent * m + rr_w] = torch.arange(nrr, device=dev)
+    e_r = rr_of[e_agent * m + e_row]  # the recurrent row each connection feeds (-1: none)
+    keep = e_r >= 0
+    e_r, e_slot, e_w, e_src = e_r[keep], e_slot[keep], e_w[keep], nid[e_src[keep]]
+    terms = torch.bincount(e_r, minlength=nrr)
+    # A row's connections are adjacent and in slot order: the k-th is at its start + k.
+    start = torch.ones(e_r.numel(), dtype=torch.bool, device=dev)
+    start[1:] = e_r[1:] != e_r[:-1]
+    pos = torch.arange(e_r.numel(), device=dev)
+    k = pos - torch.where(start, pos, 0).cummax(0).values
+    sparse = terms[e_r] <= 2
+    src = torch.zeros(2 * nrr, dtype=i64, device=dev)  # source-major
+    w2 = torch.zeros(2, nrr, device=dev)
+    at = k[sparse] * nrr + e_r[sparse]
+    src[at] = e_src[sparse]
+    w2.view(-1)[at] = e_w[sparse]
+    rows3 = (terms > 2).nonzero().squeeze(1)
+    at3 = torch.full((nrr,), -1, dtype=i64, device=dev)
+    at3[rows3] = torch.arange(rows3.numel(), device=dev)
+    w3 = torch.zeros(rows3.numel(), hmax, device=dev)  # dense, slot-ordered
+    w3[at3[e_r[~sparse]], e_slot[~sparse]] = e_w[~sparse]
+    src3 = nid.view(b, hm)[rr_agent[rows3]].reshape(-1)
+
+    # Table columns: per task, one product [S_u, ni] @ [ni, C_u] over the columns of the task's rows,
+    # state-major, an agent's columns adjacent (hidden rows, then its outputs).
+    col_agent = torch.cat([neuron_agent, torch.arange(b, device=dev).repeat(na)])
+    col_w = torch.cat([neuron_slot, (h + ks).repeat_interleave(b)])
+    col_task = inverse[col_agent]
+    perm = torch.sort(col_task * b + col_agent, stable=True).indices
+    w_in = w[col_agent[perm], col_w[perm], :ni]  # [C, ni], in table order
+    per_task = torch.bincount(col_task, minlength=s_task.numel())  # C_u
+    sizes = per_task * s_task
+    task_off = sizes.cumsum(0) - sizes  # where each task's table starts
+    task_first = per_task.cumsum(0) - per_task  # its first column in table order
+    sorted_task = col_task[perm]
+    col_base = torch.empty(col_agent.numel(), dtype=i64, device=dev)
+    col_base[perm] = task_off[sorted_task] + torch.arange(perm.numel(), device=dev) - task_first[sorted_task]
+    top = torch.zeros((), device=dev)  # of the weights a step reads
+    for x in (w_in, e_w):
+        if x.numel():
+            top = torch.maximum(x.abs().amax(), top)  # NaN if one is NaN
+    return _Structure(neuron_agent, neuron_slot, rec_agents, src, w2, rows3, w3, src3, w_in, col_base, per_task, top)
 
 
 class _TaskTables:
@@ -213,7 +315,8 @@ class DNNPolicy:
     of `DenseDNNPolicy`, step by step, for every `agents` subsequence a rollout
     uses (hidden activations persist across steps and across subsets).
 
-    Built once per batch (cheap next to a rollout): the input part of every
+    Built once per batch (cheap next to a rollout; the structure in one compiled
+    pass, kernels.dnn_structure, where the kernels are used): the input part of every
     target that matters (the outputs, and the hidden neurons that reach one)
     tabulated over each task's states, state-major so that a step reads one
     short run per agent; and for the recurrent agents (those with such hidden
@@ -244,91 +347,26 @@ class DNNPolicy:
         self._lut_off = inverse * tt.stride + 1
         if tt.lut.numel() <= _I32_MAX:
             self._lut_off = self._lut_off.to(torch.int32)
-        # What the dense version reads: targets 0..hmax-1 (rows of w) and the outputs (rows h..),
-        # from the inputs (sources :ni) and hidden slots 0..hmax-1 (sources ni..).
-        hm, m = max(hmax, 1), w.shape[1]
-        ks = torch.arange(na, device=dev)
-
-        # The recurrent connections (agent, target row of w, source slot), sorted, and their weights.
+        s_task = torch.tensor(tt.count, dtype=torch.int64, device=dev)  # S_u
         if kernels.enabled() and w.dtype == torch.float32:
-            e_agent, e_row, e_slot, e_w = map(torch.from_numpy, kernels.recurrent_edges(w.numpy(), hmax, ni, h))
+            *arrays, top = kernels.dnn_structure(w.numpy(), hmax, ni, h, inverse.numpy(), s_task.numpy())
+            st = _Structure(*map(torch.from_numpy, arrays), torch.tensor(top, dtype=torch.float32))
         else:
-            e_agent, e_row, e_slot, e_w = _recurrent_edges(w, hmax, ni, h)
-        e_src = e_agent * hm + e_slot  # the source neuron, as agent * hm + slot
-
-        # Hidden neurons that reach an output, through any chain of hidden neurons.
-        reach = torch.zeros(b * hm, dtype=torch.bool, device=dev)
-        to_out = e_row >= h
-        reach[e_src[to_out]] = True
-        hid_tgt, hid_src = (e_agent * hm + e_row)[~to_out], e_src[~to_out]
-        for _ in range(hmax):
-            new = reach[hid_tgt] & ~reach[hid_src]
-            if not bool(new.any()):
-                break
-            reach[hid_src[new]] = True
-        rec_agents = reach.view(b, hm).any(1).nonzero().squeeze(1)  # agents with a recurrent step
-        n1 = rec_agents.numel()
-        neuron = reach.nonzero().squeeze(1)  # (agent, slot) flat, in that order
-        nh = neuron.numel()
-        nid = torch.zeros(b * hm, dtype=torch.int64, device=dev)
-        nid[neuron] = torch.arange(nh, device=dev)  # neuron id of agent * hm + slot; 0 if none
-        self._rec_agents, self._nh_all = rec_agents, nh
-        self._neuron_agent, self._neuron_slot = neuron // hm, neuron % hm
-
-        # Rows: the hidden neurons, then output k of agent a at nh + k * B + a. Recurrent rows: the
-        # hidden ones, then output k of the i-th recurrent agent at nh + k * n1 + i.
-        rr_row = torch.cat([torch.arange(nh, device=dev), (nh + ks[:, None] * b + rec_agents).reshape(-1)])
-        nrr = rr_row.numel()
-        if n1:
-            rr_of = torch.full((b * m,), -1, dtype=torch.int64, device=dev)
-            rr_agent = torch.cat([self._neuron_agent, rec_agents.repeat(na)])
-            rr_w = torch.cat([self._neuron_slot, (h + ks).repeat_interleave(n1)])  # its row of w
-            rr_of[rr_agent * m + rr_w] = torch.arange(nrr, device=dev)
-            e_r = rr_of[e_agent * m + e_row]  # the recurrent row each connection feeds (-1: none)
-            keep = e_r >= 0
-            e_r, e_slot, e_w, e_src = e_r[keep], e_slot[keep], e_w[keep], nid[e_src[keep]]
-            terms = torch.bincount(e_r, minlength=nrr)
-            # A row's connections are adjacent and in slot order: the k-th is at its start + k.
-            start = torch.ones(e_r.numel(), dtype=torch.bool, device=dev)
-            start[1:] = e_r[1:] != e_r[:-1]
-            pos = torch.arange(e_r.numel(), device=dev)
-            k = pos - torch.where(start, pos, 0).cummax(0).values
-            sparse = terms[e_r] <= 2
-            self._src = torch.zeros(2 * nrr, dtype=torch.int64, device=dev)  # source-major
-            self._w2 = torch.zeros(2, nrr, device=dev)
-            at = k[sparse] * nrr + e_r[sparse]
-            self._src[at] = e_src[sparse]
-            self._w2.view(-1)[at] = e_w[sparse]
-            rows3 = (terms > 2).nonzero().squeeze(1)
-            at3 = torch.full((nrr,), -1, dtype=torch.int64, device=dev)
-            at3[rows3] = torch.arange(rows3.numel(), device=dev)
-            self._rows3 = rows3
-            self._w3 = torch.zeros(rows3.numel(), hmax, device=dev)  # dense, slot-ordered
-            self._w3[at3[e_r[~sparse]], e_slot[~sparse]] = e_w[~sparse]
-            self._src3 = nid.view(b, hm)[rr_agent[rows3]].reshape(-1)
-
-        # Input-part tables: per task, one product [S_u, ni] @ [ni, C_u] over the columns of the
-        # task's rows, state-major, an agent's columns adjacent (hidden rows, then its outputs).
-        all_agents = torch.arange(b, device=dev)
-        col_agent = torch.cat([self._neuron_agent, all_agents.repeat(na)])
-        col_w = torch.cat([self._neuron_slot, (h + ks).repeat_interleave(b)])
-        col_task = inverse[col_agent]
-        perm = torch.sort(col_task * b + col_agent, stable=True).indices
-        w_in = w[col_agent[perm], col_w[perm], :ni]  # [C, ni], in table order
-        if not _bounded(w_in, e_w, ni + hmax):
+            st = _structure(w, hmax, ni, h, inverse, s_task)
+        if not bool(st.top * (ni + hmax) < _SAFE_BOUND):  # NaN, or too large to be surely finite
             self._dense = DenseDNNPolicy(cfg, genomes, world, task)
             return
+        self._neuron_agent, self._neuron_slot, self._rec_agents = st.neuron_agent, st.neuron_slot, st.rec_agents
+        self._nh_all = nh = st.neuron_agent.numel()
+        self._src, self._w2, self._rows3, self._w3, self._src3 = st.src, st.w2, st.rows3, st.w3, st.src3
+        # Rows with no recurrent connection add 0 to their input part: a view leaves them out (the same
+        # floats, up to the sign of a zero, which no action depends on: see the module docstring).
+        self._rr_live = (st.w2 != 0).any(0)
+        self._rr_live[st.rows3] = True
         self._h_all = torch.zeros(nh, device=dev)
         self._view: "_View | None" = None
-        per_task = torch.bincount(col_task, minlength=len(utask))  # C_u
-        s_task = torch.tensor(tt.count, dtype=torch.int64, device=dev)  # S_u
-        sizes = per_task * s_task
-        task_off = sizes.cumsum(0) - sizes  # where each task's table starts
-        task_first = per_task.cumsum(0) - per_task  # its first column in table order
-        sorted_task = col_task[perm]
-        col_base = torch.empty(col_agent.numel(), dtype=torch.int64, device=dev)
-        col_base[perm] = task_off[sorted_task] + torch.arange(perm.numel(), device=dev) - task_first[sorted_task]
-        self._tab = _table_buffer(self, int(sizes.sum()), dev)
+        per_task, w_in = st.per_task, st.w_in
+        self._tab = _table_buffer(self, int((per_task * s_task).sum()), dev)
         lo = off = 0
         for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
             if c:
@@ -337,7 +375,7 @@ class DNNPolicy:
             off += s_u * c
         index = torch.int32 if self._tab.numel() <= _I32_MAX else torch.int64
         self._cols = per_task[inverse].to(index)  # C_u of each agent's task: the stride of a state
-        self._tbase = col_base.to(index)  # of each row
+        self._tbase = st.tbase.to(index)  # of each row
         self._kernel = kernels.enabled()
         self._width = kernels.sum_width() if self._kernel else 0
         self._world_np: "tuple | None" = None  # world_step's NumPy views of the World and the records
@@ -387,8 +425,10 @@ class DNNPolicy:
             return v
         # Their recurrent rows: hidden ones, then outputs; and where their sums go.
         rr = torch.cat([hid, (nh_all + ks[:, None] * n1_all + present).reshape(-1)])
+        radd = torch.cat([torch.arange(nh, device=dev), (nh + ks[:, None] * n + rec_pos[present]).reshape(-1)])
+        live = self._rr_live[rr]  # only the rows with a recurrent connection
+        rr, v.radd = rr[live], radd[live]
         v.nrr = rr.numel()
-        v.radd = torch.cat([torch.arange(nh, device=dev), (nh + ks[:, None] * n + rec_pos[present]).reshape(-1)])
         v.hid = hid
         local = torch.zeros(nh_all, dtype=torch.int64, device=dev)
         local[hid] = torch.arange(nh, device=dev)  # other neurons (weight-0 padding only) -> 0
@@ -500,5 +540,6 @@ class DNNPolicy:
                 prev = v.h.index_select(0, v.src3).view(v.n3, -1)
                 r.index_copy_(0, v.rows3, (v.w3 * prev).sum(1))
             pre.index_add_(0, v.radd, r)  # input part + recurrent sum, one addition each
+        if v.nh:
             v.h = F.hardshrink(torch.tanh(pre[: v.nh]), _SHRINK)
         return _first_argmax(pre[v.nh :].view(self.n_actions, -1))

@@ -27,7 +27,7 @@ and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager cod
 cached on disk next to this file when the folder is writable).
 
 The kernels live in submodules by what they compute (base: the summation model, the
-checks and the cache stamp; rollout, tanh, spirit, evolve, novelty, streams, world); this
+checks and the cache stamp; rollout, structure, tanh, spirit, evolve, novelty, streams, world); this
 package names them all. A kernel's cache is stamped with the sources of the whole package
 (`base.package_stamp`), as kernels are compiled together with the kernels they call.
 """
@@ -59,9 +59,10 @@ from torchbc.core.kernels.novelty import (
     sq_norms,
     sqrt_to32,
 )
-from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, recurrent_edges, table_rollout
+from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, table_rollout
 from torchbc.core.kernels.spirit import spirit
 from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
+from torchbc.core.kernels.structure import dnn_structure
 from torchbc.core.kernels.tanh import tanh_into, vml_tanh
 from torchbc.core.kernels.world import maze_complexity, world_tables
 
@@ -73,6 +74,7 @@ __all__ = [
     "MT_N",
     "direct_dists",
     "dnn_step",
+    "dnn_structure",
     "dnn_world_step",
     "dnn_world_steps",
     "enabled",
@@ -87,7 +89,6 @@ __all__ = [
     "mutate",
     "numba",
     "pack_symbols",
-    "recurrent_edges",
     "row_sum",
     "row_sums",
     "spirit",

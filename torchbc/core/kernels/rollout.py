@@ -109,40 +109,6 @@ def _dnn_world_steps_py(
 dnn_world_steps = _jit(_dnn_world_steps_py)
 
 
-def _recurrent_edges_py(w, hmax, ni, h):
-    """policy._recurrent_edges of DNN genomes w [B, M, N] in one pass over w (read from memory once):
-    (agent, target row, source slot, weight) of every nonzero w[b, t, ni + s] with s < hmax, the hidden
-    targets t < hmax first, then the outputs t >= h, each group in (agent, row, slot) order."""
-    b_n, m = w.shape[0], w.shape[1]
-    start = b_n * hmax * hmax  # the outputs' edges are written from here, then moved after the hidden ones
-    cap = b_n * (hmax + m - h) * hmax
-    agent = np.empty(cap, np.int64)
-    row = np.empty(cap, np.int64)
-    slot = np.empty(cap, np.int64)
-    weight = np.empty(cap, w.dtype)
-    n_hid, n_out = 0, start  # the next place of each group
-    for b in range(b_n):
-        for t in range(m):
-            if hmax <= t < h:
-                continue
-            for s in range(hmax):
-                v = w[b, t, ni + s]
-                if v != 0.0:
-                    if t < hmax:
-                        p, n_hid = n_hid, n_hid + 1
-                    else:
-                        p, n_out = n_out, n_out + 1
-                    agent[p], row[p], slot[p], weight[p] = b, t, s, v
-    k = n_hid
-    for p in range(start, n_out):
-        agent[k], row[k], slot[k], weight[k] = agent[p], row[p], slot[p], weight[p]
-        k += 1
-    return agent[:k], row[:k], slot[:k], weight[:k]
-
-
-recurrent_edges = _jit(_recurrent_edges_py)
-
-
 # ---------------------------------------------------------------- table-policy rollout
 
 

@@ -1,0 +1,158 @@
+"""The structure of a batch of DNN policies (torchbc.core.policy.DNNPolicy) in one pass over the genomes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from torchbc.core.kernels.base import _jit
+
+
+def _dnn_structure_py(w, hmax, ni, h, inverse, count):
+    """policy._structure of genomes w [B, M, N] (float32; M = h + outputs): the same arrays, in one pass.
+
+    inverse: int64 [B] each agent's task (an index into count); count: int64 [U] the states of each task.
+    Returns (neuron_agent, neuron_slot, rec_agents, src, w2, rows3, w3, src3, w_in, tbase, per_task, top),
+    see policy._Structure.
+    """
+    b_n, m = w.shape[0], w.shape[1]
+    na = m - h
+    hm = max(hmax, 1)
+    reach = np.zeros(b_n * hm, np.bool_)
+    top = np.float32(0.0)
+    nan = False
+    for b in range(b_n):
+        base = b * hm
+        for t in range(h, m):  # the neurons that feed an output
+            for s in range(hmax):
+                if t >= h and w[b, t, ni + s] != 0.0:
+                    reach[base + s] = True
+        changed = True
+        while changed:  # hidden neurons that reach an output through hidden ones
+            changed = False
+            for t in range(hmax):
+                if reach[base + t]:
+                    for s in range(hmax):
+                        if not reach[base + s] and w[b, t, ni + s] != 0.0:
+                            reach[base + s] = True
+                            changed = True
+    nid = np.zeros(b_n * hm, np.int64)
+    nh = 0
+    n1 = 0
+    for q in range(b_n * hm):
+        if reach[q]:
+            nid[q] = nh
+            nh += 1
+    neuron_agent = np.empty(nh, np.int64)
+    neuron_slot = np.empty(nh, np.int64)
+    is_rec = np.zeros(b_n, np.bool_)
+    for q in range(b_n * hm):
+        if reach[q]:
+            neuron_agent[nid[q]] = q // hm
+            neuron_slot[nid[q]] = q % hm
+            is_rec[q // hm] = True
+    for b in range(b_n):
+        if is_rec[b]:
+            n1 += 1
+    rec_agents = np.empty(n1, np.int64)
+    i = 0
+    for b in range(b_n):
+        if is_rec[b]:
+            rec_agents[i] = b
+            i += 1
+    # recurrent rows: the hidden neurons, then output k of the i-th recurrent agent at nh + k * n1 + i
+    nrr = nh + na * n1
+    terms = np.zeros(nrr, np.int64)
+    for r in range(nrr):
+        if r < nh:
+            b, t = neuron_agent[r], neuron_slot[r]
+        else:
+            b, t = rec_agents[(r - nh) % n1], h + (r - nh) // n1
+        c = 0
+        for s in range(hmax):
+            if w[b, t, ni + s] != 0.0:
+                c += 1
+        terms[r] = c
+    n3 = 0
+    for r in range(nrr):
+        if terms[r] > 2:
+            n3 += 1
+    src = np.zeros(2 * nrr, np.int64)
+    w2 = np.zeros((2, nrr), np.float32)
+    rows3 = np.empty(n3, np.int64)
+    w3 = np.zeros((n3, hmax), np.float32)
+    src3 = np.empty(n3 * hm, np.int64)
+    j = 0
+    for r in range(nrr):
+        if r < nh:
+            b, t = neuron_agent[r], neuron_slot[r]
+        else:
+            b, t = rec_agents[(r - nh) % n1], h + (r - nh) // n1
+        if terms[r] <= 2:
+            k = 0
+            for s in range(hmax):
+                v = w[b, t, ni + s]
+                if v != 0.0:
+                    src[k * nrr + r] = nid[b * hm + s]
+                    w2[k, r] = v
+                    k += 1
+                    if v != v:
+                        nan = True
+                    elif abs(v) > top:
+                        top = abs(v)
+        else:
+            rows3[j] = r
+            for s in range(hmax):
+                v = w[b, t, ni + s]
+                if v != 0.0:  # a -0.0 weight is no connection: its slot stays +0.0
+                    w3[j, s] = v
+                    if v != v:
+                        nan = True
+                    elif abs(v) > top:
+                        top = abs(v)
+            for s in range(hm):
+                src3[j * hm + s] = nid[b * hm + s]
+            j += 1
+    # input-part columns: per task, its agents in order, each its hidden neurons (slot order) then outputs
+    n_tasks = count.shape[0]
+    hid_of = np.zeros(b_n + 1, np.int64)  # each agent's first neuron id
+    for r in range(nh):
+        hid_of[neuron_agent[r] + 1] += 1
+    for b in range(b_n):
+        hid_of[b + 1] += hid_of[b]
+    per_task = np.zeros(n_tasks, np.int64)
+    for b in range(b_n):
+        per_task[inverse[b]] += hid_of[b + 1] - hid_of[b] + na
+    task_off = np.zeros(n_tasks, np.int64)  # where each task's [S_u, C_u] table starts
+    task_first = np.zeros(n_tasks, np.int64)  # its first column in table order
+    for u in range(1, n_tasks):
+        task_off[u] = task_off[u - 1] + per_task[u - 1] * count[u - 1]
+        task_first[u] = task_first[u - 1] + per_task[u - 1]
+    n_cols = nh + na * b_n
+    w_in = np.empty((n_cols, ni), np.float32)
+    tbase = np.empty(n_cols, np.int64)
+    rank = np.zeros(n_tasks, np.int64)
+    for b in range(b_n):
+        u = inverse[b]
+        for c in range(hid_of[b], hid_of[b + 1] + na):
+            if c < hid_of[b + 1]:
+                col, t = c, neuron_slot[c]
+            else:
+                k = c - hid_of[b + 1]
+                col, t = nh + k * b_n + b, h + k
+            tbase[col] = task_off[u] + rank[u]
+            p = task_first[u] + rank[u]
+            rank[u] += 1
+            for q in range(ni):
+                v = w[b, t, q]
+                w_in[p, q] = v
+                if v != v:
+                    nan = True
+                elif abs(v) > top:
+                    top = abs(v)
+    return (
+        neuron_agent, neuron_slot, rec_agents, src, w2, rows3, w3, src3, w_in, tbase, per_task,
+        np.float32(np.nan) if nan else top,
+    )  # fmt: skip
+
+
+dnn_structure = _jit(_dnn_structure_py)
