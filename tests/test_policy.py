@@ -188,17 +188,26 @@ def assert_same_rollouts(
     fast = new.policy
     if fast._dense is None and kernels.enabled():
         assert fast._kernel and fast._view.kernel is not None, "the compiled step was not used"
-    # The bare policy: with the kernels, rollout lets it do whole steps (DNNPolicy.world_step).
+    # The bare policy: with the kernels, rollout lets it do whole steps (DNNPolicy.world_step), and
+    # skips the agents whose episodes cycle (kernels.fill_cycles writes the rest: counted here).
     bare = DNNPolicy(cfg, genomes, world, task)
     assert bare.fused == (bare._dense is None and kernels.enabled())
-    ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
-    with pytest.MonkeyPatch.context() as m:  # and one step per kernel call, torch.tanh between
-        m.setattr(kernels, "vml_tanh", lambda: False)
+    fill = kernels.fill_cycles
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(kernels, "fill_cycles", lambda *a: (CYCLES.append(len(a[2])), fill(*a)))
+        ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
+        m.setattr(kernels, "vml_tanh", lambda: False)  # and one step per kernel call, torch.tanh between
         ep_single = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200, compact_below=compact_below)
+        m.setattr(DNNPolicy, "skip_cycles", False)  # every step computed
+        ep_all = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200, compact_below=compact_below)
     for f in ("states", "actions", "length", "final_xy", "final_heading", "success", "success_step"):
         assert torch.equal(getattr(ep_old, f), getattr(ep_bare, f)), f
         assert torch.equal(getattr(ep_old, f), getattr(ep_single, f)), f
+        assert torch.equal(getattr(ep_old, f), getattr(ep_all, f)), f
     return old, new
+
+
+CYCLES: list[int] = []  # agents found in a cycle by each fused rollout of assert_same_rollouts
 
 
 def coverage(policy: DNNPolicy) -> dict[str, int]:
@@ -229,8 +238,11 @@ def test_same_actions_over_full_rollouts(domain: str, max_hidden: int, rounds: i
     cov = coverage(DNNPolicy(cfg, genomes, world, task))
     assert cov["table_agents"] >= 10 and cov["recurrent_agents"] >= 20
     assert cov["dense_rows"] >= 5, cov  # targets with >= 3 recurrent inputs: the exact dense sum
+    CYCLES.clear()
     old, _ = assert_same_rollouts(cfg, genomes, world, task)
     assert sum(a.numel() for _, a, _ in old.calls) > len(genomes) * 50
+    if kernels.enabled():
+        assert CYCLES and min(CYCLES) >= len(genomes) // 10, f"too few episodes cycled to test it: {CYCLES}"
 
 
 @pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_open_forest"])
@@ -446,3 +458,61 @@ def test_input_tables_equal_the_original_tables(domain: str) -> None:
         assert torch.equal(got.view(torch.int32), want.contiguous().view(torch.int32)), (a, t)
         checked += s_u
     assert checked > b * na * 50
+
+
+# --------------------------------------------------------------------------- cycles and views
+
+
+@pytest.mark.skipif(not kernels.enabled(), reason="the compiled kernels are off here")
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), period=st.integers(1, 12), start=st.integers(0, 60), steps=st.integers(1, 90))
+def test_fill_cycles_repeats_the_period(seed: int, period: int, start: int, steps: int) -> None:
+    """kernels.fill_cycles against stepping on: an agent found at step t in the state it had `period`
+    steps before repeats those steps to the end, and ends where their actions lead (a step table in
+    which the cycle's actions lead back to its first pose; row 0 is left alone)."""
+    rng = np.random.default_rng(seed)
+    n_steps, n_poses, t = start + period + steps, 50, start + period  # the cycle: steps start .. t - 1
+    states = rng.integers(0, 1000, (2, n_steps)).astype(np.int32)
+    actions = rng.integers(0, 3, (2, n_steps)).astype(np.int8)
+    nxt = rng.integers(0, n_poses, 3 * n_poses).astype(np.int32)
+    ring = rng.permutation(n_poses)[:period]  # the cycle's poses, distinct
+    for q in range(period):
+        nxt[3 * ring[q] + actions[1, start + q]] = ring[(q + 1) % period]
+    want_s, want_a = states.copy(), actions.copy()
+    for u in range(t, n_steps):
+        want_s[1, u], want_a[1, u] = want_s[1, u - period], want_a[1, u - period]
+    g = int(ring[0])
+    for u in range(start, n_steps):
+        g = int(nxt[3 * g + int(want_a[1, u])])
+    final = np.full(2, -7, np.int32)
+    rows, t_at, lam, pose = np.array([1]), np.array([t]), np.array([period]), ring[:1].astype(np.int32)
+    kernels.fill_cycles(states, actions, rows, t_at, lam, pose, nxt, final)
+    assert (states == want_s).all() and (actions == want_a).all()
+    assert final.tolist() == [-7, g]
+
+
+@pytest.mark.skipif(not kernels.enabled(), reason="the compiled kernels are off here")
+@pytest.mark.parametrize("domain", ["complex", "complex_open_forest"])
+def test_compiled_views_equal_the_eager_ones(domain: str) -> None:
+    """DNNPolicy's views from one compiled pass (kernels.dnn_view) are the eager ones, array for array,
+    for the whole batch and for subsets down to a single agent (with nonzero hidden activations)."""
+    cfg = DNNConfig(n_sensors=get_domain(domain).n_sensors, max_hidden=12, **WILD)
+    genomes = population(cfg, seed=29, g=160, rounds=60)
+    world = world_for(domain, 4)
+    task = torch.arange(len(genomes)) % 4
+    policy = DNNPolicy(cfg, genomes, world, task)
+    assert coverage(policy)["dense_rows"] > 0
+    g = torch.Generator().manual_seed(5)
+    policy._h_all.copy_(torch.randn(policy._h_all.shape, generator=g))
+    fields = ("off", "row_pos", "tbase", "row_cols", "nh", "nrr", "radd", "src", "w2", "n3", "rows3", "src3")
+    for size in (len(genomes), 97, 10, 1):
+        agents = torch.randperm(len(genomes), generator=g)[:size].sort().values
+        fast, eager = policy._make_view_kernel(agents), policy._make_view_eager(agents)
+        for f in (*fields, "w3", "hid", "h"):
+            x, y = getattr(fast, f), getattr(eager, f)
+            if isinstance(x, torch.Tensor) and y is None:  # eager leaves them unset without recurrent rows
+                assert x.numel() == 0, f
+            elif isinstance(x, torch.Tensor):
+                assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y), (f, size)
+            else:
+                assert x == y, (f, size)

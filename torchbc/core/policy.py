@@ -70,6 +70,10 @@ if TYPE_CHECKING:
 _SHRINK = float(torch.nextafter(torch.tensor(1e-20, dtype=torch.float32), torch.tensor(0.0)))
 # Above this bound on |pre| the fast path is not used (it relies on pre-activations being finite).
 _SAFE_BOUND = 1e30
+_NO_CYCLES = (
+    np.zeros(1, np.int64), np.zeros(0, np.int8), np.zeros(0, np.int32), np.zeros(0, np.int64),
+    np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int64),
+)  # fmt: skip  # world_step's cycle arguments when nothing is tracked
 _I32_MAX = 2**31 - 1
 
 
@@ -305,6 +309,7 @@ class _View:
     h: "torch.Tensor | None" = None  # float32 [nh] their activations (tanh, flush pending with a kernel)
     kernel: "tuple | None" = None  # the kernel's arguments (NumPy views of the above), once built
     world: "tuple | None" = None  # world_step's per-view arrays: (gp tensor, its NumPy view, agents, scratch)
+    cycles: "tuple | None" = None  # world_step's cycle state (kernels.dnn_world_step), for the records of `world`
 
 
 class DNNPolicy:
@@ -325,7 +330,15 @@ class DNNPolicy:
     tensor ops whose size is the number of live targets, not
     batch × (hmax + outputs) × hmax; an agent without reaching hidden neurons
     costs one table read and its outputs' comparisons.
+
+    `world_step` also finds agents whose episode has entered a cycle (`skip_cycles`):
+    an agent's next steps depend only on its pose and its hidden activations, so once
+    both equal what they were some steps before, the rest of its episode repeats those
+    steps exactly; it is then done (`world_done`) and `world_finish` writes the rest.
+    In searches about two thirds of the agent-steps are such repeats.
     """
+
+    skip_cycles: bool = True  # whether world_step looks for cycles (False: every step is computed)
 
     def __init__(self, cfg: DNNConfig, genomes: Genomes, world: "World", task: torch.Tensor) -> None:
         w = genomes.weight
@@ -379,6 +392,7 @@ class DNNPolicy:
         self._kernel = kernels.enabled()
         self._width = kernels.sum_width() if self._kernel else 0
         self._world_np: "tuple | None" = None  # world_step's NumPy views of the World and the records
+        self._cycle_log: list = []  # world_step's agents found in a cycle, from the views dropped
 
     # ------------------------------------------------------------------ views
 
@@ -394,11 +408,33 @@ class DNNPolicy:
             if v.nh:
                 h = F.hardshrink(v.h, _SHRINK) if self._kernel else v.h
                 self._h_all.index_copy_(0, v.hid, h)
+            self._log_cycles(v)
         v = self._make_view(agents)
         self._view = v
         return v
 
     def _make_view(self, agents: torch.Tensor) -> _View:
+        if self._kernel:
+            return self._make_view_kernel(agents)
+        return self._make_view_eager(agents)
+
+    def _make_view_kernel(self, agents: torch.Tensor) -> _View:
+        """`_make_view_eager`'s view in one compiled pass (kernels.dnn_view): the same arrays."""
+        hm = max(self.hmax, 1)
+        arrays = kernels.dnn_view(
+            agents.to(torch.int64).numpy(), self.n_agents, self.n_actions, self._neuron_agent.numpy(),
+            self._lut_off.numpy(), self._tbase.numpy(), self._cols.numpy(), self._rec_agents.numpy(),
+            self._src.numpy(), self._w2.numpy(), self._rows3.numpy(), self._src3.view(-1, hm).numpy(),
+            self._w3.numpy(), self._rr_live.numpy(), self._h_all.numpy(),
+        )  # fmt: skip
+        off, row_pos, tbase, row_cols, hid, radd, src, w2, rows3, src3, w3, h = map(torch.from_numpy, arrays)
+        return _View(
+            key=agents.clone(), agents=agents, version=agents._version, off=off, row_pos=row_pos,
+            tbase=tbase, row_cols=row_cols, nh=hid.numel(), nrr=radd.numel(), radd=radd, src=src, w2=w2,
+            n3=rows3.numel(), rows3=rows3, src3=src3, w3=w3, hid=hid, h=h,
+        )  # fmt: skip
+
+    def _make_view_eager(self, agents: torch.Tensor) -> _View:
         dev = agents.device
         ag = agents.to(torch.int64)
         n, b, na, nh_all = ag.numel(), self.n_agents, self.n_actions, self._nh_all
@@ -512,18 +548,64 @@ class DNNPolicy:
             v.kernel = self._kernel_args(v)
         if self._world_np is None or self._world_np[0] is not rec_s:
             self._world_np = (rec_s, world.sense.numpy(), world.step.numpy(), rec_s.numpy(), rec_a.numpy())
+            self._cycle_log = []  # a new rollout
         if v.world is None or v.world[0] is not gp:
             n = v.off.numel()
             v.world = (gp, gp.numpy(), agents.numpy(), np.empty(n, np.int32), np.empty(n, np.int64))
+            v.cycles = self._cycle_state(v) if self.skip_cycles else None
         _, sense, step, s_np, a_np = self._world_np
         _, gp_np, ag_np, st, acts = v.world
+        cyc = v.cycles[1:] if v.cycles is not None else _NO_CYCLES
         if t_end > t + 1 and kernels.vml_tanh():  # the steps and their tanh in one call: the same floats
-            kernels.dnn_world_steps(sense, step, gp_np, ag_np, s_np, a_np, t, t_end, st, acts, *v.kernel[:-1])
+            kernels.dnn_world_steps(sense, step, gp_np, ag_np, s_np, a_np, t, t_end, st, acts, *cyc, *v.kernel[:-1])
             return
         for u in range(t, t_end):
-            kernels.dnn_world_step(sense, step, gp_np, ag_np, s_np, a_np, u, st, acts, *v.kernel[:-1])
+            kernels.dnn_world_step(sense, step, gp_np, ag_np, s_np, a_np, u, st, acts, *cyc, *v.kernel[:-1])
             if v.nh:
                 torch.tanh(v.kernel[-1][: v.nh], out=v.h)
+
+    def _cycle_state(self, v: _View) -> "tuple | None":
+        """Fresh cycle state for view v (kernels.dnn_world_step's arrays, after its done flags as a tensor),
+        or None where an agent's hidden rows are not one run in agent order (then nothing is skipped)."""
+        n = v.off.numel()
+        pos = v.row_pos[: v.nh].numpy()
+        if v.nh and bool((pos[1:] < pos[:-1]).any()):
+            return None
+        hstart = np.searchsorted(pos, np.arange(n + 1)).astype(np.int64)
+        done = torch.zeros(n, dtype=torch.int8)
+        return (
+            done, hstart, done.numpy(), np.zeros(n, np.int32), np.full(n, -1, np.int64),
+            np.full(n, kernels.CYCLE_EVERY, np.int64), np.zeros(max(v.nh, 1), np.float32), np.zeros(n, np.int64),
+        )  # fmt: skip
+
+    def _log_cycles(self, v: _View) -> None:
+        """Keep what `world_finish` needs of view v's agents found in a cycle (before v is dropped)."""
+        if v.cycles is None or v.world is None:
+            return
+        _, _, done, _, t_at, _, _, period = v.cycles
+        at = done.nonzero()[0]
+        if at.size:
+            self._cycle_log.append((v.world[2][at], t_at[at], period[at], v.world[1][at]))
+        v.cycles = None
+
+    def world_done(self, agents: torch.Tensor) -> "torch.Tensor | None":
+        """bool [n]: which of `agents` (the last `world_step`'s) are done because their episode cycles (they
+        are neither recorded nor moved any more: `world_finish` writes the rest), or None if none is tracked."""
+        v = self._view_for(agents)
+        return v.cycles[0].bool() if v.cycles is not None else None
+
+    def world_finish(self, world: "World", states: torch.Tensor, actions: torch.Tensor, final: torch.Tensor) -> None:
+        """Complete the episodes of the agents found in a cycle by this rollout's `world_step` calls: their
+        agent-major records states / actions [B, steps] from the step the cycle was found (repeating it),
+        and their final poses (int32 `final`, by batch row)."""
+        if self._view is not None:
+            self._log_cycles(self._view)
+        log, self._cycle_log = self._cycle_log, []
+        self._world_np = None  # the next world_step is another rollout's
+        if log:
+            rows, t_at, period, pose = (np.concatenate(x) for x in zip(*log))
+            arrays = (states.numpy(), actions.numpy(), rows, t_at, period, pose, world.step.numpy(), final.numpy())
+            kernels.fill_cycles(*arrays)
 
     def __call__(self, states: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         if self._dense is not None:

@@ -201,7 +201,9 @@ def _run_policy(
 
     A policy with a true `fused` attribute (a `DNNPolicy` using the compiled kernels) instead
     does each whole step itself, `policy.world_step(world, gp, agents, states, actions, t)`:
-    the same sensing, actions, records and moves in one pass.
+    the same sensing, actions, records and moves in one pass; the agents it reports done
+    (`policy.world_done`: their episodes cycle) leave the work like those on the goal
+    (`rollout` then has `policy.world_finish` write the rest of their episodes).
     """
     dev = gpose.device
     b = gpose.shape[0]
@@ -217,6 +219,10 @@ def _run_policy(
         s = torch.index_select(sense, 0, gp) if not fused or (t and t % _CHECK_EVERY == 0) else None
         if t and t % _CHECK_EVERY == 0:
             running = s >= 0
+            if fused:
+                cycled = policy.world_done(agents)
+                if cycled is not None:
+                    running &= ~cycled
             n_run = int(running.sum())
             if n_run == 0:
                 if not compacted:
@@ -304,7 +310,10 @@ def rollout(
         states = _record(max_steps, b, torch.int32, dev)
         actions = _record(max_steps, b, torch.int8, dev)
         _run_policy(world, policy, gpose, states, actions, final, max_steps, compact_below)
-        return _episodes(world, task, _agent_major(states), _agent_major(actions), final, max_steps)
+        states, actions = _agent_major(states), _agent_major(actions)
+        if getattr(policy, "fused", False) and dev.type == "cpu":  # the episodes that cycle, to their end
+            policy.world_finish(world, states, actions, final)
+        return _episodes(world, task, states, actions, final, max_steps)
     states = torch.empty((b, max_steps), dtype=torch.int32, device=dev)
     actions = torch.empty((b, max_steps), dtype=torch.int8, device=dev)
     sense0, n_cols = _goal_zero_sense(world), policy.table.shape[1]

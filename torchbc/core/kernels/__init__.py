@@ -59,14 +59,22 @@ from torchbc.core.kernels.novelty import (
     sq_norms,
     sqrt_to32,
 )
-from torchbc.core.kernels.rollout import dnn_step, dnn_world_step, dnn_world_steps, table_rollout
+from torchbc.core.kernels.rollout import (
+    CYCLE_EVERY,
+    dnn_step,
+    dnn_world_step,
+    dnn_world_steps,
+    fill_cycles,
+    table_rollout,
+)
 from torchbc.core.kernels.spirit import spirit
 from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
-from torchbc.core.kernels.structure import dnn_structure
+from torchbc.core.kernels.structure import dnn_structure, dnn_view
 from torchbc.core.kernels.tanh import tanh_into, vml_tanh
 from torchbc.core.kernels.world import maze_complexity, world_tables
 
 __all__ = [
+    "CYCLE_EVERY",
     "GEMM_MIN_COLS",
     "GEMM_MIN_ROWS",
     "MAX_ROW",
@@ -75,9 +83,11 @@ __all__ = [
     "direct_dists",
     "dnn_step",
     "dnn_structure",
+    "dnn_view",
     "dnn_world_step",
     "dnn_world_steps",
     "enabled",
+    "fill_cycles",
     "fixed_block",
     "gather_genomes",
     "gemm_block",

@@ -56,8 +56,48 @@ _dnn_core = _jit(_dnn_core_py)
 dnn_step = _dnn_core  # DNNPolicy's step for given states
 
 
+CYCLE_EVERY = 4  # steps between cycle tests (snapshots are taken at them too, so periods are multiples)
+
+
+def _in_cycle_py(i, t, gp, h, shrink, hstart, done, snap_p, snap_t, power, snap_h, period):
+    """Brent's cycle test for agent i at the start of step t (not on the goal): whether its state, its
+    pose and its flushed hidden activations (everything its next steps depend on), equals the state
+    snapshot taken at step snap_t[i]. Then its episode repeats with period t - snap_t[i] from there on:
+    it is marked done (period[i] set, snap_t[i] = t). Else the snapshot moves to this step when
+    t - snap_t[i] reaches power[i], which then doubles (snap_t[i] < 0: none taken yet)."""
+    lo, hi = hstart[i], hstart[i + 1]
+    if snap_t[i] >= 0 and gp[i] == snap_p[i]:
+        same = True
+        for q in range(lo, hi):
+            a = h[q]
+            if abs(a) <= shrink:
+                a = np.float32(0.0)
+            if a != snap_h[q]:  # flushed values: never -0.0, never NaN (DNNPolicy's bound)
+                same = False
+                break
+        if same:
+            period[i] = t - snap_t[i]
+            snap_t[i] = t
+            done[i] = 1
+            return
+    if snap_t[i] < 0 or t - snap_t[i] == power[i]:
+        if snap_t[i] >= 0:
+            power[i] *= 2
+        snap_t[i] = t
+        snap_p[i] = gp[i]
+        for q in range(lo, hi):
+            a = h[q]
+            if abs(a) <= shrink:
+                a = np.float32(0.0)
+            snap_h[q] = a
+
+
+_in_cycle = _jit(_in_cycle_py, inline=True)
+
+
 def _dnn_world_step_py(
     sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
+    hstart, done, snap_p, snap_t, power, snap_h, period,
     off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
 ):  # fmt: skip
@@ -65,10 +105,19 @@ def _dnn_world_step_py(
 
     gp: int32 [n] the agents' global poses (updated); agents: their batch rows in the
     records rec_s / rec_a ([steps / k, B, k], step t at [t // k, row, t % k]).
+    Cycles (done.size == n; size 0: not tracked): an agent whose state repeats (_in_cycle) is done,
+    neither recorded nor moved from then on; `fill_cycles` writes the rest of its episode. hstart
+    [n + 1]: the range of each agent's hidden rows (in h); snap_*, power, period: _in_cycle's.
     """
     k = rec_s.shape[2]
     for i in range(n):
         states[i] = sense[gp[i]]
+    if done.shape[0] == n and t % CYCLE_EVERY == 0:
+        for i in range(n):
+            if done[i] == 0 and states[i] >= 0:
+                ts = snap_t[i]
+                if ts < 0 or gp[i] == snap_p[i] or t - ts == power[i]:  # else _in_cycle would do nothing
+                    _in_cycle(i, t, gp, h, shrink, hstart, done, snap_p, snap_t, power, snap_h, period)
     _dnn_core(
         states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
         radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, acts,
@@ -78,11 +127,19 @@ def _dnn_world_step_py(
     # by k for every agent (measured: 26 -> 20 ns an agent-step without the DNN's own work)
     rs = rec_s[t // k, :, t % k]
     ra = rec_a[t // ka, :, t % ka]
-    for i in range(n):
-        row = agents[i]
-        rs[row] = states[i]
-        ra[row] = acts[i]
-        gp[i] = nxt[3 * gp[i] + acts[i]]
+    if done.shape[0] == n:
+        for i in range(n):
+            if done[i] == 0:
+                row = agents[i]
+                rs[row] = states[i]
+                ra[row] = acts[i]
+                gp[i] = nxt[3 * gp[i] + acts[i]]
+    else:
+        for i in range(n):
+            row = agents[i]
+            rs[row] = states[i]
+            ra[row] = acts[i]
+            gp[i] = nxt[3 * gp[i] + acts[i]]
 
 
 dnn_world_step = _jit(_dnn_world_step_py)
@@ -90,6 +147,7 @@ dnn_world_step = _jit(_dnn_world_step_py)
 
 def _dnn_world_steps_py(
     sense, nxt, gp, agents, rec_s, rec_a, t0, t1, states, acts,
+    hstart, done, snap_p, snap_t, power, snap_h, period,
     off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
 ):  # fmt: skip
@@ -99,6 +157,7 @@ def _dnn_world_steps_py(
     for t in range(t0, t1):
         dnn_world_step(
             sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
+            hstart, done, snap_p, snap_t, power, snap_h, period,
             off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
             radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
         )  # fmt: skip
@@ -107,6 +166,28 @@ def _dnn_world_steps_py(
 
 
 dnn_world_steps = _jit(_dnn_world_steps_py)
+
+
+def _fill_cycles_py(states, actions, rows, t_at, period, pose, nxt, final):
+    """The rest of the episodes of agents found in a cycle (dnn_world_step), in agent-major records
+    states, actions [B, steps]: agent j (row rows[j]) was at step t_at[j] in the state it had period[j]
+    steps before, at pose pose[j], so its steps t_at[j] .. steps - 1 repeat the period before, and its
+    final pose is where those actions, replayed from pose[j] to the last step, lead (final[row])."""
+    n_steps = states.shape[1]
+    for j in range(rows.shape[0]):
+        row, t, lam = rows[j], t_at[j], period[j]
+        s, a = states[row], actions[row]
+        for u in range(t, n_steps):
+            s[u] = s[u - lam]
+            a[u] = a[u - lam]
+        t0 = t - lam  # p(t0) = pose[j]; p(t0 + m·lam + q) = p(t0 + q)
+        g = pose[j]
+        for q in range((n_steps - t0) % lam):
+            g = nxt[3 * g + a[t0 + q]]
+        final[row] = g
+
+
+fill_cycles = _jit(_fill_cycles_py)
 
 
 # ---------------------------------------------------------------- table-policy rollout

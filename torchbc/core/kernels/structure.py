@@ -156,3 +156,108 @@ def _dnn_structure_py(w, hmax, ni, h, inverse, count):
 
 
 dnn_structure = _jit(_dnn_structure_py)
+
+
+def _dnn_view_py(ag, b, na, neuron_agent, lut_off, tbase_all, cols, rec_agents, src_all, w2_all, rows3_all,
+                 src3_all, w3_all, rr_live, h_all):  # fmt: skip
+    """policy.DNNPolicy._make_view's arrays for the agents `ag` (distinct batch indices), in one pass:
+    (off, row_pos, tbase, row_cols, hid, radd, src, w2, rows3, src3, w3, h); see policy._View."""
+    n = ag.shape[0]
+    nh_all = neuron_agent.shape[0]
+    n1_all = rec_agents.shape[0]
+    nrr_all = w2_all.shape[1]
+    hm = src3_all.shape[1]
+    pos = np.full(b, -1, np.int64)
+    for i in range(n):
+        pos[ag[i]] = i
+    nh = 0
+    for q in range(nh_all):
+        if pos[neuron_agent[q]] >= 0:
+            nh += 1
+    hid = np.empty(nh, np.int64)
+    local = np.zeros(nh_all, np.int64)  # neurons of absent agents (weight-0 padding only) -> 0
+    j = 0
+    for q in range(nh_all):
+        if pos[neuron_agent[q]] >= 0:
+            hid[j] = q
+            local[q] = j
+            j += 1
+    nr = nh + na * n
+    off = np.empty(n, lut_off.dtype)
+    row_pos = np.empty(nr, np.int64)
+    tbase = np.empty(nr, tbase_all.dtype)
+    row_cols = np.empty(nr, cols.dtype)
+    for i in range(n):
+        off[i] = lut_off[ag[i]]
+    for r in range(nh):
+        a = neuron_agent[hid[r]]
+        row_pos[r] = pos[a]
+        tbase[r] = tbase_all[hid[r]]
+        row_cols[r] = cols[a]
+    for k in range(na):
+        for i in range(n):
+            r = nh + k * n + i
+            row_pos[r] = i
+            tbase[r] = tbase_all[nh_all + k * b + ag[i]]
+            row_cols[r] = cols[ag[i]]
+    h = np.empty(nh, np.float32)
+    for r in range(nh):
+        h[r] = h_all[hid[r]]
+    # recurrent rows: the present neurons, then output k of each present recurrent agent (rec order);
+    # only those with a connection (rr_live)
+    n_pres = 0
+    for e in range(n1_all):
+        if pos[rec_agents[e]] >= 0:
+            n_pres += 1
+    present = np.empty(n_pres, np.int64)
+    j = 0
+    for e in range(n1_all):
+        if pos[rec_agents[e]] >= 0:
+            present[j] = e
+            j += 1
+    cap = nh + na * n_pres
+    rr = np.empty(cap, np.int64)
+    radd = np.empty(cap, np.int64)
+    nrr = 0
+    for r in range(nh):
+        if rr_live[hid[r]]:
+            rr[nrr] = hid[r]
+            radd[nrr] = r
+            nrr += 1
+    for k in range(na):
+        for e in range(n_pres):
+            g = nh_all + k * n1_all + present[e]
+            if rr_live[g]:
+                rr[nrr] = g
+                radd[nrr] = nh + k * n + pos[rec_agents[present[e]]]
+                nrr += 1
+    src = np.empty(2 * nrr, np.int64)
+    w2 = np.empty((2, nrr), np.float32)
+    rr_local = np.full(nrr_all, -1, np.int64)
+    for i in range(nrr):
+        g = rr[i]
+        src[i] = local[src_all[g]]
+        src[nrr + i] = local[src_all[nrr_all + g]]
+        w2[0, i] = w2_all[0, g]
+        w2[1, i] = w2_all[1, g]
+        rr_local[g] = i
+    n3 = 0
+    for j in range(rows3_all.shape[0]):
+        if rr_local[rows3_all[j]] >= 0:
+            n3 += 1
+    rows3 = np.empty(n3, np.int64)
+    src3 = np.empty(n3 * hm, np.int64)
+    w3 = np.empty((n3, w3_all.shape[1]), np.float32)
+    m = 0
+    for j in range(rows3_all.shape[0]):
+        if rr_local[rows3_all[j]] >= 0:
+            rows3[m] = rr_local[rows3_all[j]]
+            for s in range(hm):
+                src3[m * hm + s] = local[src3_all[j, s]]
+            for s in range(w3_all.shape[1]):
+                w3[m, s] = w3_all[j, s]
+            m += 1
+    return off, row_pos, tbase, row_cols, hid, radd[:nrr].copy(), src, w2, rows3, src3, w3, h
+
+
+dnn_view = _jit(_dnn_view_py)
