@@ -258,6 +258,39 @@ def test_policy_structure_is_the_eager_one(
         assert x.dtype == y.dtype and x.shape == y.shape and same_bits(x, y), name
 
 
+@pytest.mark.skipif(not kernels.in_order_tables(), reason="torch.mm does not sum in input order here")
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    ni=st.sampled_from([11, 17]),
+    tasks=st.lists(st.tuples(st.integers(1, 300), st.integers(0, 200)), min_size=1, max_size=4),
+)
+def test_input_tables_are_torch_mm(seed: int, ni: int, tasks: list[tuple[int, int]]) -> None:
+    """kernels.input_tables writes, for every task with at least TABLE_MIN states and columns, exactly
+    torch.mm's table (bits @ w_inᵀ, bit for bit: -0.0 and zero weights included) and leaves the other
+    tasks' tables alone (DNNPolicy computes those with torch.mm)."""
+    rng = np.random.default_rng(seed)
+    count = np.array([s for s, _ in tasks], np.int64)
+    per_task = np.array([c for _, c in tasks], np.int64)
+    bits = (rng.random((len(tasks), int(count.max()), ni)) < 0.4).astype(np.float32)
+    bits[:, :, -1] = 1.0
+    w_in = rng.standard_normal((int(per_task.sum()), ni)).astype(np.float32)
+    w_in[rng.random(w_in.shape) < 0.4] = 0.0
+    w_in[rng.random(w_in.shape) < 0.05] = -0.0
+    out = np.full(int((count * per_task).sum()), np.float32(7.0))
+    kernels.input_tables(*kernels.set_inputs(bits), w_in, per_task, count, out)
+    lo = off = 0
+    for u, (s_u, c) in enumerate(tasks):
+        got = out[off : off + s_u * c]
+        if min(s_u, c) >= kernels.TABLE_MIN:
+            want = torch.mm(torch.from_numpy(bits[u, :s_u]), torch.from_numpy(w_in[lo : lo + c]).t())
+            assert same_bits(torch.from_numpy(got.copy()), want.reshape(-1))
+        else:
+            assert (got == 7.0).all()
+        lo += c
+        off += s_u * c
+
+
 # --------------------------------------------------------------------------- novelty
 
 

@@ -29,13 +29,16 @@ that matters is rounded:
 - A target with three or more is summed exactly as before: a row of `hmax`
   slot-ordered products reduced by `torch.sum`, so the same reduction code on
   the same values in the same positions.
-- `T` is computed by one matrix product per task over only the (agent,
-  target) columns needed, instead of one per agent over all of them. Its
-  entries are sums of weights picked by 0/1 bits (exact products), so only the
-  order of the sum over the inputs could differ: BLAS sums each entry over the
-  inputs in order, whatever the shapes (MKL here; checked against an in-order
-  sum), and `tests/test_policy.py` checks every entry equals the dense
-  version's, bit for bit.
+- `T` is computed by one matrix product per task over only the (agent, target)
+  columns needed, instead of one per agent over all of them. Its entries are
+  sums of weights picked by 0/1 bits (exact products), so only the order of
+  the sum over the inputs could differ. MKL sums in input order for tables of
+  at least 64 states and 64 columns, which a search's tasks have (measured
+  2026-12-22; for smaller shapes its order depends on the shape, and `mm` and
+  `bmm` can differ), and `tests/test_policy.py` checks every entry equals the
+  dense version's, bit for bit, on search-like batches. Such tables are summed
+  in that order by `kernels.input_tables` (about 2x faster) where
+  `kernels.in_order_tables()` confirms, once per process, that torch.mm does.
 - tanh is elementwise and does not depend on where a value sits in a tensor
   (checked for every float32 in [-10, 10]); the flush `where(|a| < 1e-20, 0, a)`
   becomes one `hardshrink` at the next float below 1e-20 (the same values,
@@ -235,6 +238,7 @@ class _TaskTables:
         bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
         self.bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)
         self.count = (states >= 0).sum(1).clamp(min=1).tolist()
+        self.set_inputs = kernels.set_inputs(self.bits.numpy()) if states.device.type == "cpu" else None
 
 
 _tables_cache: "list[tuple[weakref.ref, int, _TaskTables]]" = []  # one entry: the last World.task_states answer
@@ -380,9 +384,13 @@ class DNNPolicy:
         self._view: "_View | None" = None
         per_task, w_in = st.per_task, st.w_in
         self._tab = _table_buffer(self, int((per_task * s_task).sum()), dev)
+        compiled = kernels.enabled() and kernels.in_order_tables() and tt.set_inputs is not None
+        if compiled:  # the tables of at least TABLE_MIN states and columns: torch.mm's floats, ~2x faster
+            bit_list, n_bits = tt.set_inputs
+            kernels.input_tables(bit_list, n_bits, w_in.numpy(), per_task.numpy(), s_task.numpy(), self._tab.numpy())
         lo = off = 0
         for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
-            if c:
+            if c and not (compiled and min(c, s_u) >= kernels.TABLE_MIN):
                 torch.mm(tt.bits[u, :s_u], w_in[lo : lo + c].t(), out=self._tab[off : off + s_u * c].view(s_u, c))
             lo += c
             off += s_u * c

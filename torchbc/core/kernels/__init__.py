@@ -69,7 +69,14 @@ from torchbc.core.kernels.rollout import (
 )
 from torchbc.core.kernels.spirit import spirit
 from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
-from torchbc.core.kernels.structure import dnn_structure, dnn_view
+from torchbc.core.kernels.structure import (
+    TABLE_MIN,
+    dnn_structure,
+    dnn_view,
+    in_order_tables,
+    input_tables,
+    set_inputs,
+)
 from torchbc.core.kernels.tanh import tanh_into, vml_tanh
 from torchbc.core.kernels.world import maze_complexity, world_tables
 
@@ -80,6 +87,7 @@ __all__ = [
     "MAX_ROW",
     "MT_M",
     "MT_N",
+    "TABLE_MIN",
     "direct_dists",
     "dnn_step",
     "dnn_structure",
@@ -92,6 +100,8 @@ __all__ = [
     "gather_genomes",
     "gemm_block",
     "hamming_packed",
+    "in_order_tables",
+    "input_tables",
     "knn",
     "maze_complexity",
     "mt_init",
@@ -101,6 +111,7 @@ __all__ = [
     "pack_symbols",
     "row_sum",
     "row_sums",
+    "set_inputs",
     "spirit",
     "sparse_rows",
     "sparse_sq_dists",

@@ -1,10 +1,12 @@
-"""The structure of a batch of DNN policies (torchbc.core.policy.DNNPolicy) in one pass over the genomes."""
+"""The structure of a batch of DNN policies (torchbc.core.policy.DNNPolicy): its neurons, recurrent rows
+and views in one pass over the genomes, and its input-part tables."""
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
-from torchbc.core.kernels.base import _jit
+from torchbc.core.kernels.base import _jit, _lock, _state
 
 
 def _dnn_structure_py(w, hmax, ni, h, inverse, count):
@@ -261,3 +263,80 @@ def _dnn_view_py(ag, b, na, neuron_agent, lut_off, tbase_all, cols, rec_agents, 
 
 
 dnn_view = _jit(_dnn_view_py)
+
+
+TABLE_MIN = 64  # states and columns a table needs for input_tables (below, MKL's order differs: measured)
+
+
+def _input_tables_py(bit_list, n_bits, w_in, per_task, count, out):
+    """DNNPolicy's input-part tables of the tasks with at least TABLE_MIN states and columns (the others are
+    left alone): task u's table at out[off_u:] ([count[u], per_task[u]], tasks in order) holds at [s, j] the
+    float32 sum, in input order, of its column j's input weights (w_in [C, ni] in table order, the task's
+    columns after the earlier tasks') over the inputs set in its state s (bit_list[u, s, :n_bits[u, s]], in
+    order; the bias is one). That is torch.mm's bits @ w_inᵀ where MKL sums in order (`in_order_tables`),
+    the zero products left out (+0.0 added to a sum from +0.0 changes no bit of it)."""
+    ni = w_in.shape[1]
+    w_t = np.empty((ni, per_task.max() if per_task.shape[0] else 0), np.float32)
+    lo = 0
+    off = 0
+    for u in range(per_task.shape[0]):
+        c, s_u = per_task[u], count[u]
+        if c >= TABLE_MIN and s_u >= TABLE_MIN:
+            for j in range(c):  # the task's columns by input: contiguous rows, vectorised adds
+                for q in range(ni):
+                    w_t[q, j] = w_in[lo + j, q]
+            for s in range(s_u):
+                row = out[off + s * c : off + (s + 1) * c]
+                for j in range(c):
+                    row[j] = np.float32(0.0)
+                for b in range(n_bits[u, s]):
+                    src = w_t[bit_list[u, s, b]]
+                    for j in range(c):
+                        row[j] += src[j]
+        lo += c
+        off += s_u * c
+
+
+input_tables = _jit(_input_tables_py)
+
+
+def set_inputs(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(bit_list int64 [..., S, ni], n_bits int64 [..., S]) of 0/1 inputs bits [..., S, ni]: each state's
+    set inputs, in order, first (for `input_tables`)."""
+    on = bits != 0
+    order = np.argsort(~on, axis=-1, kind="stable")
+    return np.ascontiguousarray(order.astype(np.int64)), on.sum(-1).astype(np.int64)
+
+
+def _check_tables(seed: int) -> bool:
+    """Whether `input_tables` equals torch.mm(bits, w_inᵀ) bit for bit, on random 0/1 inputs with a bias
+    and random weights (zeros, -0.0, spread magnitudes), for tables of at least TABLE_MIN states and
+    columns with 11 or 17 inputs (the domains' sensors + 1)."""
+    rng = np.random.default_rng(seed)
+    for ni in (11, 17):
+        for s_u, c in ((64, 64), (65, 71), (100, 129), (333, 400), (2100, 64), (64, 1000), (517, 257)):
+            bits = (rng.random((s_u, ni)) < rng.uniform(0.1, 0.9)).astype(np.float32)
+            bits[:, -1] = 1.0
+            w = (rng.standard_normal((c, ni)) * np.exp(rng.uniform(-8.0, 3.0, (c, ni)))).astype(np.float32)
+            w[rng.random((c, ni)) < 0.3] = 0.0
+            w[rng.random((c, ni)) < 0.05] = -0.0
+            want = torch.mm(torch.from_numpy(bits), torch.from_numpy(w).t()).numpy().reshape(-1)
+            got = np.empty(s_u * c, np.float32)
+            bit_list, n_bits = set_inputs(bits[None])
+            input_tables(bit_list, n_bits, w, np.array([c]), np.array([s_u]), got)
+            if not (got.view(np.int32) == want.view(np.int32)).all():
+                return False
+    return True
+
+
+def in_order_tables() -> bool:
+    """Whether DNNPolicy may compute its tables of at least TABLE_MIN states and columns by `input_tables`:
+    torch.mm (MKL) sums them in input order here, as `_check_tables` measures once per process."""
+    with _lock:
+        if "in_order_tables" not in _state:
+            try:
+                _state["in_order_tables"] = _check_tables(2468)
+            except Exception as e:  # pragma: no cover - a numba that cannot compile here
+                _state["error"] = f"{type(e).__name__}: {e}"
+                _state["in_order_tables"] = False
+        return bool(_state["in_order_tables"])
