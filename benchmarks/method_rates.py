@@ -22,6 +22,15 @@ in ABBA order (exact fast fast exact) and pools the evaluations and seconds of e
 second process of a pair ran faster here even for methods the mode cannot change (fitness), so a
 comparison needs both orders.
 
+--together: each target's committed methods in one `evaluate.py` process, as `paper run` evaluates
+them (a shard per block of batch_runs tasks holds every method: the block's mazes and World are built
+once for all of them, and finished runs' slots go to the next (method, task), so batches are fuller);
+every target is then measured itself (all six by default) and its committed evaluations are timed at
+its own rate. One process per method charges each method the block's maze generation and World (on
+the open mazes ≈ 26 ms a task) and searches smaller batches, so it is not the full experiment's time
+(measured, 32 tasks, exact, in ABBA order: simple_open 63.1 / 61.4 s over its seven processes,
+49.5 s in one after the kernels were compiled; complex_open_forest 159.3 / 145.9 s against 161.2 / 127.9 s).
+
 Run it as the replication runs (`MKL_CBWR=AVX`, one thread per process, the other
 cores idle):
 
@@ -54,6 +63,10 @@ STANDS_FOR = {
 }
 
 
+TOGETHER = "all methods"
+"""The rate key of a target's methods measured in one process (--together): that target's own rate."""
+
+
 def base_method(name: str) -> str:
     """ns_spirit_i2s@simple_forest -> ns_spirit_i2s."""
     return name.split("@", 1)[0]
@@ -71,14 +84,16 @@ def committed(results: Path, target: str) -> "tuple[dict[str, int], int, list[st
 
 
 def measure(
-    target: str, method: str, tasks: int, bcs: "list[str]", threads: int, distances: str = "exact"
+    target: str, methods: "str | list[str]", tasks: int, bcs: "list[str]", threads: int, distances: str = "exact"
 ) -> "tuple[int, float]":
-    """(evaluations, search seconds) of one evaluate.py process."""
+    """(evaluations, search seconds) of one evaluate.py process running `methods` (one name or several)."""
+    methods = [methods] if isinstance(methods, str) else list(methods)
     with tempfile.TemporaryDirectory(prefix="method_rates_") as tmp:
         out = Path(tmp) / "out"
         cmd = [sys.executable, str(ROOT / "evaluate.py"), "--target", target, "--tasks", str(tasks)]
-        cmd += ["--methods", method, "--threads", str(threads), "--quiet", "--out", str(out), "--distances", distances]
-        if method not in BASELINES:  # a learned BC: the committed evaluation's folders
+        cmd += ["--methods", *methods, "--threads", str(threads), "--quiet", "--out", str(out)]
+        cmd += ["--distances", distances]
+        if any(m not in BASELINES for m in methods):  # a learned BC: the committed evaluation's folders
             cmd += ["--bcs", *bcs, "--pairing", "paper"]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
         if r.returncode != 0:
@@ -91,7 +106,7 @@ def measure(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--results", type=Path, default=ROOT / "results" / "paper", help="the committed evaluation")
-    ap.add_argument("--targets", nargs="+", default=sorted(set(STANDS_FOR.values())), help="targets measured")
+    ap.add_argument("--targets", nargs="+", help="targets measured (default: the three standing for the others)")
     ap.add_argument("--tasks", type=int, default=32, help="test tasks per measured run (default 32)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores for the time in hours")
@@ -102,19 +117,29 @@ def main() -> None:
     ap.add_argument(
         "--repeats", type=int, default=1, help="processes per (target, method, mode), in ABBA order (default 1)"
     )
+    ap.add_argument(
+        "--together",
+        action="store_true",
+        help="all of a target's methods in one process, as `paper run` evaluates them (targets: all six by default)",
+    )
     args = ap.parse_args()
-    unknown = [t for t in args.targets if t not in STANDS_FOR.values()]
+    allowed = sorted(STANDS_FOR) if args.together else sorted(set(STANDS_FOR.values()))
+    if args.targets is None:
+        args.targets = allowed
+    unknown = [t for t in args.targets if t not in allowed]
     if unknown:
-        raise SystemExit(f"error: --targets {unknown[0]!r} is not one of {sorted(set(STANDS_FOR.values()))}")
+        raise SystemExit(f"error: --targets {unknown[0]!r} is not one of {allowed}")
     print(f"MKL_CBWR={os.environ.get('MKL_CBWR', '(unset)')}, {args.tasks} tasks per run, {args.threads} thread(s)")
 
     rates: "dict[str, dict[tuple[str, str], float]]" = {mode: {} for mode in args.distances}
     for target in args.targets:
         evals, _, bcs = committed(args.results, target)
-        for method in evals:
+        for method in [TOGETHER] if args.together else list(evals):
             done: "dict[str, list[float]]" = {mode: [0, 0.0] for mode in args.distances}
             for mode in run_order(args.distances, args.repeats):
-                n, s = measure(target, method, args.tasks, bcs, args.threads, mode)
+                n, s = measure(
+                    target, list(evals) if method == TOGETHER else method, args.tasks, bcs, args.threads, mode
+                )
                 done[mode][0] += n
                 done[mode][1] += s
                 print(
@@ -149,7 +174,8 @@ def report(args: argparse.Namespace, rate: "dict[tuple[str, str], float]", mode:
             continue
         n_full, core_s, left_s = row
         total, remaining = total + core_s, remaining + left_s
-        print(f"{target:>20}: {n_full / 1e6:8.1f} M evaluations, {core_s:9,.0f} core-s (rates of {STANDS_FOR[target]})")
+        how = "its methods in one process" if (target, TOGETHER) in rate else f"rates of {STANDS_FOR[target]}"
+        print(f"{target:>20}: {n_full / 1e6:8.1f} M evaluations, {core_s:9,.0f} core-s ({how})")
     some = " of the estimated targets" if any(isinstance(r, str) for r in rows.values()) else ""
     print(
         f"total{some} {total:,.0f} core-s = {total / 3600:.1f} core-h: {total / 3600 / args.cores:.1f} h on "
@@ -162,10 +188,18 @@ def estimate(
 ) -> "dict[str, tuple[float, float, float] | str]":
     """Per target of RESULTS: (evaluations at `full` tasks, core-seconds for them, core-seconds for the tasks
     beyond those committed), each committed row scaled by full / tasks at its method's rate on the target
-    standing for its own; or why it cannot be estimated (a rate missing)."""
+    standing for its own (with --together rates, keyed (target, TOGETHER): all of the row's target's evaluations at
+    that target's rate); or why it cannot be estimated (a rate missing)."""
     out: "dict[str, tuple[float, float, float] | str]" = {}
     for target, stand in STANDS_FOR.items():
         evals, tasks, _ = committed(results, target)
+        if any(m == TOGETHER for _, m in rate):  # --together: each target at its own rate, all methods at once
+            if (target, TOGETHER) not in rate:
+                out[target] = f"{target} not measured"
+                continue
+            core_s = sum(evals.values()) * full / tasks / rate[target, TOGETHER]
+            out[target] = (sum(evals.values()) * full / tasks, core_s, core_s * max(0, full - tasks) / full)
+            continue
         missing = [m for m in evals if (stand, m) not in rate]
         if missing:
             out[target] = f"{stand} not measured for {', '.join(missing)}"

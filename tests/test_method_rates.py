@@ -48,3 +48,17 @@ def test_modes_alternate_their_order_so_none_always_runs_first() -> None:
     assert mr.run_order(["fast", "exact"], 3) == ["fast", "exact", "exact", "fast", "fast", "exact"]
     with pytest.raises(SystemExit, match="--repeats 0"):
         mr.run_order(["exact"], 0)
+
+
+def test_together_rates_time_every_target_at_its_own_rate() -> None:
+    rate = {(t, mr.TOGETHER): 2000.0 for t in mr.STANDS_FOR}
+    rate["complex_open_forest", mr.TOGETHER] = 1000.0
+    est = mr.estimate(RESULTS, rate, 5000)
+    for target in mr.STANDS_FOR:
+        evals, tasks, _ = mr.committed(RESULTS, target)
+        n_full = sum(evals.values()) * 5000 / tasks
+        assert est[target][0] == pytest.approx(n_full)
+        assert est[target][1] == pytest.approx(n_full / (1000.0 if target == "complex_open_forest" else 2000.0))
+    rate.pop(("simple", mr.TOGETHER))
+    partial = mr.estimate(RESULTS, rate, 5000)
+    assert partial["simple"] == "simple not measured" and isinstance(partial["complex"], tuple)
