@@ -196,6 +196,9 @@ def assert_same_rollouts(
     with pytest.MonkeyPatch.context() as m:
         m.setattr(kernels, "fill_cycles", lambda *a: (CYCLES.append(len(a[2])), fill(*a)))
         ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
+        if bare._dense is None:  # the table rows summed by the steps that first read them, and those never read
+            lazy_tasks = bare._lazy[1][:, 4] > 0
+            LAZY.append((int(lazy_tasks.sum()), int((bare._ready == 0).sum()), int(bare._ready.size)))
         m.setattr(kernels, "vml_tanh", lambda: False)  # and one step per kernel call, torch.tanh between
         ep_single = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200, compact_below=compact_below)
         m.setattr(DNNPolicy, "skip_cycles", False)  # every step computed
@@ -208,6 +211,7 @@ def assert_same_rollouts(
 
 
 CYCLES: list[int] = []  # agents found in a cycle by each fused rollout of assert_same_rollouts
+LAZY: list[tuple[int, int, int]] = []  # its tasks with rows filled when first read, lut entries never read, all
 
 
 def coverage(policy: DNNPolicy) -> dict[str, int]:
@@ -239,10 +243,14 @@ def test_same_actions_over_full_rollouts(domain: str, max_hidden: int, rounds: i
     assert cov["table_agents"] >= 10 and cov["recurrent_agents"] >= 20
     assert cov["dense_rows"] >= 5, cov  # targets with >= 3 recurrent inputs: the exact dense sum
     CYCLES.clear()
+    LAZY.clear()
     old, _ = assert_same_rollouts(cfg, genomes, world, task)
     assert sum(a.numel() for _, a, _ in old.calls) > len(genomes) * 50
     if kernels.enabled():
         assert CYCLES and min(CYCLES) >= len(genomes) // 10, f"too few episodes cycled to test it: {CYCLES}"
+    if kernels.enabled() and kernels.in_order_tables() and domain == "complex_open_forest":
+        # every task's table is filled row by row as the steps first read them (kernels.rollout._lazy_row)
+        assert LAZY and LAZY[0][0] == n_tasks and 0 < LAZY[0][1] < LAZY[0][2], LAZY
 
 
 @pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_open_forest"])
@@ -441,6 +449,7 @@ def test_input_tables_equal_the_original_tables(domain: str) -> None:
     world = world_for(domain, 5)
     task = torch.tensor([0, 3, 1, 4, 2, 3])[torch.arange(len(genomes)) % 6]  # unsorted, one task unused
     old, new = OriginalDNNPolicy(cfg, genomes, world, task), DNNPolicy(cfg, genomes, world, task)
+    new.fill_tables()  # the rows a step would fill when it first reads them (kernels.rollout._lazy_row)
     b, hmax, na = len(genomes), new.hmax, cfg.n_actions
     table = old.table.view(b, old.s_max, hmax + na)
     utask, inverse = torch.unique(task, return_inverse=True)

@@ -37,8 +37,10 @@ that matters is rounded:
   2026-12-22; for smaller shapes its order depends on the shape, and `mm` and
   `bmm` can differ), and `tests/test_policy.py` checks every entry equals the
   dense version's, bit for bit, on search-like batches. Such tables are summed
-  in that order by `kernels.input_tables` (about 2x faster) where
-  `kernels.in_order_tables()` confirms, once per process, that torch.mm does.
+  in that order where `kernels.in_order_tables()` confirms, once per process,
+  that torch.mm does; a row of them is summed by the step that first reads it
+  (`kernels.fill_tables` sums the rest: `fill_tables`), as a search's agents
+  visit a fraction of their task's states.
 - tanh is elementwise and does not depend on where a value sits in a tensor
   (checked for every float32 in [-10, 10]); the flush `where(|a| < 1e-20, 0, a)`
   becomes one `hardshrink` at the next float below 1e-20 (the same values,
@@ -384,16 +386,28 @@ class DNNPolicy:
         self._view: "_View | None" = None
         per_task, w_in = st.per_task, st.w_in
         self._tab = _table_buffer(self, int((per_task * s_task).sum()), dev)
+        # The tables of at least TABLE_MIN states and columns, where MKL sums them in input order: each row
+        # is summed so (kernels.input_tables' floats) by the step that first reads it (a search's agents
+        # visit a fraction of their task's states); the others are torch.mm's, here.
         compiled = kernels.enabled() and kernels.in_order_tables() and tt.set_inputs is not None
-        if compiled:  # the tables of at least TABLE_MIN states and columns: torch.mm's floats, ~2x faster
-            bit_list, n_bits = tt.set_inputs
-            kernels.input_tables(bit_list, n_bits, w_in.numpy(), per_task.numpy(), s_task.numpy(), self._tab.numpy())
+        self._ready = np.ones(self._lut.numel(), np.uint8)  # per lut entry: its table row is filled
+        meta = np.zeros((len(tt.count), 5), np.int64)  # see kernels.rollout._lazy_row
         lo = off = 0
         for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
-            if c and not (compiled and min(c, s_u) >= kernels.TABLE_MIN):
+            meta[u, :4] = (off, c, lo, u * states.shape[1])
+            if c and compiled and min(c, s_u) >= kernels.TABLE_MIN:
+                meta[u, 4] = s_u
+                self._ready[u * tt.stride : (u + 1) * tt.stride] = 0
+            elif c:
                 torch.mm(tt.bits[u, :s_u], w_in[lo : lo + c].t(), out=self._tab[off : off + s_u * c].view(s_u, c))
             lo += c
             off += s_u * c
+        if compiled:
+            w_t = w_in.t().contiguous().numpy()
+            t_states = states.reshape(-1).to(torch.int32).numpy()
+        else:
+            w_t, t_states = np.zeros((1, 0), np.float32), np.zeros(0, np.int32)
+        self._lazy = (self._ready, meta, w_t, t_states, tt.stride)
         index = torch.int32 if self._tab.numel() <= _I32_MAX else torch.int64
         self._cols = per_task[inverse].to(index)  # C_u of each agent's task: the stride of a state
         self._tbase = st.tbase.to(index)  # of each row
@@ -401,6 +415,12 @@ class DNNPolicy:
         self._width = kernels.sum_width() if self._kernel else 0
         self._world_np: "tuple | None" = None  # world_step's NumPy views of the World and the records
         self._cycle_log: list = []  # world_step's agents found in a cycle, from the views dropped
+
+    def fill_tables(self) -> None:
+        """Fill every row of the input-part tables now (a step fills the rows it reads when it first reads
+        them): for reading the tables whole."""
+        if self._dense is None and self._ready.size and not self._ready.all():
+            kernels.fill_tables(self._tab.numpy(), self._lazy)
 
     # ------------------------------------------------------------------ views
 
@@ -500,7 +520,7 @@ class DNNPolicy:
         h = v.h if v.h is not None else torch.zeros(0, dtype=torch.float32)
         v.h = h
         return (
-            v.off.numpy(), self._lut.numpy(), self._tab.numpy(), v.tbase.numpy(),
+            v.off.numpy(), self._lut.numpy(), self._tab.numpy(), self._lazy, v.tbase.numpy(),
             v.row_pos.numpy(), v.row_cols.numpy(), v.nh, n, na,
             v.radd.numpy() if rec else i64, v.src.numpy() if rec else i64,
             v.w2.numpy() if rec else np.zeros((2, 0), np.float32),

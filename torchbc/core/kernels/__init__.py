@@ -65,6 +65,7 @@ from torchbc.core.kernels.rollout import (
     dnn_world_step,
     dnn_world_steps,
     fill_cycles,
+    fill_tables,
     table_rollout,
 )
 from torchbc.core.kernels.spirit import spirit
@@ -96,6 +97,7 @@ __all__ = [
     "dnn_world_steps",
     "enabled",
     "fill_cycles",
+    "fill_tables",
     "fixed_block",
     "gather_genomes",
     "gemm_block",

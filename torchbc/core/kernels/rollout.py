@@ -8,17 +8,69 @@ from torchbc.core.kernels.base import _jit, row_sum
 from torchbc.core.kernels.tanh import vms_tanh
 
 
+def _table_row_py(tab, base, c, first, sv, w_t):
+    """tab[base : base + c] = the input-part table row of sensor state sv for the c columns from `first` (in
+    table order): per column, the float32 sum in input order of its input weights (w_t float32 [ni, C], by
+    input) over the inputs set in sv, the bias (the last input) included, as kernels.input_tables sums it."""
+    ns = w_t.shape[0] - 1
+    row = tab[base : base + c]
+    for j in range(c):
+        row[j] = np.float32(0.0)
+    for q in range(ns + 1):
+        if q == ns or (sv >> q) & 1:
+            src = w_t[q, first : first + c]
+            for j in range(c):
+                row[j] += src[j]
+
+
+_table_row = _jit(_table_row_py)
+
+
+def _lazy_row_py(e, state, lc, off_i, tab, lazy):
+    """The step's read of lut entry e (an agent at lut offset off_i in `state`, -1 on the goal, local state
+    lc) found its table row not filled yet: fill it (`_table_row`) and mark e. lazy: (ready uint8 [lut
+    entries], meta int64 [U, 5] per task: table start, columns, first column in table order, first state in
+    t_states, states if its rows are filled here else 0; w_t; t_states int32, each task's sorted states;
+    the lut's stride per task)."""
+    ready, meta, w_t, t_states, stride = lazy
+    u = (off_i - 1) // stride
+    sv = state if state >= 0 else t_states[meta[u, 3] + lc]
+    _table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], sv, w_t)
+    ready[e] = 1
+
+
+_lazy_row = _jit(_lazy_row_py)
+
+
+def _fill_tables_py(tab, lazy):
+    """Fill every table row still to be filled, of every task whose rows `_lazy_row` fills, and mark them all."""
+    ready, meta, w_t, t_states, stride = lazy
+    for u in range(meta.shape[0]):
+        for lc in range(meta[u, 4]):
+            _table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], t_states[meta[u, 3] + lc], w_t)
+        if meta[u, 4]:
+            ready[u * stride : (u + 1) * stride] = 1
+
+
+fill_tables = _jit(_fill_tables_py)
+
+
 def _dnn_core_py(
-    states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    states, off, lut, tab, lazy, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, out,
 ):  # fmt: skip
     """One DNN step for n agents (see torchbc.core.policy): pre-activations into `pre`, actions into `out`.
 
     `h` holds the previous step's tanh values, flushed here on reading (|a| <= shrink -> 0).
     States must be in -1 .. n_states - 1 (the caller checks; see DNNPolicy._kernel_step).
+    lazy: the tables' rows still to be filled, filled here when first read (`_lazy_row`).
     """
+    ready = lazy[0]
     for i in range(n):
-        loc[i] = lut[off[i] + states[i]]
+        e = off[i] + states[i]
+        loc[i] = lut[e]
+        if ready[e] == 0:
+            _lazy_row(e, states[i], loc[i], off[i], tab, lazy)
     for j in range(tbase.shape[0]):
         pre[j] = tab[tbase[j] + loc[row_pos[j]] * row_cols[j]]
     nrr = radd.shape[0]
@@ -98,7 +150,7 @@ _in_cycle = _jit(_in_cycle_py, inline=True)
 def _dnn_world_step_py(
     sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
     hstart, done, snap_p, snap_t, power, snap_h, period,
-    off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    off, lut, tab, lazy, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
 ):  # fmt: skip
     """A whole simulator step with the DNN (rollout's generic step): sense, act, record, move, in place.
@@ -119,7 +171,7 @@ def _dnn_world_step_py(
                 if ts < 0 or gp[i] == snap_p[i] or t - ts == power[i]:  # else _in_cycle would do nothing
                     _in_cycle(i, t, gp, h, shrink, hstart, done, snap_p, snap_t, power, snap_h, period)
     _dnn_core(
-        states, off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+        states, off, lut, tab, lazy, tbase, row_pos, row_cols, nh, n, na,
         radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod, acts,
     )  # fmt: skip
     ka = rec_a.shape[2]
@@ -148,7 +200,7 @@ dnn_world_step = _jit(_dnn_world_step_py)
 def _dnn_world_steps_py(
     sense, nxt, gp, agents, rec_s, rec_a, t0, t1, states, acts,
     hstart, done, snap_p, snap_t, power, snap_h, period,
-    off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+    off, lut, tab, lazy, tbase, row_pos, row_cols, nh, n, na,
     radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
 ):  # fmt: skip
     """Steps t0 .. t1 - 1 of `dnn_world_step`, each followed by the hidden activations' tanh
@@ -158,7 +210,7 @@ def _dnn_world_steps_py(
         dnn_world_step(
             sense, nxt, gp, agents, rec_s, rec_a, t, states, acts,
             hstart, done, snap_p, snap_t, power, snap_h, period,
-            off, lut, tab, tbase, row_pos, row_cols, nh, n, na,
+            off, lut, tab, lazy, tbase, row_pos, row_cols, nh, n, na,
             radd, src, w2, rows3, src3, w3, hmax, width, h, shrink, loc, pre, r, prod,
         )  # fmt: skip
         if nh:
