@@ -265,30 +265,39 @@ def test_policy_structure_is_the_eager_one(
     ni=st.sampled_from([11, 17]),
     tasks=st.lists(st.tuples(st.integers(1, 300), st.integers(0, 200)), min_size=1, max_size=4),
 )
-def test_input_tables_are_torch_mm(seed: int, ni: int, tasks: list[tuple[int, int]]) -> None:
-    """kernels.input_tables writes, for every task with at least TABLE_MIN states and columns, exactly
-    torch.mm's table (bits @ w_inᵀ, bit for bit: -0.0 and zero weights included) and leaves the other
-    tasks' tables alone (DNNPolicy computes those with torch.mm)."""
+def test_tables_in_input_order_are_torch_mm(seed: int, ni: int, tasks: list[tuple[int, int]]) -> None:
+    """kernels.fill_tables (kernels.table_row, row by row) writes, for every task marked as summed in input
+    order (at least TABLE_MIN states and columns), exactly torch.mm's table (bits @ w_inᵀ of each state's
+    sensor bits and a bias, bit for bit: -0.0 and zero weights included), marks its lut entries filled, and
+    leaves the other tasks' tables and entries alone (DNNPolicy computes those with torch.mm)."""
     rng = np.random.default_rng(seed)
     count = np.array([s for s, _ in tasks], np.int64)
     per_task = np.array([c for _, c in tasks], np.int64)
-    bits = (rng.random((len(tasks), int(count.max()), ni)) < 0.4).astype(np.float32)
-    bits[:, :, -1] = 1.0
+    s_max, stride = int(count.max()), 2 ** (ni - 1) + 1
+    sv = rng.integers(0, 2 ** (ni - 1), (len(tasks), s_max)).astype(np.int32)
+    bits = np.concatenate([(sv[..., None] >> np.arange(ni - 1)) & 1, np.ones((len(tasks), s_max, 1), np.int32)], 2)
     w_in = rng.standard_normal((int(per_task.sum()), ni)).astype(np.float32)
     w_in[rng.random(w_in.shape) < 0.4] = 0.0
     w_in[rng.random(w_in.shape) < 0.05] = -0.0
     out = np.full(int((count * per_task).sum()), np.float32(7.0))
-    kernels.input_tables(*kernels.set_inputs(bits), w_in, per_task, count, out)
+    meta = np.zeros((len(tasks), 5), np.int64)
     lo = off = 0
     for u, (s_u, c) in enumerate(tasks):
-        got = out[off : off + s_u * c]
-        if min(s_u, c) >= kernels.TABLE_MIN:
-            want = torch.mm(torch.from_numpy(bits[u, :s_u]), torch.from_numpy(w_in[lo : lo + c]).t())
-            assert same_bits(torch.from_numpy(got.copy()), want.reshape(-1))
-        else:
-            assert (got == 7.0).all()
+        meta[u] = (off, c, lo, u * s_max, s_u if min(s_u, c) >= kernels.TABLE_MIN else 0)
         lo += c
         off += s_u * c
+    ready = np.zeros(len(tasks) * stride, np.uint8)
+    kernels.fill_tables(out, (ready, meta, np.ascontiguousarray(w_in.T), sv.reshape(-1), stride))
+    for u, (s_u, c) in enumerate(tasks):
+        o, lo = int(meta[u, 0]), int(meta[u, 2])
+        got = out[o : o + s_u * c]
+        if min(s_u, c) >= kernels.TABLE_MIN:
+            x = torch.from_numpy(bits[u, :s_u].astype(np.float32))
+            want = torch.mm(x, torch.from_numpy(w_in[lo : lo + c]).t())
+            assert same_bits(torch.from_numpy(got.copy()), want.reshape(-1))
+            assert ready[u * stride : (u + 1) * stride].all()
+        else:
+            assert (got == 7.0).all() and not ready[u * stride : (u + 1) * stride].any()
 
 
 # --------------------------------------------------------------------------- novelty

@@ -240,7 +240,6 @@ class _TaskTables:
         bits = ((states.to(torch.int64)[:, :, None] >> shifts) & 1).to(torch.float32)
         self.bits = torch.cat([bits, torch.ones_like(bits[:, :, :1])], 2)
         self.count = (states >= 0).sum(1).clamp(min=1).tolist()
-        self.set_inputs = kernels.set_inputs(self.bits.numpy()) if states.device.type == "cpu" else None
 
 
 _tables_cache: "list[tuple[weakref.ref, int, _TaskTables]]" = []  # one entry: the last World.task_states answer
@@ -387,9 +386,9 @@ class DNNPolicy:
         per_task, w_in = st.per_task, st.w_in
         self._tab = _table_buffer(self, int((per_task * s_task).sum()), dev)
         # The tables of at least TABLE_MIN states and columns, where MKL sums them in input order: each row
-        # is summed so (kernels.input_tables' floats) by the step that first reads it (a search's agents
+        # is summed so (kernels.table_row) by the step that first reads it (a search's agents
         # visit a fraction of their task's states); the others are torch.mm's, here.
-        compiled = kernels.enabled() and kernels.in_order_tables() and tt.set_inputs is not None
+        compiled = kernels.enabled() and kernels.in_order_tables() and dev.type == "cpu"
         self._ready = np.ones(self._lut.numel(), np.uint8)  # per lut entry: its table row is filled
         meta = np.zeros((len(tt.count), 5), np.int64)  # see kernels.rollout._lazy_row
         lo = off = 0

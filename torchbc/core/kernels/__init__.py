@@ -65,7 +65,6 @@ from torchbc.core.kernels.rollout import (
     dnn_world_step,
     dnn_world_steps,
     fill_cycles,
-    fill_tables,
     table_rollout,
 )
 from torchbc.core.kernels.spirit import spirit
@@ -74,9 +73,9 @@ from torchbc.core.kernels.structure import (
     TABLE_MIN,
     dnn_structure,
     dnn_view,
+    fill_tables,
     in_order_tables,
-    input_tables,
-    set_inputs,
+    table_row,
 )
 from torchbc.core.kernels.tanh import tanh_into, vml_tanh
 from torchbc.core.kernels.world import maze_complexity, world_tables
@@ -103,7 +102,6 @@ __all__ = [
     "gemm_block",
     "hamming_packed",
     "in_order_tables",
-    "input_tables",
     "knn",
     "maze_complexity",
     "mt_init",
@@ -113,7 +111,7 @@ __all__ = [
     "pack_symbols",
     "row_sum",
     "row_sums",
-    "set_inputs",
+    "table_row",
     "spirit",
     "sparse_rows",
     "sparse_sq_dists",

@@ -5,54 +5,23 @@ from __future__ import annotations
 import numpy as np
 
 from torchbc.core.kernels.base import _jit, row_sum
+from torchbc.core.kernels.structure import table_row
 from torchbc.core.kernels.tanh import vms_tanh
-
-
-def _table_row_py(tab, base, c, first, sv, w_t):
-    """tab[base : base + c] = the input-part table row of sensor state sv for the c columns from `first` (in
-    table order): per column, the float32 sum in input order of its input weights (w_t float32 [ni, C], by
-    input) over the inputs set in sv, the bias (the last input) included, as kernels.input_tables sums it."""
-    ns = w_t.shape[0] - 1
-    row = tab[base : base + c]
-    for j in range(c):
-        row[j] = np.float32(0.0)
-    for q in range(ns + 1):
-        if q == ns or (sv >> q) & 1:
-            src = w_t[q, first : first + c]
-            for j in range(c):
-                row[j] += src[j]
-
-
-_table_row = _jit(_table_row_py)
 
 
 def _lazy_row_py(e, state, lc, off_i, tab, lazy):
     """The step's read of lut entry e (an agent at lut offset off_i in `state`, -1 on the goal, local state
-    lc) found its table row not filled yet: fill it (`_table_row`) and mark e. lazy: (ready uint8 [lut
-    entries], meta int64 [U, 5] per task: table start, columns, first column in table order, first state in
-    t_states, states if its rows are filled here else 0; w_t; t_states int32, each task's sorted states;
-    the lut's stride per task)."""
+    lc) found its table row not filled yet: fill it (structure.table_row) and mark e. lazy: DNNPolicy's
+    (see structure.fill_tables); the state of local index lc is t_states[meta[u, 3] + lc] (for -1: the
+    state whose row the lut gives the goal)."""
     ready, meta, w_t, t_states, stride = lazy
     u = (off_i - 1) // stride
     sv = state if state >= 0 else t_states[meta[u, 3] + lc]
-    _table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], sv, w_t)
+    table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], sv, w_t)
     ready[e] = 1
 
 
 _lazy_row = _jit(_lazy_row_py)
-
-
-def _fill_tables_py(tab, lazy):
-    """Fill every table row still to be filled, of every task whose rows `_lazy_row` fills, and mark them all."""
-    ready, meta, w_t, t_states, stride = lazy
-    for u in range(meta.shape[0]):
-        for lc in range(meta[u, 4]):
-            _table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], t_states[meta[u, 3] + lc], w_t)
-        if meta[u, 4]:
-            ready[u * stride : (u + 1) * stride] = 1
-
-
-fill_tables = _jit(_fill_tables_py)
 
 
 def _dnn_core_py(

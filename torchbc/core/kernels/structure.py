@@ -265,72 +265,69 @@ def _dnn_view_py(ag, b, na, neuron_agent, lut_off, tbase_all, cols, rec_agents, 
 dnn_view = _jit(_dnn_view_py)
 
 
-TABLE_MIN = 64  # states and columns a table needs for input_tables (below, MKL's order differs: measured)
+TABLE_MIN = 64  # states and columns a table needs to be summed in input order (below, MKL's order differs: measured)
 
 
-def _input_tables_py(bit_list, n_bits, w_in, per_task, count, out):
-    """DNNPolicy's input-part tables of the tasks with at least TABLE_MIN states and columns (the others are
-    left alone): task u's table at out[off_u:] ([count[u], per_task[u]], tasks in order) holds at [s, j] the
-    float32 sum, in input order, of its column j's input weights (w_in [C, ni] in table order, the task's
-    columns after the earlier tasks') over the inputs set in its state s (bit_list[u, s, :n_bits[u, s]], in
-    order; the bias is one). That is torch.mm's bits @ w_inᵀ where MKL sums in order (`in_order_tables`),
-    the zero products left out (+0.0 added to a sum from +0.0 changes no bit of it)."""
-    ni = w_in.shape[1]
-    w_t = np.empty((ni, per_task.max() if per_task.shape[0] else 0), np.float32)
-    lo = 0
-    off = 0
-    for u in range(per_task.shape[0]):
-        c, s_u = per_task[u], count[u]
-        if c >= TABLE_MIN and s_u >= TABLE_MIN:
-            for j in range(c):  # the task's columns by input: contiguous rows, vectorised adds
-                for q in range(ni):
-                    w_t[q, j] = w_in[lo + j, q]
-            for s in range(s_u):
-                row = out[off + s * c : off + (s + 1) * c]
-                for j in range(c):
-                    row[j] = np.float32(0.0)
-                for b in range(n_bits[u, s]):
-                    src = w_t[bit_list[u, s, b]]
-                    for j in range(c):
-                        row[j] += src[j]
-        lo += c
-        off += s_u * c
+def _table_row_py(tab, base, c, first, sv, w_t):
+    """tab[base : base + c] = the input-part table row of sensor state sv for the c columns from `first` (in
+    table order): per column, the float32 sum in input order of its input weights (w_t float32 [ni, C], by
+    input) over the inputs set in sv, the bias (the last input) last. That is torch.mm's row of bits @ w_inᵀ
+    where MKL sums in order (`in_order_tables`), the zero products left out (+0.0 added to a sum from +0.0
+    changes no bit of it)."""
+    ns = w_t.shape[0] - 1
+    row = tab[base : base + c]
+    for j in range(c):
+        row[j] = np.float32(0.0)
+    for q in range(ns + 1):
+        if q == ns or (sv >> q) & 1:
+            src = w_t[q, first : first + c]  # the columns by input: contiguous, vectorised adds
+            for j in range(c):
+                row[j] += src[j]
 
 
-input_tables = _jit(_input_tables_py)
+table_row = _jit(_table_row_py)
 
 
-def set_inputs(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(bit_list int64 [..., S, ni], n_bits int64 [..., S]) of 0/1 inputs bits [..., S, ni]: each state's
-    set inputs, in order, first (for `input_tables`)."""
-    on = bits != 0
-    order = np.argsort(~on, axis=-1, kind="stable")
-    return np.ascontiguousarray(order.astype(np.int64)), on.sum(-1).astype(np.int64)
+def _fill_tables_py(tab, lazy):
+    """Fill every row of the tables of the tasks whose rows are summed in input order (`table_row`) and mark
+    them filled. lazy: (ready uint8 [lut entries], meta int64 [U, 5] per task: table start, columns, first
+    column in table order, first state in t_states, its state count if its rows are summed so else 0; w_t
+    float32 [ni, C]; t_states int32, each task's states; the lut's stride per task), as DNNPolicy keeps them;
+    a step fills the rows it reads instead (rollout._lazy_row)."""
+    ready, meta, w_t, t_states, stride = lazy
+    for u in range(meta.shape[0]):
+        for lc in range(meta[u, 4]):
+            table_row(tab, meta[u, 0] + lc * meta[u, 1], meta[u, 1], meta[u, 2], t_states[meta[u, 3] + lc], w_t)
+        if meta[u, 4]:
+            ready[u * stride : (u + 1) * stride] = 1
+
+
+fill_tables = _jit(_fill_tables_py)
 
 
 def _check_tables(seed: int) -> bool:
-    """Whether `input_tables` equals torch.mm(bits, w_inᵀ) bit for bit, on random 0/1 inputs with a bias
-    and random weights (zeros, -0.0, spread magnitudes), for tables of at least TABLE_MIN states and
+    """Whether `table_row` equals torch.mm(bits, w_inᵀ) bit for bit, on random sensor states (their bits and a
+    bias) and random weights (zeros, -0.0, spread magnitudes), for tables of at least TABLE_MIN states and
     columns with 11 or 17 inputs (the domains' sensors + 1)."""
     rng = np.random.default_rng(seed)
     for ni in (11, 17):
         for s_u, c in ((64, 64), (65, 71), (100, 129), (333, 400), (2100, 64), (64, 1000), (517, 257)):
-            bits = (rng.random((s_u, ni)) < rng.uniform(0.1, 0.9)).astype(np.float32)
-            bits[:, -1] = 1.0
+            sv = rng.integers(0, 2 ** (ni - 1), s_u).astype(np.int32)
+            bits = np.concatenate([(sv[:, None] >> np.arange(ni - 1)) & 1, np.ones((s_u, 1), np.int32)], 1)
             w = (rng.standard_normal((c, ni)) * np.exp(rng.uniform(-8.0, 3.0, (c, ni)))).astype(np.float32)
             w[rng.random((c, ni)) < 0.3] = 0.0
             w[rng.random((c, ni)) < 0.05] = -0.0
-            want = torch.mm(torch.from_numpy(bits), torch.from_numpy(w).t()).numpy().reshape(-1)
+            want = torch.mm(torch.from_numpy(bits.astype(np.float32)), torch.from_numpy(w).t()).numpy().reshape(-1)
             got = np.empty(s_u * c, np.float32)
-            bit_list, n_bits = set_inputs(bits[None])
-            input_tables(bit_list, n_bits, w, np.array([c]), np.array([s_u]), got)
+            meta = np.array([[0, c, 0, 0, s_u]], np.int64)
+            fill_tables(got, (np.zeros(1, np.uint8), meta, np.ascontiguousarray(w.T), sv, 1))
             if not (got.view(np.int32) == want.view(np.int32)).all():
                 return False
     return True
 
 
 def in_order_tables() -> bool:
-    """Whether DNNPolicy may compute its tables of at least TABLE_MIN states and columns by `input_tables`:
+    """Whether DNNPolicy may compute its tables of at least TABLE_MIN states and columns by `table_row`:
     torch.mm (MKL) sums them in input order here, as `_check_tables` measures once per process."""
     with _lock:
         if "in_order_tables" not in _state:
