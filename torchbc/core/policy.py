@@ -39,8 +39,8 @@ that matters is rounded:
   dense version's, bit for bit, on search-like batches. Such tables are summed
   in that order where `kernels.in_order_tables()` confirms, once per process,
   that torch.mm does; a row of them is summed by the step that first reads it
-  (`kernels.fill_tables` sums the rest: `fill_tables`), as a search's agents
-  visit a fraction of their task's states.
+  (`fill_tables` sums the rest), as a search's agents visit a fraction of
+  their task's states.
 - tanh is elementwise and does not depend on where a value sits in a tensor
   (checked for every float32 in [-10, 10]); the flush `where(|a| < 1e-20, 0, a)`
   becomes one `hardshrink` at the next float below 1e-20 (the same values,
@@ -390,7 +390,7 @@ class DNNPolicy:
         # visit a fraction of their task's states); the others are torch.mm's, here.
         compiled = kernels.enabled() and kernels.in_order_tables() and dev.type == "cpu"
         self._ready = np.ones(self._lut.numel(), np.uint8)  # per lut entry: its table row is filled
-        meta = np.zeros((len(tt.count), 5), np.int64)  # see kernels.rollout._lazy_row
+        meta = np.zeros((len(tt.count), 5), np.int64)  # see kernels.fill_tables
         lo = off = 0
         for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
             meta[u, :4] = (off, c, lo, u * states.shape[1])
