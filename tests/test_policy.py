@@ -198,7 +198,8 @@ def assert_same_rollouts(
         ep_bare = rollout(world, task, bare, 200, compact_below=compact_below)
         if bare._dense is None:  # the table rows summed by the steps that first read them, and those never read
             lazy_tasks = bare._lazy[1][:, 4] > 0
-            LAZY.append((int(lazy_tasks.sum()), int((bare._ready == 0).sum()), int(bare._ready.size)))
+            ready = bare._lazy[0]
+            LAZY.append((int(lazy_tasks.sum()), int((ready == 0).sum()), int(ready.size)))
         m.setattr(kernels, "vml_tanh", lambda: False)  # and one step per kernel call, torch.tanh between
         ep_single = rollout(world, task, DNNPolicy(cfg, genomes, world, task), 200, compact_below=compact_below)
         m.setattr(DNNPolicy, "skip_cycles", False)  # every step computed

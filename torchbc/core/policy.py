@@ -389,14 +389,14 @@ class DNNPolicy:
         # is summed so (kernels.table_row) by the step that first reads it (a search's agents
         # visit a fraction of their task's states); the others are torch.mm's, here.
         compiled = kernels.enabled() and kernels.in_order_tables() and dev.type == "cpu"
-        self._ready = np.ones(self._lut.numel(), np.uint8)  # per lut entry: its table row is filled
+        ready = np.ones(self._lut.numel(), np.uint8)  # per lut entry: its table row is filled
         meta = np.zeros((len(tt.count), 5), np.int64)  # see kernels.fill_tables
         lo = off = 0
         for u, (c, s_u) in enumerate(zip(per_task.tolist(), tt.count)):
             meta[u, :4] = (off, c, lo, u * states.shape[1])
             if c and compiled and min(c, s_u) >= kernels.TABLE_MIN:
                 meta[u, 4] = s_u
-                self._ready[u * tt.stride : (u + 1) * tt.stride] = 0
+                ready[u * tt.stride : (u + 1) * tt.stride] = 0
             elif c:
                 torch.mm(tt.bits[u, :s_u], w_in[lo : lo + c].t(), out=self._tab[off : off + s_u * c].view(s_u, c))
             lo += c
@@ -406,7 +406,7 @@ class DNNPolicy:
             t_states = states.reshape(-1).to(torch.int32).numpy()
         else:
             w_t, t_states = np.zeros((1, 0), np.float32), np.zeros(0, np.int32)
-        self._lazy = (self._ready, meta, w_t, t_states, tt.stride)
+        self._lazy = (ready, meta, w_t, t_states, tt.stride)  # kernels.fill_tables' rows still to fill
         index = torch.int32 if self._tab.numel() <= _I32_MAX else torch.int64
         self._cols = per_task[inverse].to(index)  # C_u of each agent's task: the stride of a state
         self._tbase = st.tbase.to(index)  # of each row
@@ -418,7 +418,7 @@ class DNNPolicy:
     def fill_tables(self) -> None:
         """Fill every row of the input-part tables now (a step fills the rows it reads when it first reads
         them): for reading the tables whole."""
-        if self._dense is None and self._ready.size and not self._ready.all():
+        if self._dense is None and not self._lazy[0].all():
             kernels.fill_tables(self._tab.numpy(), self._lazy)
 
     # ------------------------------------------------------------------ views

@@ -148,19 +148,14 @@ def _dnn_world_step_py(
     # by k for every agent (measured: 26 -> 20 ns an agent-step without the DNN's own work)
     rs = rec_s[t // k, :, t % k]
     ra = rec_a[t // ka, :, t % ka]
-    if done.shape[0] == n:
-        for i in range(n):
-            if done[i] == 0:
-                row = agents[i]
-                rs[row] = states[i]
-                ra[row] = acts[i]
-                gp[i] = nxt[3 * gp[i] + acts[i]]
-    else:
-        for i in range(n):
-            row = agents[i]
-            rs[row] = states[i]
-            ra[row] = acts[i]
-            gp[i] = nxt[3 * gp[i] + acts[i]]
+    tracked = done.shape[0] == n
+    for i in range(n):
+        if tracked and done[i] != 0:
+            continue
+        row = agents[i]
+        rs[row] = states[i]
+        ra[row] = acts[i]
+        gp[i] = nxt[3 * gp[i] + acts[i]]
 
 
 dnn_world_step = _jit(_dnn_world_step_py)
