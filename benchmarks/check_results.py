@@ -124,13 +124,6 @@ def settings_drift(committed: dict, new_summary: Path) -> list[str]:
             new = json.load(f).get("settings", {})
     except (OSError, ValueError) as e:
         return [f"new summary.json unreadable ({type(e).__name__})"]
-    from torchbc.experiment.checkpoint import ADDED_LATER  # settings newer than the committed runs
-
-    for key, value in ADDED_LATER.items():  # absent from a committed section: the earlier behaviour, as hashed
-        section, name = key.split(".", 1)
-        old, got = committed.get(section), new.get(section)
-        if isinstance(old, dict) and isinstance(got, dict) and name not in old and got.get(name) == value:
-            new[section] = {k: v for k, v in got.items() if k != name}
     return [
         f"setting {k}: committed {committed[k]!r}, new {new.get(k)!r}"
         for k in committed

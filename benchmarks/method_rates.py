@@ -15,12 +15,7 @@ the measured rate of its method on the measured target that stands for its targe
 complex_open_forest). Printed: the rates, core-seconds per target, and hours on
 --cores cores for all 5,000 tasks and for those not yet committed.
 
---distances exact fast: each (target, method) is measured in both distance modes, one after
-the other in the order given (`evaluate.py --distances`, design §6.4), and the estimate is
-printed for each mode, so the two are side by side from one sitting. --repeats 2 runs each pair
-in ABBA order (exact fast fast exact) and pools the evaluations and seconds of each mode: the
-second process of a pair ran faster here even for methods the mode cannot change (fitness), so a
-comparison needs both orders.
+--repeats N runs N processes per (target, method) and pools their evaluations and seconds.
 
 --together: each target's committed methods in one `evaluate.py` process, as `paper run` evaluates
 them (a shard per block of batch_runs tasks holds every method: the block's mazes and World are built
@@ -34,7 +29,7 @@ the open mazes ≈ 26 ms a task) and searches smaller batches, so it is not the 
 Run it as the replication runs (`MKL_CBWR=AVX`, one thread per process, the other
 cores idle):
 
-    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32 [--distances exact fast --repeats 2]
+    MKL_CBWR=AVX python benchmarks/method_rates.py --tasks 32 [--repeats 2]
 """
 
 from __future__ import annotations
@@ -49,7 +44,6 @@ import tempfile
 from collections import defaultdict
 from pathlib import Path
 
-from torchbc.core.distance import DISTANCE_MODES
 from torchbc.experiment.methods import BASELINES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,16 +77,13 @@ def committed(results: Path, target: str) -> "tuple[dict[str, int], int, list[st
     return dict(evals), int(summary["tasks"]), bcs
 
 
-def measure(
-    target: str, methods: "str | list[str]", tasks: int, bcs: "list[str]", threads: int, distances: str = "exact"
-) -> "tuple[int, float]":
+def measure(target: str, methods: "str | list[str]", tasks: int, bcs: "list[str]", threads: int) -> "tuple[int, float]":
     """(evaluations, search seconds) of one evaluate.py process running `methods` (one name or several)."""
     methods = [methods] if isinstance(methods, str) else list(methods)
     with tempfile.TemporaryDirectory(prefix="method_rates_") as tmp:
         out = Path(tmp) / "out"
         cmd = [sys.executable, str(ROOT / "evaluate.py"), "--target", target, "--tasks", str(tasks)]
         cmd += ["--methods", *methods, "--threads", str(threads), "--quiet", "--out", str(out)]
-        cmd += ["--distances", distances]
         if any(m not in BASELINES for m in methods):  # a learned BC: the committed evaluation's folders
             cmd += ["--bcs", *bcs, "--pairing", "paper"]
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -111,12 +102,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores for the time in hours")
     ap.add_argument("--full", type=int, default=5000, help="test tasks per target of the full experiment")
-    ap.add_argument(
-        "--distances", nargs="+", default=["exact"], choices=DISTANCE_MODES, help="distance modes measured, in turn"
-    )
-    ap.add_argument(
-        "--repeats", type=int, default=1, help="processes per (target, method, mode), in ABBA order (default 1)"
-    )
+    ap.add_argument("--repeats", type=int, default=1, help="processes per (target, method), pooled (default 1)")
     ap.add_argument(
         "--together",
         action="store_true",
@@ -131,41 +117,27 @@ def main() -> None:
         raise SystemExit(f"error: --targets {unknown[0]!r} is not one of {allowed}")
     print(f"MKL_CBWR={os.environ.get('MKL_CBWR', '(unset)')}, {args.tasks} tasks per run, {args.threads} thread(s)")
 
-    rates: "dict[str, dict[tuple[str, str], float]]" = {mode: {} for mode in args.distances}
+    if args.repeats < 1:
+        raise SystemExit(f"error: --repeats {args.repeats} must be at least 1")
+    rate: "dict[tuple[str, str], float]" = {}
     for target in args.targets:
         evals, _, bcs = committed(args.results, target)
         for method in [TOGETHER] if args.together else list(evals):
-            done: "dict[str, list[float]]" = {mode: [0, 0.0] for mode in args.distances}
-            for mode in run_order(args.distances, args.repeats):
-                n, s = measure(
-                    target, list(evals) if method == TOGETHER else method, args.tasks, bcs, args.threads, mode
-                )
-                done[mode][0] += n
-                done[mode][1] += s
+            total_n, total_s = 0, 0.0
+            for _ in range(args.repeats):
+                n, s = measure(target, list(evals) if method == TOGETHER else method, args.tasks, bcs, args.threads)
+                total_n, total_s = total_n + n, total_s + s
                 print(
-                    f"{target:>20} {method:>18} {mode:>5}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s",
+                    f"{target:>20} {method:>18}: {n:>10,} evaluations in {s:7.1f} s = {n / s:>8,.0f} evals/s",
                     flush=True,
                 )
-            for mode, (n, s) in done.items():
-                rates[mode][target, method] = n / s
-    for mode, rate in rates.items():
-        report(args, rate, mode)
+            rate[target, method] = total_n / total_s
+    report(args, rate)
 
 
-def run_order(modes: "list[str]", repeats: int) -> "list[str]":
-    """The modes of one (target, method) in measuring order: the given order, then reversed, and so on
-    (exact fast fast exact for two modes and two repeats), so that no mode always runs first."""
-    if repeats < 1:
-        raise SystemExit(f"error: --repeats {repeats} must be at least 1")
-    order: "list[str]" = []
-    for r in range(repeats):
-        order += list(modes) if r % 2 == 0 else list(reversed(modes))
-    return order
-
-
-def report(args: argparse.Namespace, rate: "dict[tuple[str, str], float]", mode: str) -> None:
-    """The full experiment's time at one distance mode's measured rates."""
-    print(f"\nthe full experiment ({args.full:,} tasks per target) at these rates, distances {mode}:")
+def report(args: argparse.Namespace, rate: "dict[tuple[str, str], float]") -> None:
+    """The full experiment's time at the measured rates."""
+    print(f"\nthe full experiment ({args.full:,} tasks per target) at these rates:")
     total = remaining = 0.0
     rows = estimate(args.results, rate, args.full)
     for target, row in rows.items():

@@ -24,7 +24,6 @@ def warm_kernels() -> None:
 
     if not kernels.enabled():
         return
-    kernels.sum64_width()
     from torchbc.core.controllers import DNNConfig, init_genomes
     from torchbc.core.policy import DNNPolicy
     from torchbc.core.rollout import rollout

@@ -320,19 +320,14 @@ def test_result_hash():
     assert result_hash(Train(scale=1.0), ()) != result_hash(Train(scale=None), ())
 
 
-def test_a_setting_added_later_leaves_earlier_checkpoints_resumable():
-    # search.distances came after checkpoints were written: at "exact" (what they computed) it is not
-    # hashed, so their hash still matches; "fast" changes results, so it changes the hash. The committed
-    # evaluation's summary carries the hash of its saved settings, which lack the key.
-    from torchbc.core.search import SearchConfig
+def test_the_committed_evaluation_carries_the_hash_of_its_saved_settings():
+    # A resume compares the saved settings' hash with the checkpoint's; the committed summary holds it. The
+    # distance mode setting (search.distances) is gone: distances have one order (design §3.3).
     from torchbc.experiment import evaluate
-    from torchbc.experiment.checkpoint import result_settings
     from torchbc.experiment.settings import EvalConfig
 
-    exact, fast = EvalConfig(), EvalConfig(search=SearchConfig(distances="fast"))
-    assert "search.distances" not in result_settings(exact, evaluate.NOT_RESULTS)
-    assert result_settings(fast, evaluate.NOT_RESULTS)["search.distances"] == "fast"
-    assert evaluate.result_hash(fast) != evaluate.result_hash(exact)
+    with pytest.raises(UsageError, match="unknown key 'search.distances'"):
+        from_dict(EvalConfig, {"search": {"distances": "exact"}})
     folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "complex")
     with open(os.path.join(folder, "config.toml"), encoding="utf-8") as f:
         assert "distances" not in f.read()

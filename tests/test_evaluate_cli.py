@@ -12,7 +12,6 @@ import shutil
 import signal
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -455,7 +454,6 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
         (["--test-seeds", "5:2"], ["--test-seeds '5:2' is empty"]),
         (["--test-seeds", "0:2000000"], ["goes past the test range"]),
         (["--bcs", "nowhere"], ["--bcs 'nowhere' is not a folder"]),
-        (["--distances", "sloppy"], ["--distances", "'sloppy'", "exact", "fast"]),
         pytest.param(
             ["--device", "cuda", "--methods", "fitness"],
             ["--device 'cuda': CUDA is not available"],
@@ -539,30 +537,6 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
         "--resume",
     ):
         assert flag in r.stdout
-
-
-def test_fast_distances_are_recorded_hashed_and_kept_on_resume(tmp_path: Path, capsys) -> None:
-    # --distances fast reaches the search (the saved settings and result hash say so), and a resume
-    # continues with the mode the run started with.
-    from torchbc.experiment.config import load_config
-    from torchbc.experiment.evaluate import result_hash
-    from torchbc.experiment.settings import EvalConfig
-
-    args = ("--target", "simple", "--tasks", "2", "--max-evals", "200", "--methods", "ns_spirit", "--quiet")
-    r = _evaluate_here(*args, "--distances", "fast", "--out", "fast", cwd=tmp_path, capsys=capsys)
-    assert r.returncode == 0, r.stderr
-    saved = load_config(EvalConfig, str(tmp_path / "fast" / "config.toml"))
-    summary = json.loads((tmp_path / "fast" / "summary.json").read_text())
-    assert saved.search.distances == "fast" and summary["settings"]["search"]["distances"] == "fast"
-    exact = replace(saved, search=replace(saved.search, distances="exact"))
-    assert summary["result_hash"] == result_hash(saved) != result_hash(exact)
-    first = (tmp_path / "fast" / "per_task.csv").read_text()
-    r = _evaluate_here("--out", "fast", "--resume", "--tasks", "3", "--quiet", cwd=tmp_path, capsys=capsys)
-    assert r.returncode == 0, r.stderr
-    assert load_config(EvalConfig, str(tmp_path / "fast" / "config.toml")).search.distances == "fast"
-    assert (tmp_path / "fast" / "per_task.csv").read_text().startswith(first)
-    r = _evaluate_here("--out", "fast", "--resume", "--distances", "exact", cwd=tmp_path, capsys=capsys)
-    one_line_error(r, "other settings", "search.distances (was 'fast', now 'exact')")
 
 
 def _evaluate_here(*args: str, cwd: Path, capsys):

@@ -212,38 +212,3 @@ def test_archive_rejects_bad_arguments() -> None:
         arc.add(cands, u, u[:, :2])
     with pytest.raises(UsageError, match="candidates has 2 features, expected 3"):
         arc.add(torch.zeros(2, 4, 2), u, u)
-
-
-@settings(max_examples=25, deadline=None)
-@given(
-    st.integers(1, 4),
-    st.integers(1, 6),
-    st.integers(2, 12),
-    st.integers(1, 9),
-    st.sampled_from([3, 40, 300]),
-    st.integers(0, 2**31 - 1),
-)
-def test_archive_kept_float64_rows_give_the_same_novelty_bit_for_bit(n_runs, gens, p, max_size, dim, seed) -> None:
-    """Archive.novelty reads its kept float64 rows and norms (through additions, replacements, growth,
-    select and extend): every score equals knn_novelty on the plain features, bit for bit."""
-    g = torch.Generator().manual_seed(seed)
-
-    def feats(r: int) -> torch.Tensor:  # SPIRIT-like: sparse, many exact duplicates
-        x = (torch.rand(r, p, dim, generator=g) - 1 / 3) * (torch.rand(r, p, dim, generator=g) < 0.2)
-        return torch.where(torch.rand(r, p, 1, generator=g) < 0.3, x[:, :1], x)
-
-    arc = Archive(n_runs, dim, max_size=max_size, chunk=2)
-    r = n_runs
-    for gen in range(gens):
-        pop = feats(r)
-        for fn in (pairwise_euclidean,):
-            got = arc.novelty(pop, 4, fn)
-            want = knn_novelty(pop, arc.features.clone(), arc.size, 4, fn)  # a copy: no kept rows
-            assert torch.equal(got, want)
-            if int(arc.size.max()) > 0:
-                assert arc._wide is not None and torch.equal(arc._wide[0], arc.features.to(torch.float64))
-        arc.add(pop, torch.rand(r, p, generator=g), torch.rand(r, p, generator=g), p_add=0.5)
-        if gen == 1 and r > 1:
-            arc = arc.select(torch.arange(r - 1, -1, -1))  # reversed order
-        if gen == 2:
-            arc, r = arc.extend(1), r + 1

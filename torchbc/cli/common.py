@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchbc.core.distance import DISTANCE_MODES
 from torchbc.errors import UsageError
 from torchbc.sensors import GOAL_FRAMES
 
@@ -205,7 +204,7 @@ def saved_settings(path: str) -> dict:
 def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
     """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
     and only the `not_results` keys may change."""
-    from torchbc.experiment.checkpoint import ADDED_LATER, result_settings
+    from torchbc.experiment.checkpoint import result_settings
     from torchbc.experiment.config import from_dict, load_config
 
     saved = os.path.join(args.out, saved_name)
@@ -214,12 +213,7 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
         old = from_dict(cls, data)
         cfg = load_config(cls, args.config, overrides) if args.config else load_config(cls, None, overrides, data)
         a, b = result_settings(old, not_results), result_settings(cfg, not_results)
-        shown = ADDED_LATER.get  # a later-added setting absent from the hash had its earlier value
-        diff = [
-            f"{k} (was {a.get(k, shown(k))!r}, now {b.get(k, shown(k))!r})"
-            for k in sorted(set(a) | set(b))
-            if a.get(k) != b.get(k)
-        ]
+        diff = [f"{k} (was {a.get(k)!r}, now {b.get(k)!r})" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
         if diff:
             raise UsageError(f"--resume: {args.out!r} was made with other settings: {'; '.join(diff[:3])}")
         return cfg
@@ -284,17 +278,6 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         choices=("weights_first", "structure_first"),
         help="perturb the weights before changing the structure (weights_first: nn2's order, the default) or "
         "after (structure_first: torchbc's order before 0.2)",
-    )
-    add_setting(
-        p,
-        "--distances",
-        cls,
-        "search.distances",
-        choices=DISTANCE_MODES,
-        help="how the CPU sums the float64 SPIRIT and learned-BC distances: exact (as this CPU's BLAS does, "
-        "the default: the results of earlier versions on this machine) or fast (sparse, one fixed order on every "
-        "CPU: 1.2-1.4x faster novelty searches; roundings apart from exact off MKL's AVX path; needs the kernels "
-        "on the CPU; design 6.4)",
     )
     add_threads_flag(p)
     p.add_argument(

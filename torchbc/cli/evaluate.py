@@ -15,7 +15,6 @@ from typing import Any
 
 from torchbc.cli import common
 from torchbc.cli.maze import parse_seed_range
-from torchbc.core.distance import require_mode
 from torchbc.errors import UsageError
 from torchbc.experiment import evaluate
 from torchbc.experiment.methods import method_names
@@ -123,7 +122,6 @@ def _main(argv: "list[str] | None") -> int:
         folders = [evaluate.load_bc_folder(p) for p in cfg.bcs]
     plans = {t: evaluate.plan_methods(cfg, t, folders) for t in cfg.targets}
     need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
-    require_mode(cfg.search.distances, args.device)  # before anything is written
     return common.run_with_executor(
         cfg.ray,
         args.device,

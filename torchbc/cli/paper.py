@@ -20,7 +20,6 @@ import os
 import sys
 
 from torchbc.cli.common import Parser, run_main
-from torchbc.core.distance import DISTANCE_MODES
 from torchbc.errors import UsageError, check_int_range
 from torchbc.experiment.methods import PAPER_SOURCES
 from torchbc.sensors import GOAL_FRAMES
@@ -80,12 +79,11 @@ def run(args) -> int:
         if t not in PAPER_SOURCES:
             raise UsageError(f"unknown target {t!r}; allowed: {', '.join(TARGETS)}")
     sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_TRAIN_RUNS).index)
-    dnn = []  # the DNN, sensor and distance settings every step starts with (a resumed step keeps its own)
+    dnn = []  # the DNN and sensor settings every step starts with (a resumed step keeps its own)
     for flag, value in (
         ("--init-weight", args.init_weight),
         ("--mutation-order", args.mutation_order),
         ("--goal-frame", args.goal_frame),
-        ("--distances", args.distances),
     ):
         dnn += [flag, str(value)] if value is not None else []
     bcs = {}
@@ -140,7 +138,6 @@ def build_parser() -> Parser:
     r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see train.py --help")
     r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see train.py --help)")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
-    r.add_argument("--distances", choices=DISTANCE_MODES, help="exact or fast SPIRIT distances (see train.py --help)")
     r.add_argument(
         "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)"
     )

@@ -14,7 +14,6 @@ from __future__ import annotations
 import sys
 
 from torchbc.cli import common
-from torchbc.core.distance import require_mode
 from torchbc.experiment import stream
 from torchbc.experiment.resources import estimate
 from torchbc.experiment.stream import StreamConfig
@@ -93,7 +92,6 @@ def _main(argv: "list[str] | None") -> int:
     common.apply_threads(args.threads)
     start = stream.load_start(cfg)  # every check of --bcs before anything is written
     need = estimate([cfg.target], cfg.search, cfg.batch_runs, cfg.wave * len(cfg.methods()))
-    require_mode(cfg.search.distances, args.device)  # before anything is written
     return common.run_with_executor(
         cfg.ray,
         args.device,

@@ -13,7 +13,6 @@ from __future__ import annotations
 import sys
 
 from torchbc.cli import common
-from torchbc.core.distance import require_mode
 from torchbc.experiment import train
 from torchbc.experiment.resources import estimate
 from torchbc.experiment.settings import TrainConfig
@@ -77,7 +76,6 @@ def _main(argv: "list[str] | None") -> int:
     cfg = common.resolve_settings(TrainConfig, args, overrides, train.NOT_RESULTS, train.CONFIG)
     common.apply_threads(args.threads)
     need = estimate([cfg.source], cfg.search, cfg.batch_runs * train.SHARD_BATCHES, cfg.runs)  # a shard's mazes
-    require_mode(cfg.search.distances, args.device)  # before anything is written
     return common.run_with_executor(
         cfg.ray,
         args.device,

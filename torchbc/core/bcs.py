@@ -255,7 +255,7 @@ class SpiritBC(BC):
     euclidean = True
 
     def __init__(self, precision: str = "float64") -> None:
-        """precision: of the distance's matrix product, "float64" (exact) or "float32" (see pairwise_euclidean)."""
+        """precision: of the distance's norms and dot products, "float64" or "float32" (see pairwise_euclidean)."""
         self.precision = check_choice("precision", precision, tuple(PRECISIONS))
 
     def context(self, world: World, tasks: torch.Tensor) -> SpiritContext:

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from torchbc.core import kernels
-from torchbc.core.distance import prepared_rows
 from torchbc.errors import UsageError, check_float_range, check_int_range
 
 Distance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -54,7 +53,11 @@ def knn_novelty(
     distance: a BC's pairwise distance function.
 
     Returns float32 [R, P]. Brute force: all distances, the individual itself and
-    padding rows masked with +inf, then the k smallest.
+    padding rows excluded, then the k smallest. On the CPU (kernels.knn) the k smallest
+    are summed in ascending order of distance, sequentially in float32 from +0.0, and
+    divided by their count (design §5.2); a NaN distance is never among them, and an
+    infinite one is not counted. On other devices the same in eager torch (topk and
+    torch.sum, whose order may differ in the last bits).
     """
     check_int_range("k", k, 1)
     _check_features("pop", pop)
@@ -70,19 +73,18 @@ def knn_novelty(
     a_used = min(archive.shape[1], int(archive_size.max())) if n_runs else 0
     d_arc = distance(pop, archive[:, :a_used]).to(torch.float32) if a_used > 0 else None
     kk = min(k, p + a_used)
-    if kk and d.device.type == "cpu" and kk <= kernels.MAX_ROW and kernels.enabled():  # one compiled pass
+    if kk == 0:
+        return torch.zeros(n_runs, p, dtype=torch.float32, device=pop.device)
+    if d.device.type == "cpu":  # one compiled pass
         out = np.empty((n_runs, p), np.float32)
         arc = d_arc.contiguous().numpy() if d_arc is not None else np.zeros((n_runs, p, 0), np.float32)
         sizes = archive_size.to(torch.int64).contiguous().numpy()
-        kernels.knn(d.contiguous().numpy(), arc, sizes, kk, kernels.sum_width(), out)
+        kernels.knn(d.contiguous().numpy(), arc, sizes, kk, out)
         return torch.from_numpy(out)
     d = d.masked_fill(torch.eye(p, dtype=torch.bool, device=pop.device), inf)
     if d_arc is not None:
         pad = torch.arange(a_used, device=pop.device)[None, :] >= archive_size.to(pop.device)[:, None]
         d = torch.cat([d, d_arc.masked_fill(pad[:, None, :], inf)], dim=2)
-    kk = min(k, d.shape[2])
-    if kk == 0:
-        return torch.zeros(n_runs, p, dtype=torch.float32, device=pop.device)
     near = d.topk(kk, dim=2, largest=False).values
     real = torch.isfinite(near)
     total = torch.where(real, near, torch.zeros_like(near)).sum(2)
@@ -118,7 +120,6 @@ class Archive:
         self.chunk = chunk
         self.features = torch.zeros(n_runs, 0, dim, dtype=dtype, device=device)
         self.size = torch.zeros(n_runs, dtype=torch.int64, device=device)
-        self._wide: "tuple[torch.Tensor, torch.Tensor] | None" = None  # see _widened
 
     @property
     def n_runs(self) -> int:
@@ -137,7 +138,6 @@ class Archive:
         out = Archive.__new__(Archive)
         out.max_size, out.chunk = self.max_size, self.chunk
         out.features, out.size = self.features[idx], self.size[idx]
-        out._wide = None if self._wide is None else (self._wide[0][idx], self._wide[1][idx])
         return out
 
     def extend(self, n: int) -> "Archive":
@@ -145,9 +145,6 @@ class Archive:
         out = self.select(torch.arange(self.n_runs, device=self.features.device))
         out.features = torch.cat([self.features, self.features.new_zeros(n, self.capacity, self.dim)])
         out.size = torch.cat([self.size, self.size.new_zeros(n)])
-        if out._wide is not None:
-            f, sq = out._wide
-            out._wide = (torch.cat([f, f.new_zeros(n, *f.shape[1:])]), torch.cat([sq, sq.new_zeros(n, sq.shape[1])]))
         return out
 
     def members(self, run: int) -> torch.Tensor:
@@ -155,26 +152,8 @@ class Archive:
         return self.features[run, : int(self.size[run])]
 
     def novelty(self, pop: torch.Tensor, k: int, distance: Distance) -> torch.Tensor:
-        """[R, P]: `knn_novelty` of `pop` [R, P, D] against this archive.
-
-        The members' float64 values and squared norms, which a float64 Euclidean
-        distance would recompute every generation, are kept beside the archive
-        (`_widened`) and offered to `pairwise_euclidean` for exactly the view
-        knn_novelty passes it (the same values, so the same distances).
-        """
-        a_used = min(self.capacity, int(self.size.max())) if self.n_runs else 0
-        if a_used == 0 or self.features.dtype != torch.float32:
-            return knn_novelty(pop, self.features, self.size, k, distance)
-        f64, sq = self._widened()
-        with prepared_rows(self.features[:, :a_used], f64[:, :a_used], sq[:, :a_used]):
-            return knn_novelty(pop, self.features, self.size, k, distance)
-
-    def _widened(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(float64 copy of `features`, its rows' squared norms [R, cap]), built once, then kept up to date."""
-        if self._wide is None or self._wide[0].shape[1] != self.capacity:
-            f64 = self.features.to(torch.float64)
-            self._wide = (f64, f64.square().sum(-1))
-        return self._wide
+        """[R, P]: `knn_novelty` of `pop` [R, P, D] against this archive."""
+        return knn_novelty(pop, self.features, self.size, k, distance)
 
     def _grow(self, need: int) -> None:
         need = min(need, self.max_size)
@@ -220,7 +199,6 @@ class Archive:
             return self
         self._grow(int((self.size + n_add).max()))
         cand = candidates.to(device=dev, dtype=self.features.dtype)
-        wide = self._wide if self._wide is not None and self._wide[0].shape[1] == self.capacity else None
         pos = torch.arange(p, device=dev).expand(n_runs, p)
         order = torch.where(adds, pos, p).sort(dim=1).values[:, :levels]  # [R, L]; p = no addition
         rand_slot = (u_slot.to(dev) * self.max_size).floor().to(torch.int64).clamp_(0, self.max_size - 1)
@@ -234,10 +212,6 @@ class Archive:
             # inactive runs write their current row back, so nothing syncs on `active`
             new = torch.where(active[:, None], cand[runs, c], self.features[runs, slot])
             self.features[runs, slot] = new
-            if wide is not None:  # row norms do not depend on the tensor a row sits in (checked in the tests)
-                new64 = new.to(torch.float64)
-                wide[0][runs, slot] = new64
-                wide[1][runs, slot] = new64.square().sum(-1)
             size = torch.where(active, (size + 1).clamp_max(self.max_size), size)
         self.size = size
         return self

@@ -37,11 +37,10 @@ import numpy as np
 import torch
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
-from torchbc.core.distance import DISTANCE_MODES, distance_mode, require_mode
 from torchbc.core.novelty import Archive
 from torchbc.core.scorers import Scorer, get_scorer
 from torchbc.core.sim import Episodes
-from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
+from torchbc.errors import UsageError, check_float_range, check_int_range
 from torchbc.rng import RunRandom
 
 
@@ -61,9 +60,6 @@ class SearchConfig:
         archive_p: probability that an evaluated individual joins the archive.
         archive_max: archive capacity; a newcomer then replaces a random member.
         max_steps: episode length.
-        distances: how the CPU sums float64 BC distances (`torchbc.core.distance.DISTANCE_MODES`):
-            "exact" as this CPU's BLAS does (results equal the dense code's here), "fast" in one fixed
-            order on every CPU (sparse; a rounding apart from "exact" off MKL's AVX path; design §6.4).
     """
 
     pop_size: int = 100
@@ -74,7 +70,6 @@ class SearchConfig:
     archive_p: float = 0.01
     archive_max: int = 1000
     max_steps: int = 200
-    distances: str = "exact"
 
     def __post_init__(self) -> None:
         check_int_range("pop_size", self.pop_size, 1, 100_000)
@@ -90,7 +85,6 @@ class SearchConfig:
         check_float_range("archive_p", self.archive_p, 0.0, 1.0)
         check_int_range("archive_max", self.archive_max, 1, 1_000_000)
         check_int_range("max_steps", self.max_steps, 1, 100_000)
-        check_choice("distances", self.distances, DISTANCE_MODES)
 
 
 @dataclass(frozen=True)
@@ -210,7 +204,6 @@ class Search:
         if len(set(keys)) != len(keys):
             raise UsageError("every run needs its own key")
         self.device = torch.device(self.device)
-        require_mode(self.config.distances, self.device)
         self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
         self._rand = RunRandom(list(self.streams), self.device)
         self._u_scalar: "torch.Tensor | None" = None  # [R, P, N_SCALAR_DRAWS] of the last tell
@@ -338,8 +331,7 @@ class Search:
         u_add, u_slot = self._rand.rand(p), self._rand.rand(p)
         if self.scorer.needs_bc and self.archive is None:
             self.archive = Archive(r, features.shape[2], max_size=cfg.archive_max, device=self.device)
-        with distance_mode(cfg.distances):
-            scores = self.scorer.score(fitness, features, self.archive, self.distance, cfg.k)
+        scores = self.scorer.score(fitness, features, self.archive, self.distance, cfg.k)
         if self.scorer.needs_bc:
             self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
         self.parents = select_parents(scores, cfg.n_parents)

@@ -34,22 +34,14 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
     return out
 
 
-# Settings added after checkpoints were first written, with the value that gives the results of the versions
-# before them: left out of the hash at that value, so that those checkpoints still resume.
-ADDED_LATER = {"search.distances": "exact"}
-
-
 def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
-    """The settings that determine a run's results, flattened to dotted keys: all but `not_results` (scheduling)
-    and the later-added ones at their earlier behaviour (ADDED_LATER)."""
+    """The settings that determine a run's results, flattened to dotted keys: all but `not_results` (scheduling)."""
     from torchbc.experiment.config import to_dict
 
     return {
         k: v
         for k, v in _flatten(to_dict(cfg)).items()
-        if k not in not_results
-        and not any(k.startswith(n + ".") for n in not_results)
-        and not (k in ADDED_LATER and ADDED_LATER[k] == v)
+        if k not in not_results and not any(k.startswith(n + ".") for n in not_results)
     }
 
 

@@ -36,7 +36,6 @@ from torchbc.analysis.diagnostics import (
     spearman_rows,
     uniformity_cv,
 )
-from torchbc.core.distance import distance_mode
 from torchbc.core.run import Generation, Job, run_jobs
 from torchbc.core.search import SearchConfig
 from torchbc.errors import UsageError
@@ -134,8 +133,7 @@ class Collector:
                     v[c] = v.get(c, 0) + 1
         if g.features is None:  # no BC (fitness search): coverage only
             return
-        with distance_mode(cfg.distances):  # the distances the search itself took
-            d_bc = g.bc.distance(g.features, g.features)
+        d_bc = g.bc.distance(g.features, g.features)
         d_true = torch.cdist(xy.to(torch.float64), xy.to(torch.float64))
         nb, ch = neighbourhood_preservation(d_bc.cpu(), d_true, self.k)
         prog = spearman_rows(search.scores.cpu(), g.fitness.cpu())
@@ -158,8 +156,7 @@ class Collector:
         for j in g.ended:
             members = search.archive.members(j)
             if members.shape[0] >= 3:
-                with distance_mode(cfg.distances):
-                    runs[j].archive_cv = uniformity_cv(g.bc.distance(members[None], members[None])[0].cpu())
+                runs[j].archive_cv = uniformity_cv(g.bc.distance(members[None], members[None])[0].cpu())
 
     def row(self, key: Any, max_evals: int, solved: bool) -> dict:
         """The diagnostics of one finished run (see METRICS)."""

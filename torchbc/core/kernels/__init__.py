@@ -19,7 +19,6 @@ vector's width, over vectors whose lanes are added last (SumKernel.cpp). Which w
 applies depends on the CPU and the torch build, so it is not assumed: `enabled()`
 compares the model with `torch.sum` on random rows of every length 1..MAX_ROW once per
 process and uses the kernels only if one width reproduces every sum bit for bit.
-`sum64_width()` does the same for the float64 model of the squared norms.
 
 Kernels are used when numba imports, the tensors are on the CPU, the self-check passes
 and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager code runs
@@ -46,18 +45,12 @@ from torchbc.core.kernels.base import (
 )
 from torchbc.core.kernels.evolve import gather_genomes, mutate
 from torchbc.core.kernels.novelty import (
-    GEMM_MIN_COLS,
-    GEMM_MIN_ROWS,
     direct_dists,
-    fixed_block,
-    gemm_block,
     hamming_packed,
     knn,
     pack_symbols,
+    sparse_dists,
     sparse_rows,
-    sparse_sq_dists,
-    sq_norms,
-    sqrt_to32,
 )
 from torchbc.core.kernels.rollout import (
     CYCLE_EVERY,
@@ -82,8 +75,6 @@ from torchbc.core.kernels.world import maze_complexity, world_tables
 
 __all__ = [
     "CYCLE_EVERY",
-    "GEMM_MIN_COLS",
-    "GEMM_MIN_ROWS",
     "MAX_ROW",
     "MT_M",
     "MT_N",
@@ -97,9 +88,7 @@ __all__ = [
     "enabled",
     "fill_cycles",
     "fill_tables",
-    "fixed_block",
     "gather_genomes",
-    "gemm_block",
     "hamming_packed",
     "in_order_tables",
     "knn",
@@ -112,10 +101,8 @@ __all__ = [
     "row_sum",
     "row_sums",
     "spirit",
+    "sparse_dists",
     "sparse_rows",
-    "sparse_sq_dists",
-    "sq_norms",
-    "sqrt_to32",
     "sum64_width",
     "sum_width",
     "table_rollout",

@@ -1,11 +1,15 @@
-"""kNN novelty, float64 squared norms and distances, dense epilogue and sparse products (design §3.3, §5.2)."""
+"""kNN novelty and the CPU distance kernels: sparse Euclidean, few-feature Euclidean, Hamming (design §3.3, §5.2).
+
+Each kernel computes in a fixed order of its own, stated in its docstring, so its results are the same
+bits on every x86-64 CPU and for any thread count (numba without fastmath: no contraction into fused
+multiply-adds, no reassociation).
+"""
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from torchbc.core.kernels.base import _jit, _lock, _sparse_sum_row, _state, numba, row_sum, sum64_width
+from torchbc.core.kernels.base import _jit, numba
 
 
 def _insert_py(best, kk, v):
@@ -21,17 +25,19 @@ def _insert_py(best, kk, v):
 _insert = _jit(_insert_py, inline=True)
 
 
-def _knn_py(d, d_arc, sizes, kk, width, out):
-    """`novelty.knn_novelty` from its distance matrices: the mean of each individual's kk smallest distances.
+def _knn_py(d, d_arc, sizes, kk, out):
+    """`novelty.knn_novelty` from its distance matrices: the mean of each individual's kk (>= 1) smallest
+    candidate distances.
 
-    d: float32 [R, P, P] (population; the diagonal is skipped), d_arc: float32 [R, P, A]
-    (archive; columns >= sizes[r] skipped). As the eager code: the kk smallest values
-    in ascending order, +inf where there are fewer, infinite ones counted as 0 in a
-    torch.sum-ordered sum (row_sum), divided by how many are finite (at least 1).
+    d: float32 [R, P, P] (population; the diagonal is skipped), d_arc: float32 [R, P, A] (archive;
+    columns >= sizes[r] skipped). The kk smallest values are kept in ascending order (+inf where there
+    are fewer candidates; a NaN distance is never smaller than a kept value, so it never enters). Their
+    finite ones are summed sequentially in that ascending order, in float32 from +0.0 (ties are equal
+    values, so which of them comes first changes nothing), and the sum is divided by how many were
+    finite (at least 1), in float32.
     """
     inf = np.float32(np.inf)
     best = np.empty(kk, np.float32)
-    vals = np.empty(kk, np.float32)
     for r in range(d.shape[0]):
         n_arc = min(sizes[r], d_arc.shape[2])
         for i in range(d.shape[1]):
@@ -44,103 +50,54 @@ def _knn_py(d, d_arc, sizes, kk, width, out):
             arc = d_arc[r, i]
             for j in range(n_arc):
                 _insert(best, kk, arc[j])
+            total = np.float32(0.0)
             cnt = 0
             for m in range(kk):
                 if np.isfinite(best[m]):
-                    vals[m] = best[m]
+                    total = np.float32(total + best[m])
                     cnt += 1
-                else:
-                    vals[m] = np.float32(0.0)
-            total = row_sum(vals, 0, kk, width)
             out[r, i] = np.float32(total / np.float32(max(cnt, 1)))
 
 
 knn = _jit(_knn_py)
 
 
-# ---------------------------------------------------------------- float64 squared norms
+# ---------------------------------------------------------------- sparse Euclidean distances
 
 
-def _sq_norms_py(x, wide, norms, width):
-    """wide = float64(x) and norms = wide.square().sum(-1) for rows of x (float32 [N, D]), as torch computes them.
-
-    A float32 value squared is exact in float64, so only the sum's order matters: torch.sum's
-    (_sum_row), over the nonzero squares only (_sparse_sum_row: the features are mostly zeros).
-    """
-    n, d = x.shape
-    acc = np.empty((4, 4, width), np.float64)
-    tmp = np.empty(width + 1, np.float64)
-    pos = np.empty(d, np.int64)
-    sq = np.empty(d, np.float64)
-    for i in range(n):
-        for j in range(d):
-            wide[i, j] = np.float64(x[i, j])
-        c = 0
-        for j in range(d):
-            v = wide[i, j]
-            if v != 0.0 or v != v:
-                pos[c] = j
-                sq[c] = v * v
-                c += 1
-        norms[i] = _sparse_sum_row(pos, sq, c, d, width, acc, tmp)
-
-
-sq_norms = _jit(_sq_norms_py)
-
-
-def _sqrt_to32_py(d2, out):
-    """out = float32(sqrt(max(d2, 0))) elementwise (NaN stays NaN): clamp_min_, sqrt_ and .to(float32) in one pass."""
-    for i in range(d2.shape[0]):
-        v = d2[i]
-        if v < 0.0:
-            v = 0.0
-        out[i] = np.float32(np.sqrt(v))
-
-
-sqrt_to32 = _jit(_sqrt_to32_py)
-
-
-# ---------------------------------------------------------------- sparse float64 distances
-
-
-def _sparse_rows_py(x, width, want_norms, ptr, idx, val, norms):
-    """The nonzeros of the rows of x (float32 [N, D]) as CSR (ptr [N + 1], idx, val: float64) and, with
-    want_norms, their float64 squared norms in torch.sum's order (_sum_row). Returns 0; 1 if a value is not
-    finite (inf · 0 is not 0, so such rows stay dense); 2 if they do not fit in idx (too dense to be worth it)."""
+def _sparse_rows_py(x, ptr, idx, val, norms):
+    """The nonzero features of the rows of x ([N, D], float32 or float64) as CSR: ptr [N + 1], idx (the
+    feature), val (its value, in val's dtype: the arithmetic's), and each row's squared norm in norms (of
+    val's dtype): the sequential sum, from +0.0, of the squares of the row's nonzero values in feature
+    order. NaN counts as nonzero (so a NaN feature makes the norm NaN), ±0 as zero (a square of ±0 is +0,
+    and adding +0 to a sum >= +0 changes no bit). Returns 0, or 2 if the nonzeros do not fit in idx (the
+    caller retries with room for all)."""
     n, d = x.shape
     cap = idx.shape[0]
-    acc4 = np.empty((4, 4, width), np.float64)
-    tmp = np.empty(width + 1, np.float64)
-    pos = np.empty(d, np.int64)
-    sq = np.empty(d, np.float64)
     nnz = 0
     for i in range(n):
         ptr[i] = nnz
-        c = 0
+        norms[i] = 0.0
+        s = norms[i]
         row = x[i]
         for k0 in range(0, d, 16):  # skip all-zero chunks with one vectorised test (SPIRIT rows are ~95 % zeros)
             k1 = min(k0 + 16, d)
             chunk = row[k0:k1]
             hit = False
             for q in range(k1 - k0):
-                hit |= chunk[q] != 0.0  # NaN too, so a non-finite value is seen
+                hit |= chunk[q] != 0.0  # NaN too
             if not hit:
                 continue
             for k in range(k0, k1):
-                v = np.float64(row[k])
-                if v != 0.0:
-                    if not np.isfinite(v):
-                        return 1
+                if row[k] != 0.0:
                     if nnz == cap:
                         return 2
                     idx[nnz] = k
-                    val[nnz] = v
+                    val[nnz] = row[k]
+                    v = val[nnz]
+                    s = s + v * v
                     nnz += 1
-                    pos[c] = k
-                    sq[c] = v * v
-                    c += 1
-        if want_norms:
-            norms[i] = _sparse_sum_row(pos, sq, c, d, width, acc4, tmp)
+        norms[i] = s
     ptr[n] = nnz
     return 0
 
@@ -153,6 +110,8 @@ def _same_rows_py(ptr, idx, val, first, count, rep, key):
 
     Identical behaviours are common (agents that spin in place, or push into one wall): ~40 % of a
     population's rows repeat an earlier row (measured on complex and complex_open_forest searches).
+    Values compare as floats: equal nonzero floats have equal bits, and a NaN equals nothing (such a row
+    is its own).
     """
     for i in range(count):
         s, e = ptr[first + i], ptr[first + i + 1]
@@ -180,30 +139,52 @@ def _same_rows_py(ptr, idx, val, first, count, rep, key):
 _same_rows = _jit(_same_rows_py)
 
 
-def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, kc, out, same=False):
-    """out[r, i, j] = torch.baddbmm(aa[:, :, None] + bb[:, None, :], a64, b64ᵀ, alpha=-2) for features given as
-    CSR rows (sparse_rows; run r's rows r·n ... of a, r·m ... of b) with squared norms aa [R·n], bb [R·m], as
-    MKL's dgemm computes it under MKL_CBWR=AVX: per output, the dot product in blocks of `kc` features, each
-    block summed in feature order from 0, then c = c + (-2)·block, block after block (kc = 1: each product
-    added onto c in turn).
+def _dist32_py(v):
+    """float32(sqrt(max(v, 0))) of a squared distance (IEEE sqrt, then one rounding to float32); NaN gives
+    the one quiet NaN float32(nan), whatever v's payload."""
+    if v >= 0.0:
+        return np.float32(np.sqrt(v))
+    if v < 0.0:
+        return np.float32(0.0)
+    return np.float32(np.nan)
 
-    Only products with a nonzero feature of a row of a are formed, against the features that are nonzero in
-    some row of b: a float32 product is exact in float64 and adding a zero product (or a block of them)
-    leaves a sum unchanged, so skipping them changes no bit. Per run, b's distinct rows are laid out densely
-    over the features any of them uses (`cols`: [used feature, distinct row]), so each nonzero of a row of a
-    updates all its outputs in one contiguous (vectorised) pass, element by element in the model's order.
-    Rows repeated within a run (_same_rows: ~40 % of a population's) are computed once and copied: an output
-    depends only on its two rows' contents (their norms follow from them) and the fixed order of operations,
-    so a copy has the same bits. With `same` (b is a: the same CSR rows and norms) only the outputs on and
-    above the diagonal of the distinct rows are computed and the rest mirrored: out[i, j] and out[j, i] add
-    the same norms (in either order: one addition) and the same nonzero products in the same feature order
-    (a zero product adds nothing wherever it falls), so they have the same bits.
+
+_dist32 = _jit(_dist32_py, inline=True)
+
+
+def _sparse_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, d, out, same=False):
+    """Euclidean distances out[r, i, j] (float32 [R, n, m]) between the rows of a and b given as CSR rows
+    (`sparse_rows`; run r's rows r·n ... of a, r·m ... of b) with their squared norms aa [R·n], bb [R·m],
+    in the arithmetic of the values' dtype (float64; float32 for SpiritBC(precision="float32")), in this
+    fixed order:
+
+        dot = +0.0; dot = dot + a_k · b_k for each feature k nonzero in both rows, k ascending
+        d² = (|a|² + |b|²) − (dot + dot)                  (dot + dot is 2·dot exactly)
+        out = float32(sqrt(d²)) if d² >= 0, +0.0 if d² < 0, NaN if d² is NaN
+
+    A float32 × float32 product is exact in float64, and adding a product that is ±0 to a sum that
+    started at +0.0 changes no bit (a round-to-nearest sum is −0 only if every term is), so the kernel may
+    add the products of a row's nonzero features with b's values whatever they are (zeros included)
+    and skip the features no row of b uses: the same sum. The exception is a non-finite feature of a
+    (∞ · 0 is NaN), whose products are formed only with b's nonzero values: so non-finite inputs give
+    what the formula over common nonzero features gives (an ∞ or NaN feature makes its row's norm ∞ or
+    NaN, so d² is ∞ or NaN; ∞ − ∞ is NaN), symmetric in a and b, whatever the other rows hold.
+
+    Per run, b's distinct rows are laid out densely over the features any of them uses (`cols`: [used
+    feature, distinct row]), so each nonzero of a row of a updates all its outputs in one contiguous
+    (vectorised) pass, in the order above for each output. Rows repeated within a run (_same_rows: ~40 %
+    of a population's) are computed once and copied: an output depends only on its two rows' contents and
+    the fixed order. With `same` (b is a: the same CSR rows and norms) only the outputs on and above the
+    diagonal of the distinct rows are computed and the rest mirrored: out[i, j] and out[j, i] add the
+    same norms (one addition: commutative) and the same products (commutative) in the same feature order,
+    so they have the same bits.
     """
     n_runs = out.shape[0]
     fmap = np.full(d, -1, np.int64)  # feature -> its row in cols, for the run's used features
-    cols = np.empty(0, np.float64)
-    c = np.empty(m, np.float64)
-    acc = np.empty(m, np.float64)
+    cols = np.empty(0, b_val.dtype)
+    c = np.empty(m, aa.dtype)
+    acc = np.empty(m, aa.dtype)
+    res = np.empty(m, np.float32)
     slot = np.empty(m, np.int64)  # b's row j -> its distinct row's column
     first = np.empty(m, np.int64)  # distinct column -> its first row of b
     rep_a, rep_b = np.empty(n, np.int64), np.empty(m, np.int64)
@@ -226,49 +207,44 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                     fmap[k] = n_used
                     n_used += 1
         if cols.shape[0] < n_used * mu:
-            cols = np.empty(n_used * mu, np.float64)
+            cols = np.empty(n_used * mu, b_val.dtype)
         cv = cols[: n_used * mu]
         cv[:] = 0.0
         for u in range(mu):
             j = first[u]
             for t in range(b_ptr[r * m + j], b_ptr[r * m + j + 1]):
                 cv[fmap[b_idx[t]] * mu + u] = b_val[t]
-        cu = c[:mu]
-        au = acc[:mu]
         for i in range(n):
             if rep_a[i] != i:
                 continue
             lo = slot[i] if same else 0  # b is a: this row's distinct index; the columns before it are mirrored
             w = mu - lo
-            cw = cu[lo:mu]
-            aw = au[lo:mu]
+            cw = c[lo:mu]
+            aw = acc[lo:mu]
+            rw = res[lo:mu]
             ai = aa[r * n + i]
             for u in range(w):
                 cw[u] = ai + bb[r * m + first[lo + u]]
-            t = a_ptr[r * n + i]
-            end = a_ptr[r * n + i + 1]
-            while t < end:
-                hi = (a_idx[t] // kc + 1) * kc  # the end of this feature's block
-                started = False
-                while t < end and a_idx[t] < hi:
-                    f = fmap[a_idx[t]]
-                    if f >= 0:
-                        x = a_val[t]
-                        row = cv[f * mu + lo : f * mu + mu]
-                        if started:
-                            for u in range(w):
-                                aw[u] = aw[u] + x * row[u]
-                        else:  # 0 + p is p for every product that matters (a -0 block adds nothing either way)
-                            for u in range(w):
-                                aw[u] = x * row[u]
-                            started = True
-                    t += 1
-                if started:
+                aw[u] = 0.0
+            for t in range(a_ptr[r * n + i], a_ptr[r * n + i + 1]):
+                f = fmap[a_idx[t]]
+                if f < 0:  # no row of b has this feature
+                    continue
+                x = a_val[t]
+                row = cv[f * mu + lo : f * mu + mu]
+                if np.isfinite(x):
                     for u in range(w):
-                        cw[u] = cw[u] + (-2.0) * aw[u]
+                        aw[u] = aw[u] + x * row[u]
+                else:  # ∞ or NaN: only with b's nonzero values (∞ · 0 would be NaN)
+                    for u in range(w):
+                        y = row[u]
+                        if y != 0.0:
+                            aw[u] = aw[u] + x * y
+            for u in range(w):
+                rw[u] = _dist32(cw[u] - (aw[u] + aw[u]))
             for j in range(m):
                 u = slot[j]
-                out[r, i, j] = cu[u] if u >= lo else out[r, first[u], i]
+                out[r, i, j] = res[u] if u >= lo else out[r, first[u], i]
         for i in range(n):
             if rep_a[i] != i:
                 for j in range(m):
@@ -279,19 +255,18 @@ def _sparse_sq_dists_py(a_ptr, a_idx, a_val, aa, b_ptr, b_idx, b_val, bb, n, m, 
                 fmap[b_idx[t]] = -1
 
 
-sparse_sq_dists = _jit(_sparse_sq_dists_py)
+sparse_dists = _jit(_sparse_dists_py)
 
 
 # ---------------------------------------------------------------- Euclidean distances of a few features
 
 
 def _direct_dists_py(a, bt, out):
-    """The squared distances of pairwise_euclidean's direct form (D <= 16, float32) for a [R, n, D] and
-    b [R, m, D], given as bt = b transposed, [R, D, m]: for each pair the same float32 operations in the
-    same order as the eager slices (d2 = 0, d2 += (a_k - b_k)² for k = 0 .. D - 1, each square rounded
-    before its addition), in one pass over each output row (vectorised over b's rows) instead of three
-    per feature. The caller takes torch.sqrt of them: torch's float32 sqrt on the CPU is not the
-    correctly rounded one (28.433014 for sqrt(808.43634), not 28.433016)."""
+    """pairwise_euclidean's direct form (D <= 16, float32) for a [R, n, D] and b [R, m, D], given as
+    bt = b transposed, [R, D, m]: for each pair, in float32, d² = +0.0, then d² = d² + (a_k − b_k)² for
+    k = 0 .. D − 1 (each difference and square rounded to float32 before the addition), then
+    out = sqrt(d²) (IEEE float32 sqrt, correctly rounded), in one pass over each output row (vectorised
+    over b's rows). NaN and ∞ propagate as these operations do (∞ − ∞ is NaN)."""
     m = bt.shape[2]
     for r in range(a.shape[0]):
         for i in range(a.shape[1]):
@@ -304,6 +279,8 @@ def _direct_dists_py(a, bt, out):
                 for j in range(m):
                     d = np.float32(x - col[j])
                     row[j] = np.float32(row[j] + np.float32(d * d))
+            for j in range(m):
+                row[j] = np.sqrt(row[j])
 
 
 direct_dists = _jit(_direct_dists_py)
@@ -386,87 +363,3 @@ def _hamming_packed_py(pa, pb, out):
 
 
 hamming_packed = _jit(_hamming_packed_py)
-
-
-def _gemm_check(d: int, kc: int, seed: int) -> bool:
-    """Whether sparse_sq_dists with blocks of `kc` equals torch.baddbmm bit for bit on random features of width d:
-    sparse and dense rows, wide magnitudes, repeated and zero rows, b a batch-strided view or a itself."""
-    rng = np.random.default_rng(seed)
-    for n, m, dens, kept in ((37, 53, 0.1, True), (64, 0, 0.12, False), (8, 130, 0.02, False), (100, 4, 0.1, True)):
-        x = rng.standard_normal((2, n + (m or n), d)) * np.exp(2 * rng.standard_normal((2, n + (m or n), 1)))
-        x[rng.random(x.shape) > dens] = 0.0
-        x[:, 1] = x[:, 0]
-        x[:, 2] = 0.0
-        x32 = torch.from_numpy(x.astype(np.float32))
-        a = x32[:, :n].contiguous()
-        ah = a.to(torch.float64)
-        if not m:  # a population against itself
-            b, bh = a, ah
-        elif kept:  # the novelty archive: rows of a larger store, float64 rows kept beside it (prepared_rows)
-            store = torch.zeros(2, m + 7, d, dtype=torch.float32)
-            store[:, :m] = x32[:, n:]
-            b, bh = store[:, :m], store.to(torch.float64)[:, :m]
-        else:
-            b = x32[:, n:].contiguous()
-            bh = b.to(torch.float64)
-        aa, bb = ah.square().sum(-1), bh.square().sum(-1)
-        want = torch.baddbmm(aa[:, :, None] + bb[:, None, :], ah, bh.transpose(1, 2), alpha=-2.0)
-        csr = []
-        for x in (a, b):
-            flat = x.reshape(-1, d).contiguous().numpy()
-            ptr, idx, val = np.empty(flat.shape[0] + 1, np.int64), np.empty(flat.size, np.int32), np.empty(flat.size)
-            norms = np.empty(flat.shape[0], np.float64)
-            if sparse_rows(flat, sum64_width(), True, ptr, idx, val, norms) != 0:
-                return False
-            csr.append((ptr, idx, val, norms))
-        (ap, ai, av, an), (bp, bi, bv, bn) = csr
-        if not (np.array_equal(an, aa.reshape(-1).numpy()) and np.array_equal(bn, bb.reshape(-1).numpy())):
-            return False
-        got = np.empty(want.shape, np.float64)
-        sparse_sq_dists(ap, ai, av, an, bp, bi, bv, bn, a.shape[1], b.shape[1], d, kc, got)
-        if not np.array_equal(got, want.numpy()):
-            return False
-    return True
-
-
-GEMM_MIN_ROWS, GEMM_MIN_COLS = 8, 4
-"""The smallest [n, m] products sparse_sq_dists is used for: MKL takes other paths for fewer rows or columns
-(measured under MKL_CBWR=AVX: some products with n < 8 or m < 4 differ; none from there to 200 × 1,100)."""
-
-
-def fixed_block(d: int) -> int:
-    """The block of features (kc) in which MKL's AVX path (`MKL_CBWR=AVX` on an Intel CPU) sums a float64
-    product of width `d`, as `gemm_block` measured it there (design §3.3): one block up to 256 features; below
-    511, blocks of half of d (rounded down) rounded up to 4 (300 -> 152, 327 -> 164, 329 -> 164 and a third
-    block of one feature, 340 -> 172, 354 -> 180, 500 -> 252); blocks of 256 from there. The "fast" distances
-    sum in this order on every CPU."""
-    if d < 1:
-        raise ValueError(f"fixed_block needs a width of at least 1, got {d}")
-    if d <= 256 or d >= 511:
-        return 256
-    return -(-(d // 2) // 4) * 4
-
-
-def gemm_block(d: int) -> int:
-    """The block of features (kc) at which `sparse_sq_dists` reproduces torch.baddbmm's float64 products of
-    width `d` here (cached); 0 if no block tried does, e.g. MKL's native AVX-512 path, which sums in another
-    order, or more than one thread (MKL then splits a product into tiles whose edges sum otherwise): then
-    distances stay dense."""
-    key = ("gemm", d)
-    if torch.get_num_threads() != 1:
-        return 0
-    with _lock:
-        if key not in _state:
-            kc = 0
-            if numba is not None and d > 0:
-                half = -(-d // 2)
-                # Two balanced blocks, rounded up to 4 (measured: 300 -> 152, 327 -> 164, 329 -> 164,
-                # 340 -> 172, 500 -> 252), then the roundings to 8 of earlier measurements: in order,
-                # no repeats; each is checked against baddbmm before it is used.
-                tried = dict.fromkeys((256, -(-(d // 2) // 4) * 4, -(-half // 8) * 8, half // 8 * 8, 128, d))
-                try:
-                    kc = next((c for c in tried if c > 0 and _gemm_check(d, c, 2468 + d)), 0)
-                except Exception as e:  # pragma: no cover - a numba that cannot compile here
-                    _state["error"] = f"{type(e).__name__}: {e}"
-            _state[key] = kc
-        return int(_state[key])  # type: ignore[arg-type]
