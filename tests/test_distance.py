@@ -385,3 +385,24 @@ def test_archive_novelty_is_knn_novelty_of_its_members() -> None:
         got = arc.novelty(pop, 4, pairwise_euclidean)
         assert torch.equal(got, knn_novelty(pop, arc.features.clone(), arc.size, 4, pairwise_euclidean))
         arc.add(pop, torch.rand(2, 9, generator=g), torch.rand(2, 9, generator=g), p_add=0.5)
+
+
+def test_the_cpu_never_takes_the_eager_formulas(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No BLAS product and no torch sqrt on the CPU: dense rows, non-finite values, float64 features, an
+    empty side, a population against itself, the kNN mean, Hamming symbols."""
+    from torchbc.core import distance
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the eager path ran on the CPU")
+
+    for name in ("baddbmm", "bmm", "matmul", "sqrt", "topk"):
+        monkeypatch.setattr(torch, name, refuse)
+    monkeypatch.setattr(torch.Tensor, "sqrt_", refuse)
+    monkeypatch.setattr(distance, "eager_euclidean", refuse)
+    rng = np.random.default_rng(1)
+    dense = torch.from_numpy(rng.standard_normal((2, 9, 40)).astype(np.float32))
+    dense[0, 0, 0] = np.inf
+    for a, b in ((dense, dense), (dense, dense[:, :0]), (dense.double(), dense[:, :4].double()), (dense[..., :5],) * 2):
+        pairwise_euclidean(a, b)
+    knn_novelty(dense, dense[:, :4], torch.tensor([4, 2]), 15, pairwise_euclidean)
+    pairwise_hamming(torch.zeros(1, 3, 40), torch.ones(1, 2, 40))
