@@ -24,7 +24,6 @@ def warm_kernels() -> None:
 
     if not kernels.enabled():
         return
-    kernels.sum64_width()
     from torchbc.core.controllers import DNNConfig, init_genomes
     from torchbc.core.policy import DNNPolicy
     from torchbc.core.rollout import rollout
@@ -40,7 +39,7 @@ def warm_kernels() -> None:
         world = World.from_mazes(get_domain(domain).tasks(range(1)))
         dnn = DNNConfig(n_sensors=world.n_sensors, max_hidden=4)
         genomes = init_genomes(dnn, torch.rand(3, dnn.n_targets * dnn.n_sources))
-        DNNPolicy(dnn, genomes, world, torch.zeros(3, dtype=torch.int64))(world.sense[:3], torch.arange(3))
+        rollout(world, torch.zeros(3, dtype=torch.int64), DNNPolicy(dnn, genomes, world, torch.zeros(3, dtype=torch.int64)), 5)
         table = torch.zeros(3, world.n_states, dtype=torch.int8)
         rollout(world, torch.zeros(3, dtype=torch.int64), TablePolicy(table), max_steps=5)
         rollout(world, torch.zeros(3, dtype=torch.int64), TablePolicy(table.to(torch.int32)), max_steps=5)

@@ -197,32 +197,17 @@ def _run_policy(
     max_steps: int,
     compact_below: float,
 ) -> None:
-    """The generic path: any policy, asked once a step with int32 states and int64 agent indices.
-
-    A policy with a true `fused` attribute (a `DNNPolicy` using the compiled kernels) instead
-    does each whole step itself, `policy.world_step(world, gp, agents, states, actions, t)`:
-    the same sensing, actions, records and moves in one pass; the agents it reports done
-    (`policy.world_done`: their episodes cycle) leave the work like those on the goal
-    (`rollout` then has `policy.world_finish` write the rest of their episodes).
-    """
+    """The generic path: any policy, asked once a step with int32 states and int64 agent indices."""
     dev = gpose.device
     b = gpose.shape[0]
     sense, nxt = world.sense, world.step
     gp = gpose
     agents = torch.arange(b, device=dev)  # batch indices of the agents still stepped
     compacted = False
-    fused = bool(getattr(policy, "fused", False)) and dev.type == "cpu"
-    if fused:
-        gp = gp.clone()
-    t = 0
-    while t < max_steps:
-        s = torch.index_select(sense, 0, gp) if not fused or (t and t % _CHECK_EVERY == 0) else None
+    for t in range(max_steps):
+        s = torch.index_select(sense, 0, gp)
         if t and t % _CHECK_EVERY == 0:
             running = s >= 0
-            if fused:
-                cycled = policy.world_done(agents)
-                if cycled is not None:
-                    running &= ~cycled
             n_run = int(running.sum())
             if n_run == 0:
                 if not compacted:
@@ -236,11 +221,6 @@ def _run_policy(
                 done = (~running).nonzero().squeeze(1)
                 final[agents[done]] = gp[done]
                 agents, gp, s = agents[keep], gp[keep], s[keep]
-        if fused:  # up to the next check at once
-            t_end = min(max_steps, (t // _CHECK_EVERY + 1) * _CHECK_EVERY)
-            policy.world_step(world, gp, agents, states, actions, t, t_end)
-            t = t_end
-            continue
         a = policy(s, agents)
         if a.dtype not in _INDEX_DTYPES:
             a = a.to(torch.int32)
@@ -251,7 +231,6 @@ def _run_policy(
             _step(states, t).copy_(s)
             _step(actions, t).copy_(a)
         gp = torch.index_select(nxt, 0, torch.add(a, gp, alpha=3))
-        t += 1
     if compacted:
         final[agents] = gp
     else:
@@ -291,7 +270,8 @@ def rollout(
     the batch are still running, finished agents are dropped from the work.
 
     The policy is called as `policy(states, agents)` with int32 states and int64
-    batch indices. A `TablePolicy` is not called at all: its table is read by
+    batch indices. A policy with a true `whole_episodes` (a `DNNPolicy` on the CPU)
+    runs every episode itself (`policy.run_episodes`). A `TablePolicy` is not called at all: its table is read by
     a fast path (`_run_table`) that gives the same episodes; on the CPU it steps
     large batches on up to `torch.get_num_threads()` threads (`_chunks`), so on
     a machine busy with other work `torch.set_num_threads(1)` can be faster.
@@ -305,14 +285,15 @@ def rollout(
     ppt = world.poses_per_task
     gpose = (task * ppt + world.start_pose[task]).to(torch.int32)
     final = torch.empty_like(gpose)
+    if getattr(policy, "whole_episodes", False):  # a DNNPolicy on the CPU: every episode in one kernel call
+        states, actions, final, length = policy.run_episodes(world.sense, world.step, gpose, max_steps)
+        return _episodes(world, task, states, actions, final, max_steps, length)
     flat = _table_fast_path(policy, world, b)
     if flat is None:
         states = _record(max_steps, b, torch.int32, dev)
         actions = _record(max_steps, b, torch.int8, dev)
         _run_policy(world, policy, gpose, states, actions, final, max_steps, compact_below)
         states, actions = _agent_major(states), _agent_major(actions)
-        if getattr(policy, "fused", False) and dev.type == "cpu":  # the episodes that cycle, to their end
-            policy.world_finish(world, states, actions, final)
         return _episodes(world, task, states, actions, final, max_steps)
     states = torch.empty((b, max_steps), dtype=torch.int32, device=dev)
     actions = torch.empty((b, max_steps), dtype=torch.int8, device=dev)
@@ -356,8 +337,10 @@ def _episodes(
     actions: torch.Tensor,
     final: torch.Tensor,
     max_steps: int,
+    length: "torch.Tensor | None" = None,
 ) -> Episodes:
-    """Episodes from agent-major records whose steps on and after the goal are not yet padded.
+    """Episodes from agent-major records whose steps on and after the goal are not yet padded, unless
+    `length` is given (then they are, and length holds the steps taken).
 
     Those steps hold a state <= 0 (-1 from the generic path, 0 from the table
     fast path) and any action. Only an agent that reached the goal has such
@@ -365,8 +348,9 @@ def _episodes(
     """
     b = task.shape[0]
     success = torch.index_select(world.sense, 0, final) < 0
-    length = torch.full((b,), max_steps, dtype=torch.int64, device=task.device)
-    rows = success.nonzero().squeeze(1)
+    rows = success.nonzero().squeeze(1) if length is None else success.new_zeros(0, dtype=torch.int64)
+    if length is None:
+        length = torch.full((b,), max_steps, dtype=torch.int64, device=task.device)
     if rows.numel():
         s, a = states[rows], actions[rows]
         ended = s <= 0

@@ -1,122 +1,105 @@
-"""torch.tanh's own float32 function, callable from compiled code: MKL's vmsTanh inside libtorch.
+"""tanh of our own: a fixed float64 formula, the same float32 on every CPU (design §3.3).
 
-The DNN step's only non-IEEE-basic operation is tanh. ATen computes a float32 tanh on
-the CPU with MKL's vector math (VML): `vmsTanh(n, a, y, VML_HA | VML_FTZDAZ_OFF |
-VML_ERRMODE_IGNORE)` (ATen's vml.h), whose results depend on MKL's code path (they
-change with MKL_CBWR, and differ from libm's and from Sleef's). A compiled loop can
-therefore only give torch's floats by calling that same function: `vms_tanh` does,
-through the symbol libtorch_cpu exports, so a whole stretch of rollout steps runs in
-one kernel call instead of one call (and one `torch.tanh`) per step.
+A float32 `torch.tanh` on the CPU is MKL's or Sleef's vector code, whose last bit depends on the
+CPU and the library's code path; libm's differs again. The DNN step's activations must not, so
+`tanh32` computes tanh from + − × ÷ alone (IEEE, correctly rounded everywhere; numba compiles
+without fastmath, so no fused multiply-adds are formed), in float64, and rounds once to float32:
 
-Nothing is assumed: `vml_tanh()` finds the symbol and compares the call with
-`torch.tanh`, bit for bit, on every special value and a spread of finite ones at
-every tail length, once per process; where either fails (a torch built without MKL,
-another CPU capability, a future ATen) the step-by-step path with `torch.tanh` runs.
+    t = 2|x|;  k = round(t / ln 2);  r = t − k·ln2_hi − k·ln2_lo      (|r| ≤ ln 2 / 2, Cody–Waite)
+    e = expm1(r) by its Taylor polynomial to degree 12 (Horner)
+    E = 2^k·e + (2^k − 1)                                              (= e^t − 1, no cancellation)
+    tanh|x| = E / (E + 2),  with the sign of x;  ±1 for |x| ≥ 20, x itself for ±0 and NaN.
+
+The float64 result is within a few float64 ulps of the true value, so after rounding it is
+the correctly rounded float32 except where the true value lies within ~1e-15 of a midpoint,
+and always within 1 ulp of `torch.tanh` (tested). `tanh32_reference` is the same formula in
+plain NumPy float64 scalars, the tests' oracle for the compiled one (bit for bit).
 """
 
 from __future__ import annotations
 
-import ctypes
-import os
-
 import numpy as np
-import torch
 
-from torchbc.core.kernels.base import _jit, _lock, _state, numba
+from torchbc.core.kernels.base import _jit
 
-_SYMBOL = "torchbc_vmsTanh"
-VML_MODE = 0x2 | 0x140000 | 0x100  # VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE, ATen's mode
-
-
-def _find_vms_tanh() -> int:
-    """The address of libtorch_cpu's vmsTanh (0 if it has none), registered for compiled code as _SYMBOL."""
-    try:
-        import llvmlite.binding as llvm
-
-        lib = ctypes.CDLL(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
-        addr = ctypes.cast(lib.vmsTanh, ctypes.c_void_p).value or 0
-    except (OSError, AttributeError, ImportError):
-        return 0
-    if addr:
-        llvm.add_symbol(_SYMBOL, addr)
-    return addr
-
-
-_ADDRESS = _find_vms_tanh() if numba is not None else 0
-
-if numba is not None:
-    import llvmlite.ir as _ir
-    from numba import types as _types
-    from numba.core import cgutils as _cgutils
-    from numba.extending import intrinsic as _intrinsic
-
-    @_intrinsic
-    def vms_tanh(typingctx, src, dst, n):
-        """dst[:n] = tanh(src[:n]) (float32 arrays, contiguous) by vmsTanh in ATen's mode; n < 2**31."""
-        sig = _types.void(src, dst, n)
-
-        def codegen(context, builder, signature, args):
-            fp = _ir.PointerType(_ir.FloatType())
-            ptrs = [
-                builder.bitcast(context.make_array(t)(context, builder, a).data, fp)
-                for t, a in zip(signature.args[:2], args[:2])
-            ]
-            i32 = _ir.IntType(32)
-            count = builder.trunc(args[2], i32) if args[2].type.width > 32 else builder.sext(args[2], i32)
-            fnty = _ir.FunctionType(_ir.VoidType(), [i32, fp, fp, _ir.IntType(64)])
-            fn = _cgutils.get_or_insert_function(builder.module, fnty, _SYMBOL)
-            builder.call(fn, [count, *ptrs, _ir.Constant(_ir.IntType(64), VML_MODE)])
-            return context.get_dummy_value()
-
-        return sig, codegen
-
-else:  # pragma: no cover - without numba nothing compiled calls it
-
-    def vms_tanh(src, dst, n):
-        dst[:n] = torch.tanh(torch.from_numpy(np.ascontiguousarray(src[:n]))).numpy()
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 split so that k·_LN2_HI is exact for |k| < 2**20 (fdlibm)
+_LN2_LO = 1.90821492927058770002e-10
+_INV_LN2 = 1.44269504088896338700e00
+# 1/n! for n = 12 .. 2: expm1(r) = r·(1 + r/2·(1 + r/3·(…))) written as a polynomial in r
+_C = (
+    2.08767569878680989792e-09,
+    2.50521083854417187751e-08,
+    2.75573192239858906526e-07,
+    2.75573192239858906526e-06,
+    2.48015873015873015873e-05,
+    1.98412698412698412698e-04,
+    1.38888888888888888889e-03,
+    8.33333333333333333333e-03,
+    4.16666666666666666667e-02,
+    1.66666666666666666667e-01,
+    5.00000000000000000000e-01,
+)
+_C12, _C11, _C10, _C9, _C8, _C7, _C6, _C5, _C4, _C3, _C2 = _C
 
 
-def _tanh_into_py(src, dst, n):
-    """dst[:n] = torch.tanh(src[:n]), from compiled code (the self-check's entry point)."""
-    vms_tanh(src, dst, n)
+def _tanh64_py(x):
+    """tanh(x) of a float64 x by the module's formula (float64)."""
+    if x != x or x == 0.0:  # NaN, ±0: themselves
+        return x
+    a = -x if x < 0.0 else x
+    if a >= 20.0:
+        y = 1.0
+    else:
+        t = a + a
+        k = int(t * _INV_LN2 + 0.5)
+        r = (t - k * _LN2_HI) - k * _LN2_LO
+        p = _C12
+        p = p * r + _C11
+        p = p * r + _C10
+        p = p * r + _C9
+        p = p * r + _C8
+        p = p * r + _C7
+        p = p * r + _C6
+        p = p * r + _C5
+        p = p * r + _C4
+        p = p * r + _C3
+        p = p * r + _C2
+        e = r + (r * r) * p  # expm1(r)
+        if k > 0:
+            s = float(1 << k)
+            e = s * e + (s - 1.0)
+        y = e / (e + 2.0)
+    return -y if x < 0.0 else y
+
+
+_tanh64 = _jit(_tanh64_py, inline=True)
+
+
+def _tanh32_py(x):
+    """float32 tanh(x) of a float32 x: the float64 formula, rounded once."""
+    return np.float32(_tanh64(np.float64(x)))
+
+
+tanh32 = _jit(_tanh32_py, inline=True)
+
+
+def _tanh_into_py(x, out):
+    """out[i] = tanh32(x[i]) for float32 arrays."""
+    for i in range(x.shape[0]):
+        out[i] = tanh32(x[i])
 
 
 tanh_into = _jit(_tanh_into_py)
 
 
-def _check_tanh(seed: int) -> bool:
-    """Whether tanh_into equals torch.tanh bit for bit (NaN as NaN) on special and spread values, all tails."""
-    rng = np.random.default_rng(seed)
-    f32 = np.finfo(np.float32)
-    special = np.array(
-        [0.0, -0.0, np.inf, -np.inf, np.nan, f32.tiny, -f32.tiny, f32.smallest_subnormal, f32.max, -f32.max,
-         1e-20, 1e-8, 0.5, 1.0, 8.66, 9.0, 10.0, 20.0, 88.0],
-        np.float32,
-    )  # fmt: skip
-    spread = (rng.standard_normal(60_000) * np.exp(rng.uniform(-30.0, 5.0, 60_000))).astype(np.float32)
-    bits = rng.integers(0, 2**32, 20_000, dtype=np.uint64).astype(np.uint32).view(np.float32)  # any pattern
-    x = np.concatenate([special, -special, spread, bits])
-    for n in (*range(1, 65), x.size):  # every tail of VML's vectors, then all at once
-        for start in (0, 7, 33):
-            src = np.ascontiguousarray(x[start : start + n])
-            got = np.empty_like(src)
-            tanh_into(src, got, src.size)
-            want = torch.tanh(torch.from_numpy(src)).numpy()
-            same = (got.view(np.int32) == want.view(np.int32)) | (np.isnan(got) & np.isnan(want))
-            if not same.all():
-                return False
-    return True
+def tanh32_reference(x: float) -> np.float32:
+    """tanh32's formula in NumPy float64 scalars (uncompiled): the tests' oracle for the kernel."""
+    return np.float32(_tanh64_py(np.float64(np.float32(x))))
 
 
-def vml_tanh() -> bool:
-    """Whether compiled code may call torch.tanh's function here (vms_tanh): found and checked (cached)."""
-    with _lock:
-        if "vml_tanh" not in _state:
-            ok = False
-            if _ADDRESS and os.environ.get("TORCHBC_KERNELS", "1") != "0":
-                try:
-                    ok = _check_tanh(97531)
-                except Exception as e:  # pragma: no cover - a numba that cannot compile here
-                    _state["error"] = f"{type(e).__name__}: {e}"
-            _state["vml_tanh"] = ok
-        return bool(_state["vml_tanh"])
+def tanh(x: np.ndarray) -> np.ndarray:
+    """float32 tanh32 of every entry of a float32 array (any shape), as a new array."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    out = np.empty_like(x)
+    tanh_into(x.reshape(-1), out.reshape(-1))
+    return out
