@@ -30,6 +30,8 @@ import numpy as np
 from torchbc.core.kernels.base import _jit
 from torchbc.core.kernels.tanh import tanh32
 
+_SLOTS = 512  # an agent's cache of input sums by state (it senses at most max_steps ≤ 403 states)
+_SLOT_MASK = _SLOTS - 1
 FLUSH = np.float32(1e-20)  # |h| below this is flushed to 0 (subnormals are ~100x slower on common CPUs)
 
 
@@ -99,8 +101,11 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
     snap = np.empty(hmax, np.float32)
     poses = np.empty(max_steps + 1, np.int64)
     bits = np.empty(n_in, np.int64)
+    cache_key = np.full(_SLOTS, -1, np.int64)  # (stamp << 20 | state) of each slot's input sums
+    cache_row = np.empty((_SLOTS, nt_max), np.float32)
     zero = np.float32(0.0)
     for b in range(lo, hi):
+        stamp = b - lo  # this agent's entries in the cache; the others' are stale
         nk = _network(weight[b], live[b], n_in, n_out, keep, win, rn, rsrc, rw)
         nt = nk + n_out
         st, ac = states[b], actions[b]
@@ -116,19 +121,28 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
             s = sense[g]
             if s < 0:  # on the goal: the episode has ended
                 break
-            nb = 0
-            for i in range(n_sensors):
-                if (s >> i) & 1:
-                    bits[nb] = i
-                    nb += 1
-            bits[nb] = n_sensors  # the bias
-            nb += 1
-            for c in range(nt):
-                pre[c] = zero
-            for q in range(nb):  # each target's input sum, source by source (vectorised over targets)
-                wi = win[bits[q]]
+            key = (stamp << 20) | s
+            slot = (s * 40503) & _SLOT_MASK
+            while cache_key[slot] != key and cache_key[slot] >> 20 == stamp:  # linear probing
+                slot = (slot + 1) & _SLOT_MASK
+            row = cache_row[slot]
+            if cache_key[slot] != key:  # the first visit of state s: its input sums
+                cache_key[slot] = key
+                nb = 0
+                for i in range(n_sensors):
+                    if (s >> i) & 1:
+                        bits[nb] = i
+                        nb += 1
+                bits[nb] = n_sensors  # the bias
+                nb += 1
                 for c in range(nt):
-                    pre[c] = pre[c] + wi[c]
+                    row[c] = zero
+                for q in range(nb):  # each target's input sum, source by source (vectorised over targets)
+                    wi = win[bits[q]]
+                    for c in range(nt):
+                        row[c] = row[c] + wi[c]
+            for c in range(nt):
+                pre[c] = row[c]
             for c in range(nt):
                 acc = pre[c]
                 for q in range(rn[c]):
