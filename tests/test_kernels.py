@@ -29,7 +29,6 @@ from torchbc.core.search import SearchConfig
 from torchbc.core.sim import Episodes, TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.maze import get_domain
-from torchbc.rng import RunRandom
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason=f"kernels unavailable: {kernels.why_disabled()}")
 PROPS = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -325,32 +324,6 @@ def test_knn_novelty_equals_the_eager_novelty(
     sizes = torch.randint(0, cap + 1, (runs,), generator=g)
     got = knn_novelty(pop, archive, sizes, k, pairwise_euclidean)
     assert same_bits(got, eager(lambda: knn_novelty(pop, archive, sizes, k, pairwise_euclidean)))
-
-
-def test_run_streams_fill_each_runs_row_from_its_own_generator() -> None:
-    """RunRandom.rand writes each run's draws into its row: the same numbers as a fresh tensor per run."""
-    a, b = RunRandom([5, 6, 7]), eager(lambda: RunRandom([5, 6, 7]))
-    assert all(isinstance(g, torch.Generator) for g in b.generators)
-    for shape in ((4,), (10, 2, 33), (0,), (2, 0)):
-        want = torch.stack([torch.rand(shape, generator=g) for g in b.generators])
-        assert torch.equal(a.rand(*shape), want)
-
-
-@PROPS
-@given(
-    seeds=st.lists(st.integers(0, 2**63 - 1), min_size=1, max_size=3),
-    sizes=st.lists(st.sampled_from([0, 1, 2, 100, 622, 623, 624, 625, 1247, 1248, 1249, 4000, 102600]), max_size=7),
-)
-def test_compiled_streams_are_torch_generators_bit_for_bit(seeds: list[int], sizes: list[int]) -> None:
-    # kernels.mt_rand is ATen's mt19937 and float32 uniform_: every draw equals torch.rand's from manual_seed(seed).
-    ours = RunRandom(seeds)
-    theirs = [torch.Generator().manual_seed(s) for s in seeds]
-    for n in sizes:
-        want = torch.stack([torch.rand(n, generator=g) for g in theirs])
-        assert same_bits(ours.rand(n), want), n
-    sub = ours.subset([len(seeds) - 1])  # a subset draws on from the same streams
-    assert same_bits(sub.rand(700), torch.rand(700, generator=theirs[-1])[None])
-    assert same_bits(ours.rand(3)[-1], torch.rand(3, generator=theirs[-1]))
 
 
 # --------------------------------------------------------------------------- distances

@@ -66,22 +66,22 @@ def solved_counts(n_tasks: int, max_evals: int) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_novelty_beats_random_search_full_budget(request) -> None:
-    """design §5.1's budget on 20 Simple tasks (measured: xy 20, spirit 20, random 4 of 20;
-    minutes of CPU, so it runs only when asked for: -m slow or TORCHBC_SLOW=1)."""
+    """design §5.1's budget on 60 Simple tasks (measured with torchbc's own streams: xy 35, spirit 41,
+    random 11 of 60; it runs only when asked for: -m slow or TORCHBC_SLOW=1)."""
     markexpr = request.config.option.markexpr or ""
     if not os.environ.get("TORCHBC_SLOW") and not ("slow" in markexpr and "not slow" not in markexpr):
         pytest.skip("full-budget sanity run; select with -m slow or TORCHBC_SLOW=1")
-    n = solved_counts(20, 10_000)
-    assert n["xy"] >= n["random"] + 8, n
-    assert n["spirit"] >= n["random"] + 8, n
+    n = solved_counts(60, 10_000)
+    assert n["xy"] >= n["random"] + 15, n
+    assert n["spirit"] >= n["random"] + 15, n
 
 
 def test_novelty_beats_random_search_quick() -> None:
-    """10 Simple tasks at the paper's budget (measured with the paper's DNN: xy 6, spirit 5,
-    random 1 of 10; at 3,000 evaluations only 2, 2 and 1)."""
-    n = solved_counts(10, 10_000)
-    assert n["xy"] >= n["random"] + 3, n
-    assert n["spirit"] >= n["random"] + 3, n
+    """20 Simple tasks at the paper's budget (measured with torchbc's own streams: xy 11, spirit 11,
+    random 4 of 20; 10 tasks are too few, xy 4 and random 2 there)."""
+    n = solved_counts(20, 10_000)
+    assert n["xy"] >= n["random"] + 5, n
+    assert n["spirit"] >= n["random"] + 5, n
 
 
 # --------------------------------------------------------------------------- determinism

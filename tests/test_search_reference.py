@@ -4,26 +4,33 @@ The reference below runs a single search with its own selection, parent→child
 mapping, k-NN novelty and archive, written out step by step from design §5 with
 NumPy and Python lists. It shares only the parts that have oracles of their own
 (the simulator, the DNN policy and the mutation operator) and the documented
-order of random draws. The batched search, with several runs of different
-lengths sharing one batch, must agree with it generation by generation: the
-same parents, the same children's parents, the same archive members, the same
-evaluation counts and results.
+order of random draws, from the plain streams of tests/reference_rng.py. The
+batched search, with several runs of different lengths sharing one batch, must
+agree with it generation by generation: the same parents, the same children's
+parents, the same archive members, the same evaluation counts and results.
 """
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from torchbc.core.bcs import get_bc, select_context
-from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
-from torchbc.core.policy import DNNPolicy
-from torchbc.core.rollout import rollout
-from torchbc.core.search import Search, SearchConfig
-from torchbc.core.sim import World
-from torchbc.maze import get_domain
-from torchbc.rng import run_seed
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from reference_rng import ReferenceStream  # noqa: E402
+
+from torchbc.core.bcs import get_bc, select_context  # noqa: E402
+from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate  # noqa: E402
+from torchbc.core.policy import DNNPolicy  # noqa: E402
+from torchbc.core.rollout import rollout  # noqa: E402
+from torchbc.core.search import Search, SearchConfig  # noqa: E402
+from torchbc.core.sim import World  # noqa: E402
+from torchbc.maze import get_domain  # noqa: E402
+from torchbc.rng import run_seed  # noqa: E402
 
 CFG = SearchConfig(max_evals=1000)
 SEEDS = [0, 2, 6, 8, 9, 17]  # some end in generation 0, some later, some never (within this budget)
@@ -31,10 +38,7 @@ SEEDS = [0, 2, 6, 8, 9, 17]  # some end in generation 0, some later, some never 
 
 def reference_run(domain: str, task_seed: int, method: str, cfg: SearchConfig, seed: int = 0) -> dict:
     """One search, alone: {"log": [(parents, children's parents, archive rows)], "evaluations", "solved"}."""
-    gen = torch.Generator().manual_seed(run_seed(seed, task_seed))
-
-    def rand(*shape: int) -> torch.Tensor:
-        return torch.rand(shape, generator=gen)
+    rand = ReferenceStream(run_seed(seed, task_seed)).rand
 
     dom = get_domain(domain)
     world = World.from_mazes([dom.task(task_seed, max_steps=cfg.max_steps)])

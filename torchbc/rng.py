@@ -1,25 +1,27 @@
 """Every random number torchbc draws comes from here.
 
-Two kinds, both explicit (no global random state is ever touched):
+Two kinds, both explicit (no global random state is ever touched), both from
+SplitMix64 (`mix64`), a small counter-based generator of our own, so that no
+library's stream (whose algorithm may change between releases) decides a result:
 
 - Maze generation must give the same maze for the same (domain, seed) everywhere,
-  so it uses its own small counter-based generator (SplitMix64) keyed by a stable
-  hash, instead of a library stream whose algorithm may change between releases.
-- Each search run owns a `torch.Generator` seeded from (experiment seed, task
-  seed), and every generation draws the same shapes from it in the same order
-  (design §5), so a run's random numbers never depend on how many other runs
+  so it uses a sequential SplitMix64 keyed by a stable hash.
+- Each search run r draws from its own stream with key `run_seed(seed, task_seed)`:
+  its i-th uniform (i = 0, 1, 2, ... over everything the run ever draws, in draw
+  order) is `(mix64(key + (i + 1)·GAMMA mod 2⁶⁴) >> 40) · 2⁻²⁴`, 24 bits, exact
+  in float32, in [0, 1). Every generation draws the same shapes in the same order
+  (design §5.4), so a run's random numbers never depend on how many other runs
   share its batch, on their order, or on the device: draws are made on the CPU
-  and moved to the compute device.
+  (by a numba kernel, integer arithmetic only) and moved to the compute device.
 """
 
 from __future__ import annotations
 
 import hashlib
 
+import numba
 import numpy as np
 import torch
-
-from torchbc.core import kernels
 
 MASK64 = (1 << 64) - 1
 _GAMMA = 0x9E3779B97F4A7C15
@@ -101,45 +103,80 @@ def run_seed(seed: int, run_id: int) -> int:
     return stable_key("torchbc-run-v1", seed, run_id) >> 1
 
 
-class _Stream:
-    """A run's `torch.Generator().manual_seed(seed)` stream as the compiled kernels draw it (kernels.mt_rand):
-    the mt19937 state and its (left, next) position, so that a run's uniforms are torch.rand's, bit for bit."""
+_U_GAMMA, _U_M1, _U_M2 = np.uint64(_GAMMA), np.uint64(_M1), np.uint64(_M2)
+_S30, _S27, _S31, _S40 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(40)
+_U_ONE = np.uint64(1)
+_SCALE = np.float32(2.0**-24)
 
-    __slots__ = ("state", "pos")
 
-    def __init__(self, seed: int) -> None:
-        self.state = np.empty(kernels.MT_N, np.uint32)
-        self.pos = np.empty(2, np.int64)
-        kernels.mt_init(seed & 0xFFFFFFFF, self.state, self.pos)
+@numba.njit(cache=True, nogil=True)
+def _fill_uniforms(keys, counts, rows, out):  # pragma: no cover - compiled; its Python twin is tested too
+    """out[j, t] = stream rows[j]'s next uniforms, t ascending; advances counts[rows[j]] by out.shape[1].
+
+    keys: uint64, counts: int64 (the values each stream has drawn), rows: int64 [R'], out: float32 [R', n].
+    Integer arithmetic (uint64, wrapping mod 2⁶⁴) and one exact scaling: the same bits on every CPU.
+    The inner loop has no dependence between values, so LLVM vectorises it.
+    """
+    n = out.shape[1]
+    for j in range(rows.shape[0]):
+        r = rows[j]
+        first = keys[r] + (np.uint64(counts[r]) + _U_ONE) * _U_GAMMA  # the counter of value 0 of this draw
+        dst = out[j]
+        for t in range(n):
+            z = first + np.uint64(t) * _U_GAMMA
+            z = (z ^ (z >> _S30)) * _U_M1
+            z = (z ^ (z >> _S27)) * _U_M2
+            z = z ^ (z >> _S31)
+            # 24 bits: exact as an int32, whose conversion to float32 and scaling by 2⁻²⁴ are exact
+            dst[t] = np.float32(np.int32(z >> _S40)) * _SCALE
+        counts[r] += n
 
 
 class RunRandom:
-    """One generator per run; `rand(*shape)` gives float32 [R, *shape] uniforms in [0, 1).
+    """One counter-based stream per run; `rand(*shape)` gives float32 [R, *shape] uniforms in [0, 1).
 
-    Each run's stream is torch's CPU generator seeded with its seed. With the compiled kernels it is
-    drawn by `kernels.mt_rand` (the same numbers, about 3× faster than torch.rand), else by torch.
+    Run r's stream is keyed by its seed (`run_seed(seed, task_seed)`, reduced mod 2⁶⁴); its i-th value is
+    `(mix64(key + (i + 1)·GAMMA) >> 40) · 2⁻²⁴` (module docstring). The state of a stream is its key and
+    how many values it has drawn, so a draw of any shape depends only on those two numbers: drawing n1
+    values and then n2 gives the same numbers as drawing n1 + n2 at once.
+
+    `subset(keep)` shares the state with `self` (drawing from it advances the same streams, as search.ask
+    relies on); `extend(other)` appends `other`'s streams at their current positions.
     """
 
     def __init__(self, seeds: "list[int]", device: "str | torch.device" = "cpu") -> None:
-        compiled = kernels.enabled()
-        self.generators: list = [_Stream(s) if compiled else torch.Generator().manual_seed(s) for s in seeds]
+        self._keys = np.array([int(s) & MASK64 for s in seeds], dtype=np.uint64)
+        self._counts = np.zeros(len(self._keys), dtype=np.int64)
+        self._rows = np.arange(len(self._keys), dtype=np.int64)
         self.device = torch.device(device)
 
     def __len__(self) -> int:
-        return len(self.generators)
+        return len(self._rows)
+
+    @property
+    def positions(self) -> "list[int]":
+        """How many values each run's stream has drawn so far, in batch order."""
+        return self._counts[self._rows].tolist()
 
     def rand(self, *shape: int) -> torch.Tensor:
-        out = torch.empty((len(self.generators), *shape))
-        flat = out.view(len(self.generators), -1).numpy()
-        for i, g in enumerate(self.generators):  # each run's draws straight into its row (no stack copy)
-            if isinstance(g, _Stream):
-                kernels.mt_rand(g.state, g.pos, flat[i])
-            else:
-                torch.rand(shape, generator=g, out=out[i])
+        n_runs, n = len(self._rows), int(np.prod(shape, dtype=np.int64))
+        out = torch.empty((n_runs, *shape))
+        if n_runs and n:  # each run's draws straight into its row (no stack copy)
+            _fill_uniforms(self._keys, self._counts, self._rows, out.view(n_runs, n).numpy())
         return out.to(self.device)
 
     def subset(self, keep: "list[int]") -> "RunRandom":
-        """The streams of runs `keep` (they continue where they are)."""
+        """The streams of runs `keep`, shared with `self` (they continue where they are, in both)."""
         new = RunRandom([], self.device)
-        new.generators = [self.generators[i] for i in keep]
+        new._keys, new._counts = self._keys, self._counts
+        new._rows = self._rows[np.asarray(keep, dtype=np.int64)]
         return new
+
+    def extend(self, other: "RunRandom") -> None:
+        """Append the streams of `other` at their current positions (copied: use `self` from now on).
+
+        A subset of `self` taken before no longer shares its state afterwards.
+        """
+        self._keys = np.concatenate([self._keys[self._rows], other._keys[other._rows]])
+        self._counts = np.concatenate([self._counts[self._rows], other._counts[other._rows]])
+        self._rows = np.arange(len(self._keys), dtype=np.int64)

@@ -289,7 +289,7 @@ class Search:
         rand = RunRandom(list(streams), self.device)
         n, p = len(keys), self.config.pop_size
         self.genomes = Genomes.cat([self.genomes, self._fresh(rand)])
-        self._rand.generators += rand.generators
+        self._rand.extend(rand)
         self._runs += [_Run(k, int(s)) for k, s in zip(keys, task_seeds)]
         self._pending += [False] * n
         if self.parents is not None:

@@ -27,7 +27,7 @@ and the environment variable TORCHBC_KERNELS is not "0"; otherwise the eager cod
 cached on disk next to this file when the folder is writable).
 
 The kernels live in submodules by what they compute (base: the summation model, the
-checks and the cache stamp; rollout, structure, tanh, spirit, evolve, novelty, streams, world); this
+checks and the cache stamp; rollout, structure, tanh, spirit, evolve, novelty, world); this
 package names them all. A kernel's cache is stamped with the sources of the whole package
 (`base.package_stamp`), as kernels are compiled together with the kernels they call.
 """
@@ -68,7 +68,6 @@ from torchbc.core.kernels.rollout import (
     table_rollout,
 )
 from torchbc.core.kernels.spirit import spirit
-from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
 from torchbc.core.kernels.structure import (
     TABLE_MIN,
     dnn_structure,
@@ -85,8 +84,6 @@ __all__ = [
     "GEMM_MIN_COLS",
     "GEMM_MIN_ROWS",
     "MAX_ROW",
-    "MT_M",
-    "MT_N",
     "TABLE_MIN",
     "direct_dists",
     "dnn_step",
@@ -104,8 +101,6 @@ __all__ = [
     "in_order_tables",
     "knn",
     "maze_complexity",
-    "mt_init",
-    "mt_rand",
     "mutate",
     "numba",
     "pack_symbols",
