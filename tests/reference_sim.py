@@ -189,4 +189,5 @@ def fitness(maze, ep: RefEpisode) -> float:
     """design §2: minus the Euclidean distance from the final cell to the goal, 0 on success."""
     if ep.success:
         return 0.0
-    return -math.hypot(ep.final[0] - maze.goal[0], ep.final[1] - maze.goal[1])
+    dx, dy = ep.final[0] - maze.goal[0], ep.final[1] - maze.goal[1]
+    return -math.sqrt(dx * dx + dy * dy)  # exact integers, then one correctly rounded square root

@@ -7,7 +7,6 @@ what tests/reference_sim.py (written from design §2, reading mazes only through
 
 from __future__ import annotations
 
-import math
 import sys
 from collections import deque
 from functools import cache
@@ -553,7 +552,7 @@ def test_fitness(domain):
     refs = oracle(world, task, lambda i: lambda t, s: al[i][t], 200)
     for i, r in enumerate(refs):
         want = ref.fitness(world.mazes[int(task[i])], r)
-        assert math.isclose(float(fit[i]), want, rel_tol=1e-6, abs_tol=1e-6), (i, float(fit[i]), want)
+        assert float(fit[i]) == float(np.float32(want)), (i, float(fit[i]), want)  # correctly rounded
         assert (float(fit[i]) == 0.0) == r.success
     assert bool(eps.success.any())
     assert bool((fit <= 0).all())

@@ -282,7 +282,14 @@ class Episodes:
     task: torch.Tensor
 
     def fitness(self, world: World) -> torch.Tensor:
-        """float32 [B]: minus the Euclidean distance from the final cell to the goal (0 on success)."""
-        goals = torch.tensor([m.goal for m in world.mazes], dtype=torch.float32, device=self.final_xy.device)
-        d = (self.final_xy.to(torch.float32) - goals[self.task]).norm(dim=1)
+        """float32 [B]: minus the Euclidean distance from the final cell to the goal (0 on success).
+
+        The distance is `sqrt(dx·dx + dy·dy)` of the integer offsets: the sum is exact (int64), its
+        float64 square root is correctly rounded, and so is its rounding to float32 (53 ≥ 2·24 + 2 bits):
+        the float32 nearest the true distance, on every CPU and device.
+        """
+        goals = torch.tensor([m.goal for m in world.mazes], dtype=torch.int64, device=self.final_xy.device)
+        off = self.final_xy.to(torch.int64) - goals[self.task]
+        dx, dy = off[:, 0], off[:, 1]
+        d = (dx * dx + dy * dy).to(torch.float64).sqrt().to(torch.float32)
         return torch.where(self.success, torch.zeros_like(d), -d)
