@@ -297,7 +297,7 @@ def feature_study(data: BehaviourSet, learners: dict[str, object], n_top: int = 
         total = w.sum()
         lam = float(est.lam)
         # the same formula with mean(I) replaced by 1/3 everywhere: S alone
-        w_s = mean_abs_pow_deviation(x[s], torch.zeros(x.shape[1], dtype=torch.float64), lam).numpy()
+        w_s = mean_abs_pow_deviation(x[s], np.zeros(x.shape[1]), lam)
         order_s = np.argsort(-w_s, kind="stable")
         nz = w > 0
         entry = {

@@ -1,9 +1,8 @@
 """Incremental BC learning (design §7.5): `partial_fit` in every learner.
 
 I2S and XS keep running statistics, and after any chunking of the data their
-weights equal `fit` on the concatenation: bit for bit for dense input and for
-XS, and for sparse I2S up to the rounding of scipy's sparse mean (bit for bit
-when |I| is a power of two). The autoencoder trains on a reservoir-sampled
+weights equal `fit` on the concatenation bit for bit, dense or sparse, on the
+SPIRIT grid or off it (torchbc.learners.moments: one sum in row order). The autoencoder trains on a reservoir-sampled
 replay buffer, deterministically for a seed. Every learner can be saved after
 any chunk and continued after loading as if it had never been saved; files
 written without a stream (by `fit`, or before partial_fit existed) still load,
@@ -149,7 +148,7 @@ def test_dense_partial_fit_equals_fit_bit_for_bit_after_every_chunk(
     seed=st.integers(0, 2**31),
 )
 def test_sparse_partial_fit_equals_fit_after_every_chunk(n, d, density, lam, p_success, order, cuts, seed) -> None:
-    """XS bit for bit; I2S up to scipy's rounding of the mean of I (it scales each entry by 1/|I| before summing)."""
+    """Bit for bit, and the same bits as dense input (one sum of I in row order across the chunks)."""
     x, y, _ = labelled(seed, n, d, density, order, p_success)
     csr = sp.csr_matrix(x)
     for cls in (I2S, XS):
@@ -159,10 +158,9 @@ def test_sparse_partial_fit_equals_fit_after_every_chunk(n, d, density, lam, p_s
             want = fit_or_none(cls, lam, csr[:hi], y[:hi])
             if want is None:
                 assert not hasattr(est, "weights_")
-            elif cls is XS:
-                np.testing.assert_array_equal(est.weights_, want)
             else:
-                np.testing.assert_allclose(est.weights_, want, rtol=1e-12, atol=1e-12 * max(1.0, want.max()))
+                np.testing.assert_array_equal(est.weights_, want)
+                np.testing.assert_array_equal(est.weights_, cls(lam=lam).fit(x[:hi], y[:hi]).weights_)
 
 
 @settings(max_examples=25, deadline=None)
@@ -175,14 +173,15 @@ def test_sparse_partial_fit_equals_fit_after_every_chunk(n, d, density, lam, p_s
     cuts=st.lists(st.integers(1, 27), max_size=8),
     seed=st.integers(0, 2**31),
 )
-def test_sparse_i2s_is_bit_for_bit_when_the_size_of_i_is_a_power_of_two(
+def test_sparse_i2s_is_bit_for_bit_for_sizes_of_i_around_powers_of_two(
     log_n_initial, n_success, d, density, lam, cuts, seed
 ) -> None:
-    """Then scipy's 1/|I| scaling is exact, which shows the rounding of the mean is the only difference."""
+    """(Where scipy's mean, which scales each entry by 1/|I| first, was exact and elsewhere: now always.)"""
     rng = np.random.default_rng(seed)
-    n = 2**log_n_initial + n_success
+    n_initial = 2**log_n_initial + int(rng.integers(-1, 2)) if log_n_initial else 1
+    n = n_initial + n_success
     x = sp.csr_matrix(grid_rows(rng, n, d, density))
-    y = rng.permutation(np.r_[np.zeros(2**log_n_initial), np.ones(n_success)]).astype(int)
+    y = rng.permutation(np.r_[np.zeros(n_initial), np.ones(n_success)]).astype(int)
     est = I2S(lam=lam)
     for lo, hi in split(n, cuts):
         est.partial_fit(x[lo:hi], y[lo:hi])
@@ -197,8 +196,8 @@ def test_sparse_i2s_is_bit_for_bit_when_the_size_of_i_is_a_power_of_two(
     cuts=st.lists(st.integers(1, 29), max_size=8),
     seed=st.integers(0, 2**31),
 )
-def test_arbitrary_floats_agree_to_rounding(n, d, lam, cuts, seed) -> None:
-    """Off the grid, float64 sums of I depend on their order: the weights agree to rounding, not bit for bit."""
+def test_arbitrary_floats_are_bit_for_bit_too(n, d, lam, cuts, seed) -> None:
+    """Off the grid, float64 sums of I depend on their order, and the stream keeps fit's order."""
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(n, d)) * 10.0 ** rng.integers(-3, 3, size=(n, d))
     y = np.r_[0, 1, rng.integers(0, 2, n - 2)]
@@ -206,8 +205,8 @@ def test_arbitrary_floats_agree_to_rounding(n, d, lam, cuts, seed) -> None:
         est = cls(lam=lam)
         for lo, hi in split(n, cuts):
             est.partial_fit(x[lo:hi], y[lo:hi])
-        want = cls(lam=lam).fit(x, y).weights_
-        np.testing.assert_allclose(est.weights_, want, rtol=1e-9, atol=1e-12 * want.max())
+        np.testing.assert_array_equal(est.weights_, cls(lam=lam).fit(x, y).weights_)
+        np.testing.assert_array_equal(est.weights_, cls(lam=lam).fit(sp.csr_matrix(x), y).weights_)
 
 
 def test_mixed_dense_and_sparse_chunks_equal_fit_on_the_sparse_concatenation() -> None:
@@ -235,10 +234,8 @@ def test_one_chunk_equals_fit_on_real_data(cls) -> None:
             cls(lam=lam).partial_fit(dense, data.success).weights_, cls(lam=lam).fit(dense, data.success).weights_
         )
         got, want = cls(lam=lam).partial_fit(x, data.success).weights_, cls(lam=lam).fit(x, data.success).weights_
-        if cls is XS:
-            np.testing.assert_array_equal(got, want)
-        else:
-            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * want.max())
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got, cls(lam=lam).fit(dense, data.success).weights_)
 
 
 @pytest.fixture
@@ -250,22 +247,20 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def test_fit_is_unchanged_and_a_per_task_stream_matches_the_committed_weights(one_thread) -> None:
-    """`fit` on the committed training set still gives the committed weights bit for bit; a stream with one
-    chunk per source task gives XS's exactly and I2S's to rounding, and the same float32 BC weights."""
+def test_fit_and_a_per_task_stream_match_the_committed_weights(one_thread) -> None:
+    """`fit` on the committed training set gives the committed weights (to rounding: they may predate the
+    fixed order of torchbc.learners.moments); a stream with one chunk per source task gives fit's bit for bit."""
     data = BehaviourSet.load(COMMITTED / "dataset.npz")
     x = data.spirit()
     for name in ("i2s", "xs"):
         saved = load_learner(COMMITTED / "bcs" / f"{name}.safetensors")
-        np.testing.assert_array_equal(make_learner(name, lam=saved.lam).fit(x, data.success).weights_, saved.weights_)
+        fitted = make_learner(name, lam=saved.lam).fit(x, data.success).weights_
+        np.testing.assert_allclose(fitted, saved.weights_, rtol=1e-12, atol=1e-300)  # sums of ~10³ positive terms
         est = make_learner(name, lam=saved.lam)
         bounds = np.flatnonzero(np.diff(data.task_seed)) + 1
         for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, len(data)], strict=True):
             est.partial_fit(x[lo:hi], data.success[lo:hi])
-        if name == "xs":
-            np.testing.assert_array_equal(est.weights_, saved.weights_)
-        else:
-            np.testing.assert_allclose(est.weights_, saved.weights_, rtol=1e-12, atol=1e-300)
+        np.testing.assert_array_equal(est.weights_, fitted)
         np.testing.assert_allclose(est.to_bc().w.numpy(), saved.to_bc().w.numpy(), rtol=1e-6, atol=0)
 
 

@@ -9,15 +9,17 @@ Both are scikit-learn transformers: `fit(X, y)` takes behaviours as rows of `X`
 (SPIRIT vectors, dense or scipy-sparse; any constant shift gives the same
 weights) and `y` marking the rows of S (`y == success_label`; every other row
 is in I). `transform(X)` is `w ⊙ X`, and `to_bc()` gives the weighted SPIRIT BC
-that novelty search uses like any hand-made BC. The arithmetic is PyTorch
-float64; for sparse `X` the unstored zeros are accounted for per column, so a
-forest dataset never becomes dense.
+that novelty search uses like any hand-made BC. The arithmetic is float64, in
+the fixed order of `torchbc.learners.moments` (numba kernels): the same bits on
+every CPU, and for dense and sparse `X` alike; for sparse `X` the unstored
+zeros are accounted for per column, so a forest dataset never becomes dense.
 
 Incremental learning (design §7.5): `partial_fit(X, y)` takes the same chunks
 as `fit`, one after another, and keeps running statistics (`stream_`, a
 `WeightStream`): every S row, and for I2S the float64 column sums and the count
 of the I rows. `weights_` are recomputed from them after every chunk with the
-same functions `fit` uses, so they equal `fit` on the concatenated chunks.
+same functions `fit` uses, so they equal `fit` on the concatenated chunks bit
+for bit (the column sums of I continue one sum in row order across chunks).
 """
 
 from __future__ import annotations
@@ -35,41 +37,9 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from torchbc.core.bcs import WeightedBC
 from torchbc.errors import UsageError
+from torchbc.learners.moments import column_mean, column_sums_into, mean_abs_pow_deviation
 
 MAX_LAMBDA = 32.0
-
-
-def _abs_pow(x: torch.Tensor, lam: float) -> torch.Tensor:
-    return x.abs().pow(lam)
-
-
-def column_mean(x: "np.ndarray | sp.csr_matrix") -> torch.Tensor:
-    """float64 [D]: the mean of the rows of a dense or sparse matrix."""
-    if sp.issparse(x):
-        return torch.from_numpy(np.asarray(x.mean(axis=0), dtype=np.float64).reshape(-1))
-    return torch.from_numpy(np.asarray(x, dtype=np.float64)).mean(0)
-
-
-def mean_abs_pow_deviation(rows: "np.ndarray | sp.csr_matrix", centre: torch.Tensor, lam: float) -> torch.Tensor:
-    """float64 [D]: `mean_i |rows[i, k] − centre[k]|^λ` for every column k.
-
-    Sparse input: every unstored entry is 0, so a column with `c` stored entries
-    contributes `(n − c)·|centre|^λ` plus its stored entries' terms.
-    """
-    n = rows.shape[0]
-    if sp.issparse(rows):
-        csc = rows.tocsc()
-        vals = torch.from_numpy(csc.data.astype(np.float64))
-        counts = torch.from_numpy(np.diff(csc.indptr)).to(torch.float64)
-        cols = torch.repeat_interleave(torch.arange(rows.shape[1]), torch.from_numpy(np.diff(csc.indptr)))
-        total = (n - counts) * _abs_pow(centre, lam)
-        total.index_add_(0, cols, _abs_pow(vals - centre[cols], lam))
-        return total / n
-    dense = torch.from_numpy(np.asarray(rows, dtype=np.float64))
-    total = torch.zeros(rows.shape[1], dtype=torch.float64)
-    for lo in range(0, n, 1024):  # bounded memory for large sets
-        total += _abs_pow(dense[lo : lo + 1024] - centre, lam).sum(0)
-    return total / n
 
 
 def warn_no_stream(est: object) -> None:
@@ -135,9 +105,8 @@ class WeightStream:
     def extended(self, X: "np.ndarray | sp.csr_matrix", in_s: np.ndarray) -> "WeightStream":
         """A new stream with the rows of `X` added (S: `in_s`); `self` is left as it is."""
         total = self.sum_initial
-        if total is not None and (~in_s).any():
-            part = X[~in_s].sum(axis=0)
-            total = total + np.asarray(part, dtype=np.float64).reshape(-1)
+        if total is not None and (~in_s).any():  # the sum of I goes on in row order: fit's sum, chunk by chunk
+            total = column_sums_into(X[~in_s], np.array(total, dtype=np.float64))
         return WeightStream(stack_rows(self.success, X[in_s]), self.n_initial + int((~in_s).sum()), total)
 
 
@@ -176,7 +145,7 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
             )
         success = X[in_s]
         centre = column_mean(X[~in_s] if self.reference == "I" else success)
-        self.weights_ = mean_abs_pow_deviation(success, centre, float(self.lam)).numpy()
+        self.weights_ = mean_abs_pow_deviation(success, centre, float(self.lam))
         self.n_success_ = int(in_s.sum())
         self.n_initial_ = int((~in_s).sum())
         self.__dict__.pop("stream_", None)  # fit starts over: a stream before it is gone
@@ -189,8 +158,8 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
     def partial_fit(self, X, y) -> "_WeightLearner":
         """Add a chunk of behaviours (the same `X`, `y` as `fit`) to the running statistics and update `weights_`.
 
-        After any sequence of chunks, `weights_` equal `fit` on their concatenation
-        (design §7.5). A chunk may lack S or I rows; `weights_` exist from the first
+        After any sequence of chunks, `weights_` equal `fit` on their concatenation,
+        bit for bit (design §7.5). A chunk may lack S or I rows; `weights_` exist from the first
         chunk on after which there is an S row (and, for I2S, an I row). A learner
         fitted by `fit` (or loaded from a file written by one, or from before
         partial_fit existed) has no running statistics: partial_fit warns and
@@ -221,17 +190,17 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
         """`fit`'s weights from the running statistics; None while S (or, for I2S, I) is empty.
 
         The same functions as `fit` on the same S rows, in the same order: XS
-        (centre = mean of S) is bit for bit `fit`. I2S's centre is the sum of the
-        I rows over their count, which is `fit`'s `mean` exactly when the float64
-        sums are exact (always for SPIRIT data; see design §7.5).
+        (centre = mean of S) is bit for bit `fit`, and so is I2S, whose centre is
+        the sum of the I rows (one sum in row order over every chunk, as `fit`'s
+        `column_mean` adds them) over their count.
         """
         if not self._stream_weights_possible(stream):
             return None
         if self.reference == "I":
-            centre = torch.from_numpy(stream.sum_initial) / stream.n_initial
+            centre = stream.sum_initial / float(stream.n_initial)
         else:
             centre = column_mean(stream.success)
-        return mean_abs_pow_deviation(stream.success, centre, float(self.lam)).numpy()
+        return mean_abs_pow_deviation(stream.success, centre, float(self.lam))
 
     def transform(self, X):
         """`w ⊙ x` for every row (sparse input stays sparse)."""
