@@ -34,15 +34,12 @@ from torchbc.core.kernels.novelty import (
 )
 from torchbc.core.kernels.rollout import table_rollout
 from torchbc.core.kernels.spirit import spirit
-from torchbc.core.kernels.streams import MT_M, MT_N, mt_init, mt_rand
 from torchbc.core.kernels.tanh import tanh32, tanh_into
 from torchbc.core.kernels.world import maze_complexity, world_tables
 
 __all__ = [
     "GEMM_MIN_COLS",
     "GEMM_MIN_ROWS",
-    "MT_M",
-    "MT_N",
     "direct_dists",
     "dnn_rollout",
     "enabled",
@@ -52,8 +49,6 @@ __all__ = [
     "hamming_packed",
     "knn",
     "maze_complexity",
-    "mt_init",
-    "mt_rand",
     "mutate",
     "numba",
     "pack_symbols",
