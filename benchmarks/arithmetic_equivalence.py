@@ -72,7 +72,8 @@ def report(out: Path, targets: "list[str]") -> dict:
     text.append("")
     text.append(
         f"Verdict: {len(verdict['different'])} of {len(rows)} pairs differ after Holm; "
-        f"{verdict['equivalent']} are equivalent at the per-pair margins; pooled equivalent: {verdict['pooled_equivalent']}."
+        f"{verdict['equivalent']} are equivalent at the per-pair margins; "
+        f"pooled equivalent: {verdict['pooled_equivalent']}."
     )
     (out / "equivalence.md").write_text("\n".join(text) + "\n")
     summary = {"margins": MARGINS, "rows": [asdict(r) for r in rows], "pooled": asdict(pool), "verdict": verdict}
@@ -81,7 +82,9 @@ def report(out: Path, targets: "list[str]") -> dict:
 
 
 def main(argv: "list[str] | None" = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("step", choices=("run", "report"))
     p.add_argument("--tasks", type=int, default=200, help="test tasks per target (default 200)")
     p.add_argument("--targets", nargs="+", default=list(TARGETS), choices=TARGETS)

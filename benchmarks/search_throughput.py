@@ -7,12 +7,9 @@ the figure is the steady-state cost of a generation. Peak memory per run is the
 growth of the process's peak resident set during the forest run, divided by the
 runs.
 
-    python benchmarks/search_throughput.py [--runs 32] [--max-evals 3000] [--vs-eager]
+    python benchmarks/search_throughput.py [--runs 32] [--max-evals 3000]
 
---vs-eager: also run each domain with the compiled kernels switched off
-(TORCHBC_KERNELS=0, torchbc.core.kernels), alternating in this process (kernels,
-eager, kernels, eager), and print the ratio of the best of each and whether the
-runs' results (solved, evaluations, best fitness) are identical.
+(There is no eager CPU path to compare with: every result-affecting operation runs in the kernels.)
 
 Last line: search_throughput complex_evals_per_s=<..> forest_evals_per_s=<..> forest_peak_mb_per_run=<..>
 """
@@ -20,7 +17,6 @@ Last line: search_throughput complex_evals_per_s=<..> forest_evals_per_s=<..> fo
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import time
 
@@ -43,30 +39,10 @@ def measure(
     peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
     evals = sum(r.evaluations for r in results)
     solved = sum(r.solved for r in results)
-    mode = "eager" if os.environ.get("TORCHBC_KERNELS") == "0" else "kernels"
-    print(
-        f"{domain:>20} bc={bc} {mode:>7}: {evals / dt:,.0f} evals/s"
-        f"  ({evals} evals in {dt:.2f} s, {solved}/{runs} solved)"
-    )
+    print(f"{domain:>20} bc={bc}: {evals / dt:,.0f} evals/s  ({evals} evals in {dt:.2f} s, {solved}/{runs} solved)")
     if out is not None:
         out.append([(r.solved, r.evaluations, r.best_fitness) for r in results])
     return evals / dt, peak_mb
-
-
-def vs_eager(domain: str, args: argparse.Namespace) -> None:
-    """The same runs with and without the kernels, alternating; the ratio of the best rates."""
-    rates: dict[str, list[float]] = {"kernels": [], "eager": []}
-    results: list = []
-    for mode in ("kernels", "eager", "kernels", "eager"):
-        os.environ["TORCHBC_KERNELS"] = "0" if mode == "eager" else "1"
-        rates[mode].append(measure(domain, args.runs, args.max_evals, args.bc, args.device, results)[0])
-    os.environ.pop("TORCHBC_KERNELS")
-    same = all(r == results[0] for r in results)
-    print(
-        f"{domain:>20} kernels/eager: {max(rates['kernels']) / max(rates['eager']):.2f}x "
-        f"(best {max(rates['kernels']):,.0f} vs {max(rates['eager']):,.0f} evals/s), "
-        f"results identical: {'yes' if same else 'NO'}"
-    )
 
 
 def main() -> None:
@@ -75,15 +51,11 @@ def main() -> None:
     ap.add_argument("--max-evals", type=int, default=3000)
     ap.add_argument("--bc", default="spirit")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--vs-eager", action="store_true", help="also compare with the kernels switched off")
     args = ap.parse_args()
     print(f"runs={args.runs} max_evals={args.max_evals} device={args.device} threads={torch.get_num_threads()}")
     measure("simple", 4, 500, args.bc, args.device)  # warm-up
     complex_rate, _ = measure("complex", args.runs, args.max_evals, args.bc, args.device)
     forest_rate, forest_mb = measure("complex_open_forest", args.runs, args.max_evals, args.bc, args.device)
-    if args.vs_eager:
-        for domain in ("complex", "complex_open_forest"):
-            vs_eager(domain, args)
     print(
         f"search_throughput complex_evals_per_s={complex_rate:.4g} forest_evals_per_s={forest_rate:.4g} "
         f"forest_peak_mb_per_run={max(forest_mb, 0.0) / args.runs:.3g}"

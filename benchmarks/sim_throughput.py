@@ -13,7 +13,7 @@ rollout has to call every step), as the DNN policy runs.
     python benchmarks/sim_throughput.py [--batch-sizes 1024 16384 65536] [--tasks 64] [--threads 1] \
         [--generic] [--vs-eager]
 
---vs-eager: also time each batch with the compiled kernels off (TORCHBC_KERNELS=0: the
+--vs-eager: also time each batch with the compiled kernels off (the torch form a CUDA device runs: the
 torch table path), alternating in this process, and check the episodes are identical.
 
 Last line: sim_throughput agent_steps_per_s=<best batched> reference=<reference> ratio=<batched/reference>
@@ -22,7 +22,6 @@ Last line: sim_throughput agent_steps_per_s=<best batched> reference=<reference>
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -62,13 +61,18 @@ def batched(
 
 
 def vs_eager(world: World, batch: int, repeats: int, device: str) -> None:
-    """The compiled table path against the torch one (TORCHBC_KERNELS=0), alternating; identical episodes?"""
+    """The compiled table path against the torch one (the form CUDA runs), alternating; identical episodes?"""
+    from torchbc.core import kernels
+
+    enabled = kernels.enabled
     rates: dict[str, float] = {"kernels": 0.0, "eager": 0.0}
     eps: list = []
     for mode in ("kernels", "eager", "kernels", "eager"):
-        os.environ["TORCHBC_KERNELS"] = "0" if mode == "eager" else "1"
-        rates[mode] = max(rates[mode], batched(world, batch, repeats, device, keep=eps)[0])
-    os.environ.pop("TORCHBC_KERNELS")
+        kernels.enabled = (lambda: False) if mode == "eager" else enabled
+        try:
+            rates[mode] = max(rates[mode], batched(world, batch, repeats, device, keep=eps)[0])
+        finally:
+            kernels.enabled = enabled
     fields = ("states", "actions", "length", "final_xy", "success")
     same = all(torch.equal(getattr(e, f), getattr(eps[0], f)) for e in eps for f in fields)
     print(

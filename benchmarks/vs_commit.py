@@ -29,6 +29,7 @@ import argparse
 import csv
 import json
 import os
+import shlex
 import shutil
 import signal
 import statistics
@@ -228,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=2, help="runs per tree and target, alternating (default 2)")
     p.add_argument("--allow-different", action="store_true", help="report differing per_task.csv, exit 0")
     p.add_argument("--json", metavar="FILE", help="also write the measurements to FILE as JSON")
+    p.add_argument(
+        "--both",
+        default="",
+        metavar="FLAGS",
+        help="more evaluate.py flags for both trees, one string (e.g. '--init-weight 5 --mutation-order "
+        "weights_first', so that both run the same DNN whatever their defaults)",
+    )
     return p
 
 
@@ -253,9 +261,12 @@ def _main(args: argparse.Namespace) -> int:
         for name, tree in trees.items():
             where, known[name] = probe(name, tree, flags)
             print(f"{name} imports {where}")
-        extra: dict[str, list[str]] = {}
+        both = shlex.split(args.both)
+        extra: dict[str, list[str]] = {"old": list(both), "new": list(both)}
+        if both:
+            print(f"both get {' '.join(both)}")
         if "--init-weight" in known["new"] and "--init-weight" not in known["old"]:
-            extra["new"] = LEGACY_DNN_FLAGS
+            extra["new"] = LEGACY_DNN_FLAGS + both
             print(f"new also gets {' '.join(LEGACY_DNN_FLAGS)}: the old commit predates the 0.2 DNN defaults")
         if args.bcs is not None:
             bcs = f"; --bcs {Path(args.bcs).resolve()} for both"

@@ -39,7 +39,12 @@ def warm_kernels() -> None:
         world = World.from_mazes(get_domain(domain).tasks(range(1)))
         dnn = DNNConfig(n_sensors=world.n_sensors, max_hidden=4)
         genomes = init_genomes(dnn, torch.rand(3, dnn.n_targets * dnn.n_sources))
-        rollout(world, torch.zeros(3, dtype=torch.int64), DNNPolicy(dnn, genomes, world, torch.zeros(3, dtype=torch.int64)), 5)
+        rollout(
+            world,
+            torch.zeros(3, dtype=torch.int64),
+            DNNPolicy(dnn, genomes, world, torch.zeros(3, dtype=torch.int64)),
+            5,
+        )
         table = torch.zeros(3, world.n_states, dtype=torch.int8)
         rollout(world, torch.zeros(3, dtype=torch.int64), TablePolicy(table), max_steps=5)
         rollout(world, torch.zeros(3, dtype=torch.int64), TablePolicy(table.to(torch.int32)), max_steps=5)

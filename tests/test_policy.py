@@ -169,7 +169,9 @@ def test_episodes_that_end_on_the_goal_equal_the_reference() -> None:
     max_steps=st.integers(1, 200),
     near_goal=st.booleans(),
 )
-def test_reference_property(seed: int, domain: str, max_hidden: int, rounds: int, max_steps: int, near_goal: bool) -> None:
+def test_reference_property(
+    seed: int, domain: str, max_hidden: int, rounds: int, max_steps: int, near_goal: bool
+) -> None:
     cfg = DNNConfig(n_sensors=get_domain(domain).n_sensors, max_hidden=max_hidden, **WILD)
     genomes = population(cfg, seed=seed % 100_000, g=16, rounds=rounds)
     world = (near_goal_world if near_goal else world_for)(domain, 3)

@@ -42,9 +42,7 @@ def worktrees() -> str:
 
 
 def vs_commit(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    # Both trees run eagerly (TORCHBC_KERNELS=0, the same results): the old worktree has no compiled-kernel
-    # cache, and compiling every kernel there (~25 s) would test nothing the script does.
-    env = dict(os.environ, TORCHBC_KERNELS="0")
+    env = dict(os.environ)
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env
     )

@@ -206,9 +206,13 @@ def table(rows: "list[PairResult]", solved_margin: float, evals_margin: float, b
             f"| {r.target} | {r.method} | {r.tasks} | {100 * r.solved_old:.1f} → {100 * r.solved_new:.1f} | "
             f"{100 * r.solved_diff:+.1f} ± {100 * r.solved_diff_se:.1f} | {r.mcnemar_p_holm:.2g} | "
             f"{r.solved_tost_p:.2g} | {r.evals_old:,.0f} → {r.evals_new:,.0f} | "
-            f"{r.evals_diff:+,.0f} ± {r.evals_diff_se:,.0f} | {r.evals_t_p_holm:.2g} | {r.evals_tost_p:.2g} | {verdict} |"
+            f"{r.evals_diff:+,.0f} ± {r.evals_diff_se:,.0f} | {r.evals_t_p_holm:.2g} | {r.evals_tost_p:.2g} | "
+            f"{verdict} |"
         )
     n_eq = sum(r.equivalent() for r in rows)
     n_diff = sum(r.different() for r in rows)
-    lines += ["", f"{len(rows)} pairs: {n_eq} equivalent, {n_diff} different, {len(rows) - n_eq - n_diff} inconclusive."]
+    lines += [
+        "",
+        f"{len(rows)} pairs: {n_eq} equivalent, {n_diff} different, {len(rows) - n_eq - n_diff} inconclusive.",
+    ]
     return "\n".join(lines) + "\n"

@@ -65,7 +65,9 @@ class DNNPolicy:
             kernels.dnn_rollout(*arrays, 0, b, *out)
         else:  # the kernel holds no GIL
             with ThreadPoolExecutor(n) as pool:
-                for f in [pool.submit(kernels.dnn_rollout, *arrays, lo, hi, *out) for lo, hi in zip(bounds, bounds[1:])]:
+                for f in [
+                    pool.submit(kernels.dnn_rollout, *arrays, lo, hi, *out) for lo, hi in zip(bounds, bounds[1:])
+                ]:
                     f.result()
         return states, actions, final, length
 
