@@ -28,7 +28,7 @@ from torchbc.core.rollout import rollout
 from torchbc.core.sim import TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.learners import I2S, XS, SpiritAutoencoder, get_learner, load_learner, make_learner, save_learner
-from torchbc.learners.autoencoder import _grow, reservoir
+from torchbc.learners.autoencoder import _input_rows, reservoir
 from torchbc.learners.dataset import BehaviourSet
 from torchbc.maze import get_domain
 
@@ -468,15 +468,19 @@ def test_reservoir_keeps_every_chunk_equally_represented() -> None:
 def test_growing_the_vocabulary_leaves_earlier_codes_unchanged_until_training() -> None:
     x = behaviours().spirit()
     est = small_ae().partial_fit(x[:6])
-    n_old = est.vocab_.size
-    enc, dec, adam = _grow(est.encoder_, est.decoder_, est.stream_.adam, 5, (16,), 3)
-    rows = torch.from_numpy(x[:6][:, est.vocab_].toarray().astype(np.float32))
-    padded = torch.cat([rows, torch.zeros(6, 5)], 1)
-    with torch.no_grad():
-        np.testing.assert_array_equal(enc(padded).numpy(), est.encoder_(rows).numpy())
-        np.testing.assert_array_equal(dec(enc(padded))[:, :n_old].numpy(), est.decoder_(est.encoder_(rows)).numpy())
-        assert not dec(enc(padded))[:, n_old:].any()
-    assert adam[0]["exp_avg"].shape == (16, n_old + 5) and adam[len(adam) - 1]["exp_avg"].shape == (n_old + 5,)
+    net, n_old = est.network_, est.vocab_.size
+    grown = net.grown(5)
+    rows = _input_rows(x[:6], est.vocab_, x.shape[1])  # for the grown network too: its 5 new inputs are 0
+    np.testing.assert_array_equal(grown.encode(rows), net.encode(rows))
+    out_old, out_new = net.encode(rows, net.sizes.size - 1), grown.encode(rows, grown.sizes.size - 1)
+    np.testing.assert_array_equal(out_new[:, :n_old], out_old)
+    assert not out_new[:, n_old:].any()
+    m = net.pad(est.stream_.adam.m, 5)
+    assert m.shape == (grown.n_params,) and np.array_equal(
+        grown.weight(0, m)[:n_old], net.weight(0, est.stream_.adam.m)
+    )
+    assert not grown.weight(0, m)[n_old:].any() and not grown.bias(grown.sizes.size - 2, m)[n_old:].any()
+    assert grown.weight(0).shape == (n_old + 5, 16) and grown.bias(grown.sizes.size - 2).shape == (n_old + 5,)
 
 
 @pytest.mark.parametrize("domain", ["complex", "simple_open_forest"])

@@ -193,7 +193,8 @@ class AutoencoderCode(MeasureMap):
     def __init__(self, learner: Any = None, **fit_params: Any) -> None:
         from torchbc.learners import EncoderBC, SpiritAutoencoder, make_learner
 
-        self.encoder = self.vocab = None
+        self.bc: Any = None  # the EncoderBC whose code this map gives
+        self.vocab = None
         self.n_global: "int | None" = None
         base: dict = {}
         if isinstance(learner, SpiritAutoencoder):
@@ -208,7 +209,7 @@ class AutoencoderCode(MeasureMap):
         self.fit_params = {**base, **fit_params}
         make_learner("autoencoder", **self.fit_params)  # a bad setting fails here, not at the first refit
         if bc is not None:
-            self._set(bc.encoder, bc.vocab, bc.n_global)
+            self._set(bc)
         self.dim = int(self.fit_params.get("code_size", 8)) if bc is None else self._code_size()
         self.n_refits = 0
 
@@ -216,15 +217,13 @@ class AutoencoderCode(MeasureMap):
         state = f"vocabulary {self.vocab.numel()}" if self.vocab is not None else "unfitted"
         return f"AutoencoderCode(dim={self.dim}, {state}, refits={self.n_refits})"
 
-    def _set(self, encoder: torch.nn.Module, vocab: Any, n_global: int) -> None:
-        self.encoder = encoder.eval()
-        self.vocab = torch.as_tensor(np.asarray(vocab), dtype=torch.int64)
-        self.n_global = int(n_global)
-        self.lut = torch.full((self.n_global,), -1, dtype=torch.int64)
-        self.lut[self.vocab] = torch.arange(self.vocab.numel())
+    def _set(self, bc: Any) -> None:
+        self.bc = bc
+        self.vocab = bc.vocab
+        self.n_global = int(bc.n_global)
 
     def _code_size(self) -> int:
-        return int([m for m in self.encoder if isinstance(m, torch.nn.Linear)][-1].out_features)
+        return int(self.bc.code_size)
 
     def check_world(self, world: World) -> None:
         n = world.n_states * N_ACTIONS
@@ -237,19 +236,16 @@ class AutoencoderCode(MeasureMap):
     def from_spirit(self, spirit: "np.ndarray | torch.Tensor", ctx: SpiritContext) -> torch.Tensor:
         """The code of each row: its SPIRIT entries in the encoder's vocabulary, through the encoder.
 
-        Features outside the vocabulary were constant in training and are dropped,
-        as `EncoderBC` does (which reads the same input through a sparse product).
+        Features outside the vocabulary were constant in training and are dropped; the
+        code is `EncoderBC.encode_local`'s (the learner's kernels: the same arithmetic as
+        `transform` and the search's BC).
         """
-        if self.encoder is None:
+        if self.bc is None:
             raise UsageError("this AutoencoderCode is not fitted yet: call refit() or pass a fitted autoencoder")
         x = _spirit_tensor(spirit, ctx)
-        index, valid = local_feature_index(ctx)
-        pos = self.lut[index]
-        keep = valid & (pos >= 0)
-        dense = torch.zeros((x.shape[0], self.vocab.numel()), dtype=torch.float32)
-        dense[:, pos[keep]] = x[:, keep]
-        with torch.no_grad():
-            return self.encoder(dense).to(torch.float64)
+        local_feature_index(ctx)  # one task at a time
+        code = self.bc.encode_local(x.numpy(), ctx.states[:1].cpu().numpy(), ctx.n_states, max(1, x.shape[0]))
+        return torch.from_numpy(code).to(torch.float64)
 
     def refit(self, spirit: "np.ndarray | torch.Tensor", ctx: SpiritContext) -> None:
         """Train a fresh autoencoder (the `fit_params` settings) on the behaviours given by SPIRIT rows."""
@@ -259,7 +255,7 @@ class AutoencoderCode(MeasureMap):
         if x.shape[0] < 2:
             raise UsageError(f"refitting the autoencoder needs at least 2 behaviours, got {x.shape[0]}")
         est = make_learner("autoencoder", **self.fit_params).fit(x)
-        self._set(est.encoder_, est.vocab_, est.n_features_in_)
+        self._set(est.to_bc())
         self.dim = self._code_size()
         self.n_refits += 1
 
