@@ -47,9 +47,10 @@ def _stamp() -> str:
     """sha256 over this file, the tanh stub and the core kernels package: what a cached kernel here
     was compiled from (numba's own stamp covers only this file, and the callees are compiled in)."""
     h = hashlib.sha256(package_stamp().encode())
-    for path in (_FILE, os.path.join(os.path.dirname(_FILE), "_tanh_stub.py")):
-        with open(path, "rb") as f:
-            h.update(f.read())
+    for path in (_FILE, os.path.join(os.path.dirname(_FILE), "_tanh_stub.py")):  # the stub: until tanh32 lands
+        if path == _FILE or os.path.exists(path):
+            with open(path, "rb") as f:
+                h.update(f.read())
     return h.hexdigest()
 
 
