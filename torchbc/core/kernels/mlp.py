@@ -29,74 +29,15 @@ Orders (every accumulator starts at +0.0 and is float32 unless said):
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 
 import numpy as np
 
-from torchbc.core.kernels.base import numba, package_stamp
-from torchbc.learners._tanh_stub import tanh32  # TODO(issue 29): from torchbc.core.kernels.tanh import tanh32
+from torchbc.core.kernels.base import _jit
+from torchbc.core.kernels.tanh import tanh32
 
-_FILE = os.path.abspath(__file__)
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 _GAMMA, _M1, _M2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
-
-
-def _stamp() -> str:
-    """sha256 over this file, the tanh stub and the core kernels package: what a cached kernel here
-    was compiled from (numba's own stamp covers only this file, and the callees are compiled in)."""
-    h = hashlib.sha256(package_stamp().encode())
-    for path in (_FILE, os.path.join(os.path.dirname(_FILE), "_tanh_stub.py")):  # the stub: until tanh32 lands
-        if path == _FILE or os.path.exists(path):
-            with open(path, "rb") as f:
-                h.update(f.read())
-    return h.hexdigest()
-
-
-def _use_stamp() -> bool:
-    """Stamp the caches of this file's kernels with `_stamp()` (as kernels.base does for its package);
-    False (compile in every process, uncached) where numba's caching is not laid out as known."""
-    from numba.core import caching
-
-    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
-    mixin = getattr(caching, "_SourceFileBackedLocatorMixin", None)
-    if impl is None or mixin is None or not isinstance(getattr(impl, "_locator_classes", None), list):
-        return False
-    try:
-        stamp = _stamp()
-    except OSError:
-        return False
-
-    def variant(base: type) -> type:
-        class Stamped(base):  # type: ignore[misc, valid-type]
-            def get_source_stamp(self):
-                return stamp
-
-            @classmethod
-            def from_function(cls, py_func, py_file):
-                if os.path.abspath(py_file) != _FILE:
-                    return None
-                return super().from_function(py_func, py_file)
-
-        Stamped.__name__ = Stamped.__qualname__ = "TorchbcMlp" + base.__name__
-        return Stamped
-
-    classes = impl._locator_classes
-    if not any(c.__name__.startswith("TorchbcMlp") for c in classes):
-        backed = [
-            c for c in classes if isinstance(c, type) and issubclass(c, mixin) and not c.__name__.startswith("Torchbc")
-        ]
-        impl._locator_classes = [variant(c) for c in backed] + list(classes)
-    return True
-
-
-_CACHE = numba is not None and _use_stamp()
-
-
-def _jit(fn):
-    """fn compiled by numba (cached under `_stamp()`, releasing the GIL, fastmath off)."""
-    return numba.njit(cache=_CACHE, nogil=True)(fn)
 
 
 # ----------------------------------------------------------------------------- random initialisation
