@@ -36,9 +36,11 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
         "--tasks",
         "2",
         "--train-runs",
-        "3",
+        "8",
         "--max-evals",
         "300",
+        "--init-weight",
+        "1",  # source runs that succeed within their budget (at 5 few do: design §4.5)
         "--targets",
         "simple,simple_open_forest",
         "--out",

@@ -25,8 +25,8 @@ I2S_FILE = ROOT / "results" / "train_complex" / "bcs" / "i2s.safetensors"
 def test_probe_search_matches_run_search(driver):
     torch.set_num_threads(1)
     learners = {"i2s": load_learner(I2S_FILE)}
-    # 1_000_011 and 1_000_021 are solved in generations 1 and 3: runs leave the batch part-way
-    seeds, gens, dnn = [1_000_000, 1_000_011, 1_000_021], 6, bench.DNNS["pre0.2"]
+    # 1_000_034 and 1_000_018 are solved in generations 1 and 3: runs leave the batch part-way
+    seeds, gens, dnn = [1_000_000, 1_000_034, 1_000_018], 6, bench.DNNS["pre0.2"]
     rows, results = bench.drive("simple", seeds, learners, driver, gens, dnn, seed=0, max_evals=gens * 100)
     bc = "spirit" if driver == "spirit" else learners["i2s"].to_bc()
     ref = run_search("simple", seeds, bc=bc, config=SearchConfig(max_evals=gens * 100), dnn=dnn, seed=0)

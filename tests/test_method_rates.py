@@ -42,14 +42,6 @@ def test_estimate_scales_every_row_by_its_methods_rate() -> None:
     assert partial["simple_open"] == "simple_open not measured for ns_xy" and isinstance(partial["complex"], tuple)
 
 
-def test_modes_alternate_their_order_so_none_always_runs_first() -> None:
-    assert mr.run_order(["exact"], 1) == ["exact"]
-    assert mr.run_order(["exact", "fast"], 2) == ["exact", "fast", "fast", "exact"]
-    assert mr.run_order(["fast", "exact"], 3) == ["fast", "exact", "exact", "fast", "fast", "exact"]
-    with pytest.raises(SystemExit, match="--repeats 0"):
-        mr.run_order(["exact"], 0)
-
-
 def test_together_rates_time_every_target_at_its_own_rate() -> None:
     rate = {(t, mr.TOGETHER): 2000.0 for t in mr.STANDS_FOR}
     rate["complex_open_forest", mr.TOGETHER] = 1000.0

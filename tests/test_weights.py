@@ -111,8 +111,9 @@ def test_abs_pow_is_the_reference(d: list[float], lam: float) -> None:
     assert same(got, [abs_pow_ref(v, lam) for v in d])
     want = np.abs(x) ** lam
     ok = (want > 1e-290) & (want < 1e290)
-    # repeated squaring: ≤ λ roundings; exp·log: 1 ulp each plus |λ·log|d|| · 2⁻⁵³
-    bound = 2.0 * lam + 2.0 + np.abs(lam * np.log(np.where(x == 0, 1.0, np.abs(x))))
+    # repeated squaring: ≤ λ roundings; exp·log: 1 ulp each, and the rounding of y = λ·log|d| (and log's
+    # own ulp, times λ) moves exp(y) by up to ~2·|y| ulps
+    bound = 2.0 * lam + 2.0 + 2.0 * np.abs(lam * np.log(np.where(x == 0, 1.0, np.abs(x))))
     assert (ulps(got[ok], want[ok]) <= bound[ok]).all()
     assert (got[x == 0] == (1.0 if lam == 0 else 0.0)).all()
 
