@@ -1,13 +1,13 @@
-"""The committed results (results/) are reproduced exactly by the current code.
+"""The committed results made by the current arithmetic (results/arithmetic) are reproduced exactly.
 
-A small sample runs in CI: 2 test tasks of one open and one forest target with fitness,
-a baseline novelty BC (ns_xy) and a learned BC (ns_spirit_i2s; one per source on the forest
-target), plus the first 4 source runs of results/train_complex. The default sample of
-benchmarks/check_results.py (16 tasks of all six targets, 64 source runs; ~15 min on one
-core) is the slow test. The comparison itself lives in benchmarks/check_results.py (used
-here through importlib), so there is one implementation; the tampering tests show it
-cannot pass vacuously. train.py / evaluate.py run with MKL_CBWR=AVX, the MKL numerics that
-reproduce the committed results on any CPU with AVX (the script's docstring says why).
+A small sample runs in CI: 2 test tasks of one open and one forest target with fitness, a
+baseline novelty BC (ns_xy) and a learned BC (ns_spirit_i2s; one per source on the forest
+target). The default sample of benchmarks/check_results.py (16 tasks of all six targets) is the
+slow test. The comparison itself lives in benchmarks/check_results.py (used here through
+importlib), so there is one implementation; the tampering tests show it cannot pass vacuously
+(the training comparison on the golden sample's training, tests/golden). Training bytes are the
+golden sample's to check (test_golden.py); results/paper and the training folders predate the
+arithmetic and are compared statistically (results/arithmetic/equivalence.md, test_equivalence.py).
 """
 
 from __future__ import annotations
@@ -34,13 +34,15 @@ TARGETS = ["simple_open", "simple_open_forest"]  # cheap targets: BCs from a clo
 METHODS = ["fitness", "ns_xy", "ns_spirit_i2s"]
 TASKS = 2
 TRAIN_RUNS = 4
+ARITH = RESULTS / "arithmetic"
+GOLDEN_TRAIN = ROOT / "tests" / "golden" / "files" / "train_complex"
 
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     """The CI-size check, run once; its regenerated outputs stay in `keep` for the tampering tests."""
     keep = tmp_path_factory.mktemp("regenerated")
-    parts = cr.run_check(TARGETS, TASKS, TRAIN_RUNS, METHODS, threads=1, keep=keep, log=lambda s: None)
+    parts = cr.run_check(TARGETS, TASKS, 0, METHODS, threads=1, keep=keep, log=lambda s: None)
     return keep, {p.name: p for p in parts}
 
 
@@ -52,8 +54,6 @@ def test_small_sample_equals_committed(small):
     # every requested row was compared, so equality is not vacuous
     assert parts["simple_open"].compared == 3 * TASKS  # fitness, ns_xy, ns_spirit_i2s
     assert parts["simple_open_forest"].compared == 4 * TASKS  # ... and ns_spirit_i2s@ each of two sources
-    assert parts["train_complex runs.csv"].compared == TRAIN_RUNS
-    assert parts["train_complex dataset.npz"].compared >= TRAIN_RUNS  # I and S of each successful run
 
 
 def _tamper_csv(src: Path, dst: Path, edits: dict[tuple[str, str], tuple[int, str]], drop=()) -> None:
@@ -73,7 +73,7 @@ def _tamper_csv(src: Path, dst: Path, edits: dict[tuple[str, str], tuple[int, st
 
 def test_per_task_comparison_detects_changed_and_missing_rows(small, tmp_path):
     keep, _ = small
-    committed = RESULTS / "paper" / "simple_open" / "per_task.csv"
+    committed = ARITH / "simple_open" / "per_task.csv"
     new = keep / "simple_open" / "per_task.csv"
     labels = cr.committed_labels(committed, METHODS)
     seeds = cr.task_sample(committed, TASKS)
@@ -107,10 +107,8 @@ def test_per_task_comparison_detects_changed_and_missing_rows(small, tmp_path):
     ]
 
 
-def test_train_comparison_detects_changed_runs_and_behaviours(small, tmp_path):
-    keep, _ = small
-    folder = RESULTS / "train_complex"
-    new = keep / "train_complex"
+def test_train_comparison_detects_changed_runs_and_behaviours(tmp_path):
+    folder = new = GOLDEN_TRAIN
     seeds = list(range(TRAIN_RUNS))
     assert cr.compare_runs(folder / "runs.csv", new / "runs.csv", TRAIN_RUNS) == (TRAIN_RUNS, [])
 
@@ -136,18 +134,17 @@ def test_script_exits_nonzero_and_shows_the_row_when_a_committed_row_differs(tmp
     """End to end through main(): a committed results folder with one tampered row fails the check."""
     results = tmp_path / "results"
     shutil.copytree(
-        RESULTS / "paper" / "simple_open",
-        results / "paper" / "simple_open",
+        ARITH / "simple_open",
+        results / "arithmetic" / "simple_open",
         ignore=shutil.ignore_patterns("*.png", "tb"),
     )
-    shutil.copytree(RESULTS / "train_complex", results / "train_complex", ignore=shutil.ignore_patterns("*.png"))
     # the BCs the committed evaluation read (its config.toml's bcs, relative to the results' parent)
     shutil.copytree(
         RESULTS / "paper" / "train_complex",
         results / "paper" / "train_complex",
         ignore=shutil.ignore_patterns("*.png", "tb", "dataset.npz"),
     )
-    per_task = results / "paper" / "simple_open" / "per_task.csv"
+    per_task = results / "arithmetic" / "simple_open" / "per_task.csv"
     row = next(ln for ln in per_task.read_text().splitlines() if ln.startswith("ns_spirit,1000000,"))
     bad = row.rsplit(",", 1)[0] + "," + str(int(row.rsplit(",", 1)[1]) + 1)
     per_task.write_text(per_task.read_text().replace(row, bad, 1))
@@ -178,17 +175,9 @@ def test_script_exits_nonzero_and_shows_the_row_when_a_committed_row_differs(tmp
     assert "DIFFERENT" in r.stdout
 
 
-def test_runs_use_reproducible_mkl_numerics_unless_native(monkeypatch):
-    """The committed results are reproduced with MKL_CBWR=AVX (see the script's docstring)."""
-    monkeypatch.setenv("MKL_CBWR", "AVX512")
-    env = cr.child_env(1)
-    assert env["MKL_CBWR"] == "AVX" and env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "1"
-    assert "MKL_CBWR" not in cr.child_env(1, "native")
-
-
 @pytest.mark.slow
 def test_default_sample_equals_committed():
-    """The script's default sample: 16 tasks of every committed target, 64 source runs (~15 min, one core)."""
+    """The script's default sample: 16 tasks of every target of results/arithmetic (~10 min, one core)."""
     r = subprocess.run(
         [sys.executable, str(SCRIPT), "--threads", "1"], capture_output=True, text=True, timeout=3 * 3600, check=False
     )
@@ -199,8 +188,8 @@ def test_default_sample_equals_committed():
 
 def test_resuming_a_pre_dnn_folder_keeps_its_dnn(tmp_path):
     """A folder made before the paper's DNN defaults (config.toml without [dnn]) is resumed with the DNN it
-    was made with: drop the last task's rows of a committed evaluation, resume it, and the recomputed rows
-    equal the committed ones (with today's defaults they would not: design §4.5)."""
+    was made with: drop the last task's rows of a committed evaluation and resume it; the recomputed rows
+    equal a fresh run of that task with the old DNN's flags, not one with today's defaults (design §4.5)."""
     import csv
     import os
 
@@ -209,22 +198,27 @@ def test_resuming_a_pre_dnn_folder_keeps_its_dnn(tmp_path):
     assert "[dnn]" not in (folder / "config.toml").read_text()
     committed = (folder / "per_task.csv").read_text().splitlines()
     last = max(int(line.split(",")[1]) for line in committed[1:])
-    kept = [line for line in committed if not line.endswith(",") and f",{last}," not in line]
+    kept = [line for line in committed if f",{last}," not in line]
     (folder / "per_task.csv").write_text("\n".join(kept) + "\n")
-    env = {**os.environ, "MKL_CBWR": cr.MKL_CBWR}
-    r = subprocess.run(
-        [sys.executable, str(ROOT / "evaluate.py"), "--out", str(folder), "--resume", "--quiet", "--threads", "1"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env=env,
-    )
-    assert r.returncode == 0, r.stderr
-    with open(folder / "per_task.csv", newline="") as f:
-        now = {(row["method"], row["task_seed"]): row for row in csv.DictReader(f)}
-    want = {tuple(line.split(",")[:2]): line for line in committed[1:] if f",{last}," in line}
-    assert len(want) == 7  # every method's run on that task was recomputed
-    for key, line in want.items():
-        row = now[key]
-        assert ",".join([row["method"], row["task_seed"], row["solved"], row["evaluations"]]) == line
+
+    def evaluate(*args: str) -> None:
+        cmd = [sys.executable, str(ROOT / "evaluate.py"), *args, "--quiet", "--threads", "1"]
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=dict(os.environ))
+        assert r.returncode == 0, r.stderr
+
+    def rows(path: Path) -> dict:
+        with open(path / "per_task.csv", newline="") as f:
+            return {(r["method"], r["task_seed"]): (r["solved"], r["evaluations"]) for r in csv.DictReader(f)}
+
+    evaluate("--out", str(folder), "--resume")
+    resumed = {k: v for k, v in rows(folder).items() if k[1] == str(last)}
+    assert len(resumed) == 7  # every method's run on that task was recomputed
+    index = last - 1_000_000
+    config = str(RESULTS / "paper_v1" / "simple" / "config.toml")
+    fresh = {}
+    for name, flags in (("legacy", cr.LEGACY_DNN), ("today", [])):
+        out = tmp_path / name
+        evaluate("--config", config, "--test-seeds", f"{index}:{index + 1}", "--out", str(out), *flags)
+        fresh[name] = rows(out)
+    assert resumed == fresh["legacy"]
+    assert resumed != fresh["today"]
