@@ -68,7 +68,7 @@ SHOW = 5  # differing rows printed per part
 MKL_CBWR = "AVX"  # MKL numerics the committed results are reproduced with (see the module docstring)
 # Results committed before the [dnn] config section existed were made with the DNN defaults of that time;
 # a committed config without [dnn] is regenerated with these (train.py / evaluate.py flags).
-LEGACY_DNN = ["--init-weight", "1.0", "--mutation-order", "structure_first"]
+LEGACY_DNN = ["--init-weight", "1.0", "--mutation-order", "structure_first", "--no-hidden-bias"]
 
 
 @dataclass
@@ -113,8 +113,11 @@ def committed_settings(folder: Path) -> dict:
 
 
 def dnn_flags(cfg: dict) -> list[str]:
-    """The DNN flags that make the committed runs: none when the config has [dnn], else the legacy defaults."""
-    return [] if "dnn" in cfg else LEGACY_DNN
+    """The DNN flags that make the committed runs: the legacy defaults without [dnn]; with a [dnn] made before
+    `hidden_bias` existed (torchbc 0.2), --no-hidden-bias; else none."""
+    if "dnn" not in cfg:
+        return LEGACY_DNN
+    return [] if "hidden_bias" in cfg["dnn"] else ["--no-hidden-bias"]
 
 
 def settings_drift(committed: dict, new_summary: Path) -> list[str]:

@@ -22,12 +22,12 @@ Three measurements (results/analysis/i2s_vs_spirit.{json,md}):
    unvisited state) -- i.e. whether the weights are S's alone.
 3. λ: the same overlaps for I2S refitted with λ = 1 and λ = 10 on the same data.
 
-The learned BCs were made with the pre-0.2 DNN (init_weight 1, structure_first),
-so the searches use it by default (`--dnn pre0.2`); `--dnn current` uses today's
-defaults.
+The learned BCs were made with the pre-0.2 DNN (init_weight 1, structure_first, no hidden
+biases), so the searches use it by default (`--dnn pre0.2`); `--dnn 0.2` uses torchbc 0.2's
+(init_weight 5, weights first, no hidden biases), `--dnn current` today's defaults.
 
     python benchmarks/i2s_vs_spirit.py [--tasks 16] [--generations 30] [--seed 0]
-        [--domains complex,complex_open] [--dnn pre0.2|current] [--out results/analysis/i2s_vs_spirit.json]
+        [--domains complex,complex_open] [--dnn pre0.2|0.2|current] [--out results/analysis/i2s_vs_spirit.json]
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from scipy.stats import rankdata
 
 from torchbc.analysis.features import decode_feature
 from torchbc.core.bcs import SpiritBC
-from torchbc.core.controllers import DNNConfig
+from torchbc.core.controllers import DNN_0_2, LEGACY_DNN, DNNConfig
 from torchbc.core.distance import pairwise_euclidean
 from torchbc.core.novelty import knn_novelty
 from torchbc.core.policy import DNNPolicy
@@ -61,7 +61,8 @@ from torchbc.rng import run_seed
 from torchbc.sensors import ACTION_NAMES, LOCAL_NAMES, N_ACTIONS
 
 DNNS = {
-    "pre0.2": DNNConfig(init_weight=1.0, mutation_order="structure_first"),
+    "pre0.2": DNNConfig(**LEGACY_DNN),
+    "0.2": DNNConfig(**DNN_0_2),
     "current": DNNConfig(),
 }
 EARLY = range(0, 6)  # generations 0-5; "later" is everything after

@@ -125,7 +125,9 @@ def default_bcs(target: str) -> str:
 
 # The DNN of every commit before torchbc 0.2 (whose evaluate.py has no --init-weight): what a newer
 # tree must be given to run the same searches as such an old commit.
-LEGACY_DNN_FLAGS = ["--init-weight", "1", "--mutation-order", "structure_first"]
+LEGACY_DNN_FLAGS = ["--init-weight", "1", "--mutation-order", "structure_first", "--no-hidden-bias"]
+# The DNN of the 0.2 commits (--init-weight, but no --hidden-bias yet).
+DNN_0_2_FLAGS = ["--init-weight", "5", "--mutation-order", "weights_first", "--no-hidden-bias"]
 
 
 def evaluate_cmd(
@@ -257,6 +259,9 @@ def _main(args: argparse.Namespace) -> int:
         if "--init-weight" in known["new"] and "--init-weight" not in known["old"]:
             extra["new"] = LEGACY_DNN_FLAGS
             print(f"new also gets {' '.join(LEGACY_DNN_FLAGS)}: the old commit predates the 0.2 DNN defaults")
+        elif "--no-hidden-bias" in known["new"] and "--no-hidden-bias" not in known["old"]:
+            extra["new"] = DNN_0_2_FLAGS
+            print(f"new also gets {' '.join(DNN_0_2_FLAGS)}: the old commit has the 0.2 DNN defaults")
         if args.bcs is not None:
             bcs = f"; --bcs {Path(args.bcs).resolve()} for both"
         elif learned_methods(args.method):

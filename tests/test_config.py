@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from torchbc.cli.common import saved_settings
 from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import result_hash
 from torchbc.experiment.config import dump_toml, from_dict, load_config, load_toml, to_dict
@@ -338,7 +339,35 @@ def test_a_setting_added_later_leaves_earlier_checkpoints_resumable():
         assert "distances" not in f.read()
     with open(os.path.join(folder, "summary.json"), encoding="utf-8") as f:
         committed = json.load(f)["result_hash"]
-    assert evaluate.result_hash(load_config(EvalConfig, os.path.join(folder, "config.toml"))) == committed
+    saved = saved_settings(os.path.join(folder, "config.toml"))  # as a resume reads it
+    assert evaluate.result_hash(load_config(EvalConfig, None, None, saved)) == committed
+
+
+def test_hidden_bias_came_later_and_saved_configs_without_it_mean_false(tmp_path) -> None:
+    """dnn.hidden_bias (design §4.4) is new in 0.3: a saved [dnn] without it was made without hidden biases,
+    and a saved config without [dnn] with torchbc 0.1's DNN (LEGACY_DNN); at false it is left out of the hash,
+    so the 0.2 folders' checkpoints and summaries still match; today's default (true) changes the hash."""
+    from torchbc.core.controllers import DNN_0_2, LEGACY_DNN, DNNConfig
+    from torchbc.experiment import evaluate
+    from torchbc.experiment.checkpoint import result_settings
+    from torchbc.experiment.settings import EvalConfig
+
+    on, off = EvalConfig(), EvalConfig(dnn=DNNConfig(hidden_bias=False))
+    assert on.dnn.hidden_bias is True
+    assert "dnn.hidden_bias" not in result_settings(off, evaluate.NOT_RESULTS)
+    assert result_settings(on, evaluate.NOT_RESULTS)["dnn.hidden_bias"] is True
+    assert evaluate.result_hash(on) != evaluate.result_hash(off)
+    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "complex")  # made by 0.2
+    with open(os.path.join(folder, "config.toml"), encoding="utf-8") as f:
+        assert "[dnn]" in f.read()
+    cfg = load_config(EvalConfig, None, None, saved_settings(os.path.join(folder, "config.toml")))
+    assert {k: getattr(cfg.dnn, k) for k in DNN_0_2} == DNN_0_2
+    (tmp_path / "old.toml").write_text('targets = ["simple"]\n')  # 0.1: no [dnn] at all
+    cfg = load_config(EvalConfig, None, None, saved_settings(str(tmp_path / "old.toml")))
+    assert {k: getattr(cfg.dnn, k) for k in LEGACY_DNN} == LEGACY_DNN
+    (tmp_path / "new.toml").write_text("[dnn]\nhidden_bias = true\ninit_weight = 5.0\n")  # a key given stays
+    cfg = load_config(EvalConfig, None, None, saved_settings(str(tmp_path / "new.toml")))
+    assert (cfg.dnn.hidden_bias, cfg.dnn.init_weight) == (True, 5.0)
 
 
 ints = st.integers(-(2**63), 2**63 - 1)

@@ -36,7 +36,7 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
         "--tasks",
         "2",
         "--train-runs",
-        "3",
+        "8",  # simple_open_forest's first 6 training tasks go unsolved with today's DNN: 8 give some successes
         "--max-evals",
         "300",
         "--targets",
@@ -91,9 +91,9 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
     from torchbc.errors import UsageError
     from torchbc.experiment.config import dump_toml, from_dict, load_toml
 
-    (tmp_path / "c.toml").write_text("[dnn]\ninit_weight = 1.0\nmax_hidden = 8\n")
+    (tmp_path / "c.toml").write_text("[dnn]\ninit_weight = 5.0\nmax_hidden = 8\nhidden_bias = false\n")
     cfg = load_config(TrainConfig, tmp_path / "c.toml")
-    assert cfg.dnn == DNNConfig(init_weight=1.0, max_hidden=8)
+    assert cfg.dnn == DNNConfig(init_weight=5.0, max_hidden=8, hidden_bias=False)
     (tmp_path / "back.toml").write_text(dump_toml(cfg))
     assert from_dict(TrainConfig, load_toml(tmp_path / "back.toml")) == cfg
     assert "n_sensors" not in dump_toml(cfg)
@@ -101,6 +101,7 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
         ("n_sensors = 16", "unknown key 'dnn.n_sensors'"),
         ("p_weight = 2.0", "p_weight"),
         ("init_weight = 'five'", "dnn.init_weight"),
+        ("hidden_bias = 1", "dnn.hidden_bias"),
     ]:
         (tmp_path / "bad.toml").write_text(f"[dnn]\n{bad}\n")
         with pytest.raises(UsageError, match=needle):
@@ -114,13 +115,14 @@ def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:
 
 
 def test_dnn_defaults_are_the_papers_appendix() -> None:
-    """Paper appendix: weights in [-5, 5], mutation rate 0.1, change range U[-1, 1]; nn2 perturbs first."""
+    """Paper appendix: weights clamped to [-5, 5], mutation rate 0.1, change range U[-1, 1]; initial weights
+    U[-1, 1] and a bias on every new neuron, as the first author's DNN code has them (design §4.5)."""
     from torchbc.core.controllers import DNNConfig
 
     d = DNNConfig()
-    assert (d.init_weight, d.weight_limit, d.p_weight, d.weight_step) == (5.0, 5.0, 0.1, 1.0)
+    assert (d.init_weight, d.weight_limit, d.p_weight, d.weight_step) == (1.0, 5.0, 0.1, 1.0)
     assert (d.p_add_conn, d.p_del_conn, d.p_add_node, d.p_del_node) == (0.15, 0.05, 0.05, 0.05)
-    assert d.mutation_order == "weights_first"
+    assert d.mutation_order == "weights_first" and d.hidden_bias is True
 
 
 def test_goal_frame_setting_changes_the_sensors_not_the_mazes(tmp_path: Path) -> None:

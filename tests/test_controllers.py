@@ -10,7 +10,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from reference_controllers import reference_action
+from reference_controllers import reference_action, reference_mutate
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.policy import DNNPolicy
@@ -29,8 +29,9 @@ PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCh
 
 
 def weight_draws(parents: Genomes) -> int:
-    """How many connections a child of `parents` can have: two uniforms are drawn for each."""
-    return int(parents.n_connections().max()) + 2 if len(parents) else 2
+    """How many connections a child of `parents` can have (one added, one split into two plus a bias):
+    two uniforms are drawn for each."""
+    return int(parents.n_connections().max()) + 3 if len(parents) else 3
 
 
 def draws(gen: torch.Generator, *shape: int) -> torch.Tensor:
@@ -188,14 +189,19 @@ def test_zero_probabilities_copy_parents(seed: int, rounds: int) -> None:
 
 
 @PROPS
-@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 12))
-def test_add_node_splits_a_connection(seed: int, rounds: int) -> None:
+@given(seed=st.integers(0, 2**31), rounds=st.integers(0, 12), bias=st.booleans())
+def test_add_node_splits_a_connection(seed: int, rounds: int, bias: bool) -> None:
+    """src → tgt becomes src → new → tgt, both halves with its weight; with hidden_bias the new neuron also
+    gets bias → new, weight (2·u[9] − 1)·init_weight, unless src is the bias (that half is then its bias)."""
     h = 4
     parents = evolve(DNNConfig(max_hidden=h, **WILD), 12, rounds, seed)
-    cfg = DNNConfig(max_hidden=h, p_add_conn=0, p_del_conn=0, p_add_node=1.0, p_del_node=0, p_weight=0)
-    children = mutate_once(cfg, parents, torch.Generator().manual_seed(seed + 7))
+    still = dict(p_add_conn=0, p_del_conn=0, p_del_node=0, p_weight=0)
+    cfg = DNNConfig(max_hidden=h, p_add_node=1.0, hidden_bias=bias, **still)
+    gen = torch.Generator().manual_seed(seed + 7)
+    u = draws(gen, len(parents), N_SCALAR_DRAWS)
+    children = mutate(cfg, parents, u, draws(gen, len(parents), 2, weight_draws(parents)))
     check_invariants(cfg, children)
-    ni = cfg.n_sensors + 1
+    ni, b_in = cfg.n_sensors + 1, cfg.bias_index
     for b in range(len(parents)):
         pm, pw, ph = parents.mask[b], parents.weight[b], parents.hidden[b]
         cm, cw, ch = children.mask[b], children.weight[b], children.hidden[b]
@@ -205,15 +211,68 @@ def test_add_node_splits_a_connection(seed: int, rounds: int) -> None:
         assert int(ch.sum()) == int(ph.sum()) + 1
         assert not (ph & ~ch).any()
         (j,) = (ch & ~ph).nonzero()[0].tolist()
+        assert j == int((~ph).nonzero()[0])  # the lowest free slot
         removed = (pm & ~cm).nonzero().tolist()
-        added = (cm & ~pm).nonzero().tolist()
-        assert len(removed) == 1 and len(added) == 2
+        added = sorted(map(tuple, (cm & ~pm).nonzero().tolist()))
+        assert len(removed) == 1
         tgt, src = removed[0]
         w = float(pw[tgt, src])
-        assert sorted(map(tuple, added)) == sorted([(j, src), (tgt, ni + j)])
+        want = [(j, src), (tgt, ni + j)] + ([(j, b_in)] if bias and src != b_in else [])
+        assert added == sorted(want)
         assert float(cw[j, src]) == w and float(cw[tgt, ni + j]) == w
+        if bias and src != b_in:
+            assert float(cw[j, b_in]) == float((2 * u[b, 9] - 1) * cfg.init_weight)
         keep = pm & cm
         assert torch.equal(cw[keep], pw[keep])
+
+
+@PROPS
+@given(
+    seed=st.integers(0, 2**31),
+    rounds=st.integers(0, 10),
+    order=st.sampled_from(["weights_first", "structure_first"]),
+    bias=st.booleans(),
+    h=st.sampled_from([0, 2, 16]),
+    n_sensors=st.sampled_from([10, 16]),
+    init=st.sampled_from([1.0, 5.0, 7.5]),
+)
+def test_mutation_equals_the_plain_python_reference(
+    seed: int, rounds: int, order: str, bias: bool, h: int, n_sensors: int, init: float
+) -> None:
+    """Both paths of `mutate` (the compiled CPU kernel, and torch's, which CUDA runs) give the children
+    `reference_mutate` reads off design §4.4 / §5.4, bit for bit (uniforms of 0 and just below 1 included)."""
+    from torchbc.core import kernels
+
+    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=h, mutation_order=order, hidden_bias=bias, init_weight=init, **WILD)
+    gen = torch.Generator().manual_seed(seed)
+    parents = evolve(cfg, 12, rounds, seed)
+    g = len(parents)
+    u = draws(gen, g, cfg.n_scalar_draws)
+    u[draws(gen, g, cfg.n_scalar_draws) < 0.05] = 0.0
+    u[draws(gen, g, cfg.n_scalar_draws) < 0.05] = float(1 - 2**-24)
+    uw = draws(gen, g, 2, weight_draws(parents) - int(torch.randint(0, 3, (1,), generator=gen)))
+    compiled = mutate(cfg, parents, u, uw)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(kernels, "enabled", lambda: False)
+        eager = mutate(cfg, parents, u, uw)
+    for b in range(g):
+        want = reference_mutate(cfg, parents[torch.tensor([b])], u[b].tolist(), uw[b].tolist())
+        for got in (compiled, eager):
+            one = got[torch.tensor([b])]
+            assert torch.equal(one.mask, want.mask) and torch.equal(one.hidden, want.hidden)
+            assert torch.equal(one.weight.view(torch.int32), want.weight.view(torch.int32)), f"child {b}"
+
+
+def test_without_hidden_bias_slot_9_is_never_read() -> None:
+    """hidden_bias = false needs 9 uniforms per child (torchbc 0.2's draws); a tenth changes nothing."""
+    cfg = DNNConfig(max_hidden=4, hidden_bias=False, **WILD)
+    assert cfg.n_scalar_draws == N_SCALAR_DRAWS - 1 == 9 and DNNConfig().n_scalar_draws == N_SCALAR_DRAWS
+    parents = evolve(cfg, 16, 5, 1)
+    gen = torch.Generator().manual_seed(2)
+    u, uw = draws(gen, 16, N_SCALAR_DRAWS), draws(gen, 16, 2, weight_draws(parents))
+    assert same(mutate(cfg, parents, u[:, :9].contiguous(), uw), mutate(cfg, parents, u, uw))
+    with pytest.raises(UsageError, match="10 scalar uniforms"):
+        mutate(DNNConfig(max_hidden=4), parents, u[:, :9].contiguous(), uw)
 
 
 def test_add_node_at_the_cap_does_nothing() -> None:
@@ -284,6 +343,8 @@ def test_spec_default_rates_are_the_defaults() -> None:
     cfg = DNNConfig()
     assert (cfg.p_add_conn, cfg.p_del_conn, cfg.p_add_node, cfg.p_del_node) == (0.15, 0.05, 0.05, 0.05)
     assert (cfg.p_weight, cfg.weight_step, cfg.weight_limit) == (0.1, 1.0, 5.0)
+    # design §4.5: the first author's DNN's reading (U[-1, 1] initial weights, ±5 a clamp), a bias per neuron
+    assert (cfg.init_weight, cfg.mutation_order, cfg.hidden_bias) == (1.0, "weights_first", True)
 
 
 # --------------------------------------------------------------------------- config checks
@@ -309,6 +370,8 @@ def test_spec_default_rates_are_the_defaults() -> None:
         dict(weight_limit=-0.5),
         dict(init_weight=float("nan")),
         dict(init_weight="x"),
+        dict(hidden_bias=1),
+        dict(hidden_bias="yes"),
     ],
 )
 def test_dnn_config_rejects_bad_values(bad: dict) -> None:

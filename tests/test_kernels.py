@@ -197,13 +197,15 @@ def test_searches_are_identical_with_and_without_kernels(domain: str, dnn: DNNCo
     max_hidden=st.sampled_from([0, 1, 3, 16]),
     n_sensors=st.sampled_from([10, 16]),
     wild=st.booleans(),
+    hidden_bias=st.booleans(),
 )
 def test_mutation_equals_the_eager_mutation(
-    seed: int, rounds: int, order: str, max_hidden: int, n_sensors: int, wild: bool
+    seed: int, rounds: int, order: str, max_hidden: int, n_sensors: int, wild: bool, hidden_bias: bool
 ) -> None:
-    """Generations of mutation from random uniforms (also 0 and near-1 draws): identical genomes."""
+    """Generations of mutation from random uniforms (also 0 and near-1 draws): identical genomes, with and
+    without the new neurons' bias connections (design §4.4)."""
     extra = dict(p_add_conn=0.7, p_del_conn=0.3, p_add_node=0.7, p_del_node=0.3, p_weight=0.7) if wild else {}
-    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=max_hidden, mutation_order=order, **extra)
+    cfg = DNNConfig(n_sensors=n_sensors, max_hidden=max_hidden, mutation_order=order, hidden_bias=hidden_bias, **extra)
     g = torch.Generator().manual_seed(seed)
     pop = 24
     genomes = init_genomes(cfg, torch.rand(pop, cfg.n_targets * cfg.n_sources, generator=g))
@@ -211,7 +213,7 @@ def test_mutation_equals_the_eager_mutation(
         u = torch.rand(pop, N_SCALAR_DRAWS, generator=g)
         u[torch.rand(pop, N_SCALAR_DRAWS, generator=g) < 0.05] = 0.0
         u[torch.rand(pop, N_SCALAR_DRAWS, generator=g) < 0.05] = float(np.float32(1) - np.finfo(np.float32).epsneg)
-        c = int(genomes.n_connections().max()) + 2 + int(torch.randint(0, 3, (1,), generator=g))
+        c = int(genomes.n_connections().max()) + 1 + int(torch.randint(0, 4, (1,), generator=g))
         uw = torch.rand(pop, 2, c, generator=g)
         rows = torch.randint(0, pop, (pop,), generator=g)  # parents picked with repeats, as selection does
         got = mutate(cfg, genomes, u, uw, rows=rows)

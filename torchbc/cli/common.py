@@ -190,15 +190,18 @@ def saved_settings(path: str) -> dict:
     """The settings table a run folder was made with: its config.toml, read as the version that wrote it.
 
     A config without [dnn] was written by torchbc 0.1, before the paper's DNN defaults:
-    it means the DNN of then (`LEGACY_DNN`), not today's defaults, so a resume or an
-    extension of an old folder never mixes two DNNs in one result.
+    it means the DNN of then (`LEGACY_DNN`), not today's defaults; a [dnn] without a key
+    added later (`ADDED_KEYS`: `hidden_bias`, new in 0.3) means that key's value of then.
+    So a resume or an extension of an old folder never mixes two DNNs in one result.
     """
-    from torchbc.core.controllers import LEGACY_DNN
+    from torchbc.core.controllers import ADDED_KEYS, LEGACY_DNN
     from torchbc.experiment.config import load_toml
 
     data = load_toml(path)
     if "dnn" not in data:
         data["dnn"] = dict(LEGACY_DNN)
+    elif isinstance(data["dnn"], dict):
+        data["dnn"] = {**ADDED_KEYS, **data["dnn"]}
     return data
 
 
@@ -273,8 +276,8 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         cls,
         "dnn.init_weight",
         metavar="W",
-        help="initial and new-connection weights are uniform in [-W, W] (default 5, the paper's weight range; "
-        "1 was torchbc's choice before 0.2)",
+        help="initial and new-connection weights are uniform in [-W, W] (default 1, as in the first author's own "
+        "DNN code; 5, the appendix's weight limit read as nn2's range, was torchbc 0.2's default; design 4.5)",
     )
     add_setting(
         p,
@@ -284,6 +287,16 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         choices=("weights_first", "structure_first"),
         help="perturb the weights before changing the structure (weights_first: nn2's order, the default) or "
         "after (structure_first: torchbc's order before 0.2)",
+    )
+    add_setting(
+        p,
+        "--hidden-bias",
+        cls,
+        "dnn.hidden_bias",
+        action=argparse.BooleanOptionalAction,
+        help="give every neuron an add-node mutation makes a connection from the bias input (the default, as both "
+        "lineages of the paper's DNN do); --no-hidden-bias: torchbc 0.2's DNN, where a hidden neuron got a bias only "
+        "if an add-connection picked it. The 0.2 DNN: --init-weight 5 --mutation-order weights_first --no-hidden-bias",
     )
     add_setting(
         p,

@@ -16,6 +16,7 @@ evaluations (e.g. targets run on different machines).
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
@@ -88,6 +89,8 @@ def run(args) -> int:
         ("--distances", args.distances),
     ):
         dnn += [flag, str(value)] if value is not None else []
+    if args.hidden_bias is not None:
+        dnn += ["--hidden-bias" if args.hidden_bias else "--no-hidden-bias"]
     bcs = {}
     for src in sources:
         runs = args.train_runs or PAPER_TRAIN_RUNS[src]
@@ -138,6 +141,9 @@ def build_parser() -> Parser:
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
     r.add_argument("--init-weight", type=float, help="DNN initial weight range [-W, W] (see train.py --help)")
     r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see train.py --help")
+    r.add_argument(
+        "--hidden-bias", action=argparse.BooleanOptionalAction, help="bias on new neurons (see train.py --help)"
+    )
     r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see train.py --help)")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
     r.add_argument("--distances", choices=DISTANCE_MODES, help="exact or fast SPIRIT distances (see train.py --help)")

@@ -29,11 +29,18 @@ import numpy as np
 import torch
 
 from torchbc.core import kernels
-from torchbc.errors import check_choice, check_float_range, check_int_range
+from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
 
-LEGACY_DNN = {"init_weight": 1.0, "mutation_order": "structure_first"}
+LEGACY_DNN = {"init_weight": 1.0, "mutation_order": "structure_first", "hidden_bias": False}
 """torchbc 0.1's DNN defaults: a run folder whose saved config has no [dnn] section was made with them."""
+
+DNN_0_2 = {"init_weight": 5.0, "mutation_order": "weights_first", "hidden_bias": False}
+"""torchbc 0.2's DNN defaults (the appendix read as sferes2's nn2), by flags `--init-weight 5
+--mutation-order weights_first --no-hidden-bias`."""
+
+ADDED_KEYS = {"hidden_bias": False}
+"""[dnn] keys added after [dnn] itself, with the value that means what a saved [dnn] without them was made with."""
 
 
 @dataclass(frozen=True)
@@ -52,10 +59,15 @@ class DNNConfig:
         p_weight: probability per connection of a weight perturbation.
         weight_step: a perturbation is uniform in [-weight_step, weight_step].
         weight_limit: weights are clipped to [-weight_limit, weight_limit].
-        init_weight: initial and new-connection weights are uniform in [-init_weight, init_weight].
+        init_weight: initial and new-connection weights are uniform in [-init_weight, init_weight]
+            (1: the first author's own DNN draws U[-1, 1]; design §4.5).
         mutation_order: "weights_first" (nn2: perturb the weights, then change the
             structure) or "structure_first" (change the structure, then perturb
             every connection, new ones included).
+        hidden_bias: a neuron made by add-node also gets a connection from the bias input,
+            weight U[-init_weight, init_weight] (both lineages of the paper's DNN give every
+            neuron a bias; design §4.4). False: torchbc before 0.3, where a hidden neuron had a
+            bias only if an add-connection mutation picked the bias input.
     """
 
     n_sensors: int = field(default=10, metadata={"config": False})
@@ -68,8 +80,9 @@ class DNNConfig:
     p_weight: float = 0.1
     weight_step: float = 1.0
     weight_limit: float = 5.0
-    init_weight: float = 5.0
+    init_weight: float = 1.0
     mutation_order: Literal["weights_first", "structure_first"] = "weights_first"
+    hidden_bias: bool = True
 
     def __post_init__(self) -> None:
         check_int_range("n_sensors", self.n_sensors, 1, 30)
@@ -81,6 +94,8 @@ class DNNConfig:
         check_float_range("weight_limit", self.weight_limit, 0.0, None)
         check_float_range("init_weight", self.init_weight, 0.0, None)
         check_choice("dnn.mutation_order", self.mutation_order, ("weights_first", "structure_first"))
+        if not isinstance(self.hidden_bias, bool):
+            raise UsageError(f"dnn.hidden_bias={self.hidden_bias!r} is not valid; allowed: true, false")
 
     @property
     def n_sources(self) -> int:
@@ -93,6 +108,12 @@ class DNNConfig:
     @property
     def bias_index(self) -> int:
         return self.n_sensors
+
+    @property
+    def n_scalar_draws(self) -> int:
+        """Uniforms per child for the structural mutations (design §5.4): N_SCALAR_DRAWS, or one fewer
+        without hidden biases (slot 9 is then never drawn, so the streams are those of torchbc 0.2)."""
+        return N_SCALAR_DRAWS if self.hidden_bias else N_SCALAR_DRAWS - 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,7 +161,8 @@ class Genomes:
 # Counter slots of the scalar draws a mutation makes (one uniform each).
 _U_ADD_CONN, _U_ADD_CONN_PICK, _U_ADD_CONN_W, _U_DEL_CONN, _U_DEL_CONN_PICK = range(5)
 _U_ADD_NODE, _U_ADD_NODE_PICK, _U_DEL_NODE, _U_DEL_NODE_PICK = range(5, 9)
-N_SCALAR_DRAWS = 9
+_U_HIDDEN_BIAS_W = 9  # the new neuron's bias weight (drawn only with hidden_bias)
+N_SCALAR_DRAWS = 10
 
 
 def init_genomes(cfg: DNNConfig, u: torch.Tensor) -> Genomes:
@@ -179,18 +201,21 @@ def mutate(
 ) -> Genomes:
     """Children of `parents`, one per row (with `rows`, int64 [G]: child i of parent `parents[rows[i]]`).
 
-    u: float32 [G, N_SCALAR_DRAWS] uniforms for the structural mutations;
-    u_weight: float32 [G, 2, C] uniforms, C >= the connections + 2, for the
+    u: float32 [G, >= cfg.n_scalar_draws] uniforms for the structural mutations (design §5.4);
+    u_weight: float32 [G, 2, C] uniforms, C >= the connections + 3, for the
     weight perturbations of the connections in storage order.
 
     With `cfg.mutation_order == "weights_first"` (nn2's `mutate()`): perturb each
     weight with probability p_weight (clipped), then add a connection, remove a
     connection, add a neuron (splitting a connection; both halves keep its
-    weight), remove a hidden neuron with its links. With "structure_first" the
-    structural changes come first and the child's connections, new ones
-    included, are perturbed last.
+    weight; with `cfg.hidden_bias` it also gets a connection from the bias,
+    weight U[-init_weight, init_weight]), remove a hidden neuron with its links.
+    With "structure_first" the structural changes come first and the child's
+    connections, new ones included, are perturbed last.
     """
     m, n = cfg.n_targets, cfg.n_sources
+    if u.shape[-1] < cfg.n_scalar_draws:
+        raise UsageError(f"mutate needs {cfg.n_scalar_draws} scalar uniforms per child, got {u.shape[-1]}")
     compiled = parents.weight.device.type == "cpu" and u.dtype == u_weight.dtype == torch.float32
     if compiled and len(parents) and kernels.enabled():  # the same floats, in one compiled pass
         g = len(parents) if rows is None else rows.numel()
@@ -204,7 +229,7 @@ def mutate(
             weight.numpy(), mask.numpy(), hidden.numpy(),
             u.contiguous().numpy(), u_weight.contiguous().numpy(),
             cfg.n_sensors, cfg.n_actions, probs, np.float32(cfg.weight_step), np.float32(cfg.weight_limit),
-            np.float32(cfg.init_weight), cfg.mutation_order == "weights_first",
+            np.float32(cfg.init_weight), cfg.mutation_order == "weights_first", cfg.hidden_bias,
         )  # fmt: skip
         return Genomes(weight.view(g, m, n), mask.view(g, m, n), hidden)
     if rows is not None:
@@ -281,6 +306,12 @@ def _restructure(
     mask[r, tgt * n + new_src] = True
     weight[r, tgt * n + new_src] = w
     hidden[r, j] = True
+    if cfg.hidden_bias:  # the new neuron's bias, unless the split connection came from the bias (it is then kept)
+        b = cfg.bias_index
+        nb = src != b
+        rb, jb = r[nb], j[nb]
+        mask[rb, jb * n + b] = True
+        weight[rb, jb * n + b] = (2 * u[sel, _U_HIDDEN_BIAS_W][nb] - 1) * cfg.init_weight
 
     # Remove a hidden neuron and every link to or from it.
     j, ok = _pick(hidden, u[:, _U_DEL_NODE_PICK])

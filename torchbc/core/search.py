@@ -11,7 +11,8 @@ Every run draws its random numbers from its own generator in one fixed order
 
 1. when the run starts: the initial genomes, `rand(P, M·N)`;
 2. in each `tell`: `u_add = rand(P)`, `u_slot = rand(P)` (archive additions),
-   then `u_scalar = rand(P, N_SCALAR_DRAWS)` (structural mutations);
+   then `u_scalar = rand(P, dnn.n_scalar_draws)` (structural mutations: N_SCALAR_DRAWS,
+   or 9 without hidden biases);
 3. in the next `ask`: `rand(P, M·N)` for a fresh population (random search)
    or `u_weight = rand(P, 2, M·N)` (weight mutations of the children).
 
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate
+from torchbc.core.controllers import DNNConfig, Genomes, init_genomes, mutate
 from torchbc.core.distance import DISTANCE_MODES, distance_mode, require_mode
 from torchbc.core.novelty import Archive
 from torchbc.core.scorers import Scorer, get_scorer
@@ -213,7 +214,7 @@ class Search:
         require_mode(self.config.distances, self.device)
         self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
         self._rand = RunRandom(list(self.streams), self.device)
-        self._u_scalar: "torch.Tensor | None" = None  # [R, P, N_SCALAR_DRAWS] of the last tell
+        self._u_scalar: "torch.Tensor | None" = None  # [R, P, dnn.n_scalar_draws] of the last tell
         self._pending: list[bool] = [False] * len(keys)  # told, children not yet made
         self._ended: list[int] = []
         self.genomes = self._fresh(self._rand)
@@ -295,7 +296,7 @@ class Search:
         if self.parents is not None:
             self.parents = torch.cat([self.parents, self.parents.new_zeros(n, self.parents.shape[1])])
         if self._u_scalar is not None:
-            self._u_scalar = torch.cat([self._u_scalar, self._u_scalar.new_zeros(n, p, N_SCALAR_DRAWS)])
+            self._u_scalar = torch.cat([self._u_scalar, self._u_scalar.new_zeros(n, p, self.dnn.n_scalar_draws)])
         if self.archive is not None:
             self.archive = self.archive.extend(n)
 
@@ -344,7 +345,7 @@ class Search:
             self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
         self.parents = select_parents(scores, cfg.n_parents)
         self.scores, self.draws = scores, (u_add, u_slot)
-        self._u_scalar = self._rand.rand(p, N_SCALAR_DRAWS)
+        self._u_scalar = self._rand.rand(p, self.dnn.n_scalar_draws)
         self._pending = [True] * r
         self._ended = ended
         return ended

@@ -36,7 +36,7 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
 
 # Settings added after checkpoints were first written, with the value that gives the results of the versions
 # before them: left out of the hash at that value, so that those checkpoints still resume.
-ADDED_LATER = {"search.distances": "exact"}
+ADDED_LATER = {"search.distances": "exact", "dnn.hidden_bias": False}
 
 
 def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:

@@ -694,7 +694,8 @@ def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], di
     behaviour's neighbours changed); and for weight learners 1 − the cosine of the
     old and new weight vectors.
     """
-    from torchbc.experiment.config import from_dict, load_toml
+    from torchbc.cli.common import saved_settings
+    from torchbc.experiment.config import from_dict
     from torchbc.experiment.stream import (
         CONFIG as STREAM_CONFIG,
     )
@@ -713,7 +714,7 @@ def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], di
 
     check_stream_folder(folder)
     path = os.path.join(folder, STREAM_CONFIG)
-    cfg = from_dict(StreamConfig, load_toml(path))
+    cfg = from_dict(StreamConfig, saved_settings(path))  # as the version that wrote it ([dnn] keys added later)
     st = StreamState.load(stream_checkpoint(cfg, folder), cfg, device)
     start = load_start(cfg)
     est = start_learner(cfg, start, device)[0] if start is not None else None

@@ -65,8 +65,11 @@ def _kth_py(count, u):
 _kth = _jit(_kth_py, inline=True)
 
 
-def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, limit, init, weights_first):
+def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, limit, init, weights_first, bias):
     """`controllers.mutate` in place on copies of the parents (weight [G, M·N], mask [G, M·N], hidden [G, H]).
+
+    bias: `DNNConfig.hidden_bias`, a new neuron also gets a connection from the bias input
+    (weight `(2·u[g, 9] − 1)·init`) unless the connection it splits comes from the bias.
 
     probs: float32 [5] = p_weight, p_add_conn, p_del_conn, p_add_node, p_del_node. The same
     float32 operations, in the same order, as the eager mutation (scalars as float32, as torch
@@ -155,6 +158,9 @@ def _mutate_py(weight, mask, hidden, u, uw, n_sensors, n_actions, probs, step, l
                 mrow[tgt * n + ni + slot] = True
                 wrow[tgt * n + ni + slot] = w
                 hrow[slot] = True
+                if bias and src != n_sensors:
+                    mrow[slot * n + n_sensors] = True
+                    wrow[slot * n + n_sensors] = np.float32(np.float32(np.float32(two * ug[9]) - one) * init)
             # remove a hidden neuron and every link to or from it
             n_alive = 0
             for j in range(h):
