@@ -4,16 +4,20 @@
 
 reads a combined evaluation (`python -m torchbc.cli.paper run` or `evaluate.py` over
 several targets) and the `train.py` summary of the Complex source, and writes a
-Markdown table: for every claim, the measured numbers with standard errors, the
-paired test behind the verdict (McNemar's exact test on the same test tasks), and
-the verdict. A difference counts as shown when its two-sided p < 0.05; otherwise
-the claim is "not shown at this task count", which is not the same as refuted.
+Markdown table: for every claim (its id R1-R8 of design §10.2), the measured numbers
+with standard errors, the paired test behind the verdict (McNemar's exact test on the
+same test tasks), and the verdict. A difference counts as shown when its two-sided
+p < 0.05; otherwise the claim is "not shown at this task count", which is not the same
+as refuted. R1 ("SPIRIT_I2S outperforms all other methods") is judged against the
+paper's methods (`PAPER_METHODS`); the autoencoder, torchbc's extension, is set beside
+I2S in a row of its own.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,6 +29,17 @@ from torchbc.fileio import read_csv
 
 ALPHA = 0.05
 NON_SPIRIT_BASELINES = ("fitness", "ns_xy", "ns_action_history")  # what SPIRIT is compared with
+PAPER_METHODS = (*NON_SPIRIT_BASELINES, "ns_spirit", "ns_spirit_xs")
+"""The paper's methods other than SPIRIT_I2S: what R1 compares I2S with (Figure 6 has no autoencoder)."""
+
+
+class Claim(NamedTuple):
+    """One row of the claims table: `id` is design §10.2's (R1 ... R8), "" for rows that are not paper claims."""
+
+    id: str
+    claim: str
+    measured: str
+    verdict: str
 
 
 def _load(path: str) -> dict:
@@ -75,8 +90,13 @@ def _cmp(solved: dict, a: str, b: str) -> tuple[dict, str]:
     return t, d
 
 
-def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, str]]:
-    """(claim, measured, verdict) rows."""
+def _kind(label: str) -> str:
+    """The method of a label (`ns_spirit_i2s@simple_forest` -> `ns_spirit_i2s`)."""
+    return label.split("@")[0]
+
+
+def claims(eval_dir: str, train_summary: dict | None) -> list[Claim]:
+    """The claims table's rows, in design §10.2's order (with the speed and autoencoder rows after R2)."""
     combined = _load(os.path.join(eval_dir, SUMMARY))
     if combined.get("format") != "torchbc.evaluate-combined":
         raise UsageError(f"{eval_dir!r} does not hold a combined evaluation (summary.json of several targets)")
@@ -85,25 +105,32 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
     solved = {t: per_task(f) for t, f in folders.items()}
     rows = []
 
-    # 1. I2S best everywhere; 2. I2S > XS everywhere
-    best, vs_xs = [], []
+    # R1. I2S best everywhere (against the paper's methods); R2. I2S > XS everywhere; our autoencoder vs I2S
+    best, vs_xs, vs_ae = [], [], []
     for t, m in stats.items():
         a = _i2s(t, m)
         if a is None:
             continue
-        others = [o for o in m if not o.startswith("ns_spirit_i2s")]
+        others = [o for o in m if _kind(o) in PAPER_METHODS]
+        if not others:
+            continue
         worst_p = 0.0
         lines = []
         for o in others:
             res, d = _cmp(solved[t], a, o)
             worst_p = max(worst_p, res["p_value"] if res["difference"] > 0 else 1.0)
             lines.append((o, res, d))
-        top = max(m, key=lambda k: m[k]["solved_fraction"])
+        top = max(
+            [o for o in m if _kind(o) in (*PAPER_METHODS, "ns_spirit_i2s")], key=lambda k: m[k]["solved_fraction"]
+        )
         close = min(lines, key=lambda x: x[1]["difference"])
         best.append((t, a, top, close, worst_p))
         x = _i2s(t, m, "ns_spirit_xs")
         if x is not None:
             vs_xs.append((t, *_cmp(solved[t], a, x)))
+        e = _i2s(t, m, "ns_autoencoder")
+        if e is not None:
+            vs_ae.append((t, e, *_cmp(solved[t], e, a)))
     if best:
         meas = "; ".join(
             f"{t}: {a} {_fmt(stats[t][a]['solved_fraction'], stats[t][a]['stderr'])}, closest {c[0]} {c[2]}"
@@ -112,18 +139,32 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         n_top = sum(top.startswith("ns_spirit_i2s") for _, _, top, _, _ in best)
         n_sig = sum(p < ALPHA for *_, p in best)
         verdict = (
-            f"highest in {n_top}/{len(best)} targets; significantly above every other method in {n_sig}/{len(best)}"
+            f"highest in {n_top}/{len(best)} targets; significantly above every paper method in {n_sig}/{len(best)}"
         )
-        rows.append(("ns_spirit_i2s is best in all six targets", meas, verdict))
+        what = "ns_spirit_i2s is best in all six targets (against the paper's methods: " + ", ".join(PAPER_METHODS)
+        rows.append(Claim("R1", what + ")", meas, verdict))
     if vs_xs:
         meas = "; ".join(f"{t}: {d}" for t, _, d in vs_xs)
         n_pos = sum(r["difference"] > 0 for _, r, _ in vs_xs)
         n_sig = sum(r["difference"] > 0 and r["p_value"] < ALPHA for _, r, _ in vs_xs)
         rows.append(
-            (
+            Claim(
+                "R2",
                 "ns_spirit_i2s > ns_spirit_xs everywhere",
                 meas,
                 f"i2s ahead in {n_pos}/{len(vs_xs)}, significantly in {n_sig}/{len(vs_xs)}",
+            )
+        )
+    if vs_ae:
+        meas = "; ".join(f"{t}: {e} {d}" for t, e, _, d in vs_ae)
+        n_pos = sum(r["difference"] > 0 and r["p_value"] < ALPHA for _, _, r, _ in vs_ae)
+        n_neg = sum(r["difference"] < 0 and r["p_value"] < ALPHA for _, _, r, _ in vs_ae)
+        rows.append(
+            Claim(
+                "",
+                "(torchbc's extension, not a paper method) ns_autoencoder against ns_spirit_i2s, same source",
+                meas,
+                f"autoencoder significantly ahead in {n_pos}/{len(vs_ae)}, behind in {n_neg}/{len(vs_ae)}",
             )
         )
 
@@ -141,7 +182,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
         n_pos = sum(d > 0 for _, d, _, _ in speed)
         n_sig = sum(d > 0 and p < ALPHA for _, d, _, p in speed)
         rows.append(
-            (
+            Claim(
+                "",
                 "(speed, not a paper claim) ns_spirit_i2s solves sooner than ns_spirit: area under the "
                 "percent-solved curve, paired per task",
                 meas,
@@ -164,7 +206,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
             continue
         if forest:
             rows.append(
-                (
+                Claim(
+                    "R4",
                     "In forest targets ns_spirit does about as well as the baselines",
                     "; ".join(parts),
                     f"{sig}/{len(parts)} comparisons differ significantly (spirit ahead in {wins})",
@@ -172,7 +215,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
             )
         else:
             rows.append(
-                (
+                Claim(
+                    "R3",
                     "Without trees, ns_spirit beats every other baseline",
                     "; ".join(parts),
                     f"spirit ahead in {wins}/{len(parts)}, significantly in {sig}/{len(parts)}",
@@ -196,7 +240,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
             for t, (g, se, b) in sorted(gains.items(), key=lambda x: -x[1][0])
         )
         rows.append(
-            (
+            Claim(
+                "R5",
                 "The gain of learned BCs grows with difficulty; largest in complex_open_forest",
                 meas,
                 f"largest gain in {order[0]}"
@@ -216,7 +261,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
                 sig += r["difference"] > 0 and r["p_value"] < ALPHA
     if parts:
         rows.append(
-            (
+            Claim(
+                "R6",
                 "In forest targets, learners trained on simple_forest beat those trained on simple_open_forest",
                 "; ".join(parts),
                 f"closed-source ahead in {pos}/{len(parts)}, significantly in {sig}/{len(parts)}",
@@ -234,7 +280,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
             )
             conc = all(f4[f"{n} λ=8"]["top_200"] > f4[f"{n} λ=1"]["top_200"] for n in ("i2s", "xs") if f"{n} λ=8" in f4)
             rows.append(
-                (
+                Claim(
+                    "R7",
                     "Figure 4: weight mass concentrates in the top couple hundred features, more for λ = 8",
                     meas,
                     "reproduced" if conc and f4["i2s λ=8"]["top_200"] > 0.8 else "not reproduced",
@@ -247,7 +294,8 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
                 f"the 50 strongest, {100 * g['base_rate']:.0f} % of all {g['n_positive']} non-zero features"
             )
             rows.append(
-                (
+                Claim(
+                    "R8",
                     "Figure 5: most of the strongest I2S features go against the greedy move",
                     meas,
                     "reproduced" if g["top_10"] > 0.5 and g["top_10"] > g["base_rate"] else "not reproduced",
@@ -256,10 +304,10 @@ def claims(eval_dir: str, train_summary: dict | None) -> list[tuple[str, str, st
     return rows
 
 
-def markdown(rows: list[tuple[str, str, str]]) -> str:
+def markdown(rows: list[Claim]) -> str:
     lines = [
-        "| claim (design §10) | measured (solved %, ± standard error; paired differences) | verdict |",
-        "|---|---|---|",
+        "| id | claim (design §10.2) | measured (solved %, ± standard error; paired differences) | verdict |",
+        "|---|---|---|---|",
     ]
-    lines += [f"| {c} | {m} | {v} |" for c, m, v in rows]
+    lines += [f"| {r.id} | {r.claim} | {r.measured} | {r.verdict} |" for r in rows]
     return "\n".join(lines) + "\n"
