@@ -16,6 +16,15 @@ fraction with its standard error, and McNemar's exact paired test (same tasks) f
 each factor with the other held fixed, and for I2S against SPIRIT within each cell.
 `--legacy DIR` adds a reference cell from an evaluation made with the pre-0.2 DNN
 (`init_weight` 1, structure first), so the mutation order is compared too.
+
+    python -m torchbc.cli.sensitivity settle train|evaluate|run|report --out results/settling ...
+
+is the settling experiment (issue 30; `torchbc.experiment.settling`, docs/replication.md "Settling
+the reading"): four cells (0.3's defaults; without hidden biases; 0.2's DNN; compass slices), each
+with its own Complex and Simple Forest trainings, evaluated on the same test tasks of complex and
+complex_open (fitness, SPIRIT, I2S) and of the two open forests (also xy and action history), the
+artefact control under compass sensors, and a table of the paper's claims R1-R7 per cell.
+`train` and `evaluate` run in chunks: a larger --runs / --tasks extends what is there.
 """
 
 from __future__ import annotations
@@ -173,11 +182,92 @@ def build_parser() -> Parser:
     c = sub.add_parser("report", help="tables and paired tests from the finished cells")
     c.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
     c.add_argument("--legacy", help="an evaluation folder holding complex/ and complex_open/ made with the pre-0.2 DNN")
+    _settle_parser(sub)
     return p
+
+
+def _settle_parser(sub) -> None:
+    from torchbc.experiment import settling as st
+
+    s = sub.add_parser("settle", help="the settling experiment (issue 30): train, evaluate, run, report")
+    steps = s.add_subparsers(dest="step", required=True, parser_class=Parser)
+    helps = {
+        "train": "train (or extend) each cell's Complex and Simple Forest sources to --runs / --forest-runs",
+        "evaluate": "evaluate (or extend) each cell's targets on --tasks / --forest-tasks test tasks",
+        "run": "train, then evaluate, then report",
+        "report": "write OUT/table.md and OUT/table.json from what is finished",
+    }
+    for name, what in helps.items():
+        q = steps.add_parser(name, help=what, description=what)
+        q.add_argument("--out", default="runs/settling", help="experiment folder (default runs/settling)")
+        if name == "report":
+            continue
+        q.add_argument("--cells", nargs="+", help=f"cells to run (default all: {' '.join(st.CELLS)})")
+        q.add_argument(
+            "--runs",
+            type=int,
+            default=st.DEFAULT_RUNS["complex"],
+            help="Complex source runs per cell "
+            f"(default {st.DEFAULT_RUNS['complex']}); evaluate refuses BCs from fewer",
+        )
+        q.add_argument(
+            "--forest-runs",
+            type=int,
+            default=st.DEFAULT_RUNS["simple_forest"],
+            help=f"Simple Forest source runs per cell (default {st.DEFAULT_RUNS['simple_forest']})",
+        )
+        if name in ("train", "run"):
+            q.add_argument("--sources", nargs="+", help=f"sources to train (default all: {' '.join(st.SOURCES)})")
+            q.add_argument(
+                "--reuse",
+                metavar="DIR",
+                help="start a cell's missing training from DIR/<cell>/train_<source> "
+                "if that finished training has the cell's settings (e.g. results/sensitivity); learners aside",
+            )
+        if name in ("evaluate", "run"):
+            q.add_argument("--targets", nargs="+", help=f"targets to evaluate (default all: {' '.join(st.TARGETS)})")
+            q.add_argument(
+                "--tasks",
+                type=int,
+                default=st.DEFAULT_TASKS["closed"],
+                help=f"test tasks of complex and complex_open (default {st.DEFAULT_TASKS['closed']})",
+            )
+            q.add_argument(
+                "--forest-tasks",
+                type=int,
+                default=st.DEFAULT_TASKS["forest"],
+                help=f"test tasks of the forest targets (default {st.DEFAULT_TASKS['forest']})",
+            )
+            q.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
+        q.add_argument("--config", help="a TOML file of settings train.py and evaluate.py both take ([search] ...)")
+        q.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
+        q.add_argument("--threads", type=int, help="CPU threads for torch (1 per process when several run)")
+        q.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see train.py --help)")
+        q.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _settle(args) -> int:
+    from torchbc.analysis.settling import report as settle_report
+    from torchbc.experiment import settling as st
+
+    if args.step != "report":
+        st.check_sizes(args)
+        st.parse_cells(args.cells)
+    if args.step in ("train", "run"):
+        st.parse_subset("source", args.sources, tuple(st.SOURCES))
+        st.train_cells(args)
+    if args.step in ("evaluate", "run"):
+        st.parse_subset("target", args.targets, tuple(st.TARGETS))
+        st.evaluate_cells(args)
+    if args.step in ("report", "run"):
+        settle_report(args.out)
+    return 0
 
 
 def _main(argv: "list[str] | None") -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "settle":
+        return _settle(args)
     if args.command == "run":
         check_int_range("--tasks", args.tasks, 1, None)
         check_int_range("--train-runs", args.train_runs, 1, None)

@@ -28,8 +28,14 @@ register_learner("torchbc.learners.weights:XS", name="xs", method="ns_spirit_xs"
 register_learner(
     "torchbc.learners.autoencoder:SpiritAutoencoder", name="autoencoder", method="ns_autoencoder", default=True
 )
+# A control, not fitted unless named (`--learners ... seen_goals`): SPIRIT with zero weight on the goal slices
+# the source never showed (torchbc.learners.goal_mask; the settling experiment's artefact control).
+register_learner(
+    "torchbc.learners.goal_mask:SeenGoalSlices", name="seen_goals", method="ns_spirit_seen_goals", settings=()
+)
 
 _LAZY = {
+    "SeenGoalSlices": "torchbc.learners.goal_mask",
     "I2S": "torchbc.learners.weights",
     "XS": "torchbc.learners.weights",
     "SpiritAutoencoder": "torchbc.learners.autoencoder",
@@ -51,6 +57,7 @@ __all__ = [
     "I2S",
     "LEARNERS",
     "LearnerEntry",
+    "SeenGoalSlices",
     "SpiritAutoencoder",
     "XS",
     "get_learner",
