@@ -165,7 +165,7 @@ WILD = DNNConfig(p_add_conn=0.6, p_del_conn=0.2, p_add_node=0.35, p_del_node=0.1
         ("complex", DNNConfig()),
         ("complex", WILD),
         ("complex_open_forest", WILD),
-        ("simple", DNNConfig(init_weight=1.0)),
+        ("simple", DNNConfig(init_weight=5.0, hidden_bias=False)),  # torchbc 0.2's DNN
     ],
 )
 def test_searches_are_identical_with_and_without_kernels(domain: str, dnn: DNNConfig) -> None:
