@@ -271,7 +271,7 @@ def _main(args: argparse.Namespace) -> int:
             extra["new"] = LEGACY_DNN_FLAGS + both
             print(f"new also gets {' '.join(LEGACY_DNN_FLAGS)}: the old commit predates the 0.2 DNN defaults")
         elif "--no-hidden-bias" in known["new"] and "--no-hidden-bias" not in known["old"]:
-            extra["new"] = DNN_0_2_FLAGS
+            extra["new"] = DNN_0_2_FLAGS + both
             print(f"new also gets {' '.join(DNN_0_2_FLAGS)}: the old commit has the 0.2 DNN defaults")
         if args.bcs is not None:
             bcs = f"; --bcs {Path(args.bcs).resolve()} for both"
