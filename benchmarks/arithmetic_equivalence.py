@@ -49,7 +49,9 @@ def run(tasks: int, targets: "list[str]", out: Path, threads: int) -> None:
         subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def report(out: Path, targets: "list[str]") -> dict:
+def report(out: Path, targets: "list[str]", write: bool = True) -> tuple[dict, str]:
+    """(equivalence.json's content, equivalence.md's text) of the folders in `out`; written there unless
+    `write` is false."""
     old = {t: str(ROOT / "results" / "paper" / t) for t in targets}
     new = {t: str(out / t) for t in targets if (out / t / "per_task.csv").exists()}
     rows = compare(old, new, BUDGET, *MARGINS["pair"])
@@ -75,10 +77,13 @@ def report(out: Path, targets: "list[str]") -> dict:
         f"{verdict['equivalent']} are equivalent at the per-pair margins; "
         f"pooled equivalent: {verdict['pooled_equivalent']}."
     )
-    (out / "equivalence.md").write_text("\n".join(text) + "\n")
     summary = {"margins": MARGINS, "rows": [asdict(r) for r in rows], "pooled": asdict(pool), "verdict": verdict}
-    (out / "equivalence.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return summary
+    summary = json.loads(json.dumps(summary))  # as equivalence.json reads back
+    md = "\n".join(text) + "\n"
+    if write:
+        (out / "equivalence.md").write_text(md)
+        (out / "equivalence.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary, md
 
 
 def main(argv: "list[str] | None" = None) -> None:
@@ -95,7 +100,7 @@ def main(argv: "list[str] | None" = None) -> None:
     if a.step == "run":
         run(a.tasks, a.targets, a.out, a.threads)
     else:
-        print((a.out / "equivalence.md").read_text() if report(a.out, a.targets) else "")
+        print(report(a.out, a.targets)[1])
 
 
 if __name__ == "__main__":

@@ -303,9 +303,7 @@ def check_target(
     return part
 
 
-def check_train(
-    results: Path, runs: int, threads: int, out: Path, log=print
-) -> list[Part]:
+def check_train(results: Path, runs: int, threads: int, out: Path, log=print) -> list[Part]:
     """Regenerate the first `runs` source runs of results/train_complex and compare them."""
     name = TRAIN_FOLDER
     rparts = [Part(f"{name} runs.csv"), Part(f"{name} dataset.npz")]

@@ -73,8 +73,7 @@ def test_committed_regeneration_is_equivalent_and_rederives() -> None:
     committed = json.loads((ARITH / "equivalence.json").read_text())
     targets = [t for t in mod.TARGETS if (ARITH / t / "per_task.csv").exists()]
     assert len(targets) == 6
-    old_md = (ARITH / "equivalence.md").read_text()
-    again = mod.report(ARITH, targets)
-    assert again == committed and (ARITH / "equivalence.md").read_text() == old_md
+    again, md = mod.report(ARITH, targets, write=False)
+    assert again == committed and md == (ARITH / "equivalence.md").read_text()
     assert again["verdict"]["different"] == [] and again["verdict"]["pooled_equivalent"]
     assert again["verdict"]["pairs"] >= 40 and all(r["tasks"] >= 200 for r in again["rows"])
