@@ -35,31 +35,39 @@ _SLOT_MASK = _SLOTS - 1
 FLUSH = np.float32(1e-20)  # |h| below this is flushed to 0 (subnormals are ~100x slower on common CPUs)
 
 
-def _network_py(w, live, n_in, n_out, keep, win, rn, rsrc, rw):
+def _network_py(w, live, n_in, n_out, keep, win, rn, rsrc, rw, slots, reach, cidx):
     """Agent b's network in compact form, into scratch: keep[:nk] the live hidden slots with a path of
     nonzero weights to an output (slot order); compact target c (< nk: hidden keep[c], then the outputs)
     has input weights win[:, c] (sources 0 .. n_in − 1, the bias last) and rn[c] recurrent inputs
-    (compact source rsrc[c, q], weight rw[c, q], in slot order). Returns nk."""
+    (compact source rsrc[c, q], weight rw[c, q], in slot order). slots, reach, cidx: scratch of the
+    hidden slots' size. Returns nk."""
     hmax = live.shape[0]
-    reach = np.zeros(hmax, np.bool_)
-    for j in range(hmax):
+    nl = 0
+    for j in range(hmax):  # the live slots, in order
         if live[j]:
-            for k in range(n_out):
-                if w[hmax + k, n_in + j] != 0:
-                    reach[j] = True
-    changed = True
+            slots[nl] = j
+            nl += 1
+    for q in range(nl):
+        j = slots[q]
+        reach[j] = False
+        for k in range(n_out):
+            if w[hmax + k, n_in + j] != 0:
+                reach[j] = True
+    changed = nl > 0
     while changed:
         changed = False
-        for j in range(hmax):
-            if live[j] and not reach[j]:
-                for t in range(hmax):
+        for q in range(nl):
+            j = slots[q]
+            if not reach[j]:
+                for r in range(nl):
+                    t = slots[r]
                     if reach[t] and w[t, n_in + j] != 0:
                         reach[j] = True
                         changed = True
                         break
-    cidx = np.full(hmax, -1, np.int64)
     nk = 0
-    for j in range(hmax):
+    for q in range(nl):
+        j = slots[q]
         if reach[j]:
             keep[nk] = j
             cidx[j] = nk
@@ -69,9 +77,10 @@ def _network_py(w, live, n_in, n_out, keep, win, rn, rsrc, rw):
         for i in range(n_in):
             win[i, c] = w[row, i]
         n = 0
-        for j in range(hmax):
-            if reach[j] and w[row, n_in + j] != 0:
-                rsrc[c, n] = cidx[j]
+        for q in range(nk):
+            j = keep[q]
+            if w[row, n_in + j] != 0:
+                rsrc[c, n] = q
                 rw[c, n] = w[row, n_in + j]
                 n += 1
         rn[c] = n
@@ -92,6 +101,9 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
     max_steps = states.shape[1]
     nt_max = hmax + n_out
     keep = np.empty(hmax, np.int64)
+    slots = np.empty(hmax, np.int64)
+    reach = np.zeros(hmax, np.bool_)
+    cidx = np.empty(hmax, np.int64)
     win = np.empty((n_in, nt_max), np.float32)
     rn = np.empty(nt_max, np.int64)
     rsrc = np.empty((nt_max, hmax), np.int64)
@@ -103,10 +115,11 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
     bits = np.empty(n_in, np.int64)
     cache_key = np.full(_SLOTS, -1, np.int64)  # (stamp << 20 | state) of each slot's input sums
     cache_row = np.empty((_SLOTS, nt_max), np.float32)
+    cache_act = np.empty(_SLOTS, np.int64)  # with no kept hidden neuron: the state's action
     zero = np.float32(0.0)
     for b in range(lo, hi):
         stamp = b - lo  # this agent's entries in the cache; the others' are stale
-        nk = _network(weight[b], live[b], n_in, n_out, keep, win, rn, rsrc, rw)
+        nk = _network(weight[b], live[b], n_in, n_out, keep, win, rn, rsrc, rw, slots, reach, cidx)
         nt = nk + n_out
         st, ac = states[b], actions[b]
         for k in range(nk):
@@ -141,22 +154,29 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
                     wi = win[bits[q]]
                     for c in range(nt):
                         row[c] = row[c] + wi[c]
-            for c in range(nt):
-                pre[c] = row[c]
-            for c in range(nt):
-                acc = pre[c]
-                for q in range(rn[c]):
-                    acc = acc + rw[c, q] * h[rsrc[c, q]]
-                pre[c] = acc
-            a = 0
-            best = pre[nk]
-            for k in range(1, n_out):
-                if pre[nk + k] > best:
-                    best = pre[nk + k]
-                    a = k
-            for k in range(nk):
-                v = tanh32(pre[k])
-                h[k] = zero if abs(v) < FLUSH else v
+                if nk == 0:  # a perceptron: the action is the state's alone (the same comparisons)
+                    a = 0
+                    for k in range(1, n_out):
+                        if row[k] > row[a]:
+                            a = k
+                    cache_act[slot] = a
+            if nk == 0:
+                a = cache_act[slot]
+            else:
+                for c in range(nt):
+                    acc = row[c]
+                    for q in range(rn[c]):
+                        acc = acc + rw[c, q] * h[rsrc[c, q]]
+                    pre[c] = acc
+                a = 0
+                best = pre[nk]
+                for k in range(1, n_out):
+                    if pre[nk + k] > best:
+                        best = pre[nk + k]
+                        a = k
+                for k in range(nk):
+                    v = tanh32(pre[k])
+                    h[k] = zero if abs(v) < FLUSH else v
             st[t] = s
             ac[t] = a
             g = np.int64(nxt[3 * g + a])
