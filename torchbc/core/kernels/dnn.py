@@ -32,6 +32,7 @@ from torchbc.core.kernels.tanh import tanh32
 
 _SLOTS = 512  # an agent's cache of input sums by state (it senses at most max_steps ≤ 403 states)
 _SLOT_MASK = _SLOTS - 1
+_RING = 4  # periods up to this are found at once (the state compared with the last _RING steps'); a power of 2
 FLUSH = np.float32(1e-20)  # |h| below this is flushed to 0 (subnormals are ~100x slower on common CPUs)
 
 
@@ -112,6 +113,7 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
     h = np.empty(hmax, np.float32)
     snap = np.empty(hmax, np.float32)
     poses = np.empty(max_steps + 1, np.int64)
+    ring = np.empty((_RING, hmax), np.float32)  # the activations of the last _RING steps, by step mod _RING
     bits = np.empty(n_in, np.int64)
     cache_key = np.full(_SLOTS, -1, np.int64)  # (stamp << 20 | state) of each slot's input sums
     cache_row = np.empty((_SLOTS, nt_max), np.float32)
@@ -127,6 +129,8 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
             snap[k] = zero
         g = np.int64(gpose[b])
         poses[0] = g
+        for k in range(nk):
+            ring[0, k] = zero
         snap_g, power, lam = g, 1, 0
         t = 0
         cycled = False
@@ -190,6 +194,21 @@ def _dnn_rollout_py(weight, live, n_sensors, gpose, sense, nxt, skip_cycles, lo,
                         if h[k] != snap[k]:
                             same = False
                             break
+                if not same:  # short periods at once: the state of step t against those of steps t - 1 .. t - 4
+                    for q in range(1, _RING + 1):
+                        if q <= t and poses[t - q] == g:
+                            hq = ring[(t - q) & (_RING - 1)]
+                            same = True
+                            for k in range(nk):
+                                if h[k] != hq[k]:
+                                    same = False
+                                    break
+                            if same:
+                                lam = q
+                                break
+                hr = ring[t & (_RING - 1)]
+                for k in range(nk):
+                    hr[k] = h[k]
                 if same:  # the state of step t is that of step t - lam: the rest repeats with period lam
                     for u in range(t, max_steps):
                         st[u] = st[u - lam]
