@@ -26,7 +26,7 @@ from sklearn.base import BaseEstimator, TransformerMixin, _fit_context
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from torchbc.core.bcs import WeightedBC
-from torchbc.learners.weights import check_stream_features
+from torchbc.learners.weights import check_stream_features, weighted_rows
 from torchbc.sensors import GOAL_BIT0, N_ACTIONS, N_GOAL_SENSORS
 
 N_PATTERNS = 1 << N_GOAL_SENSORS
@@ -97,11 +97,7 @@ class SeenGoalSlices(TransformerMixin, BaseEstimator):
 
     def transform(self, X):
         """`w ⊙ x` for every row (sparse input stays sparse)."""
-        check_is_fitted(self)
-        X = validate_data(self, X, accept_sparse="csr", dtype=np.float64, reset=False)
-        if sp.issparse(X):
-            return sp.csr_matrix(X.multiply(self.weights_[None, :]))
-        return X * self.weights_[None, :]
+        return weighted_rows(self, X)
 
     def state_tensors(self) -> tuple[dict, dict]:
         """The patterns seen (bool [16]); the weights follow from them."""

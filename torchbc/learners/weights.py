@@ -27,6 +27,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from numbers import Real
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -78,6 +79,15 @@ def stack_rows(old: "np.ndarray | sp.csr_matrix", new: "np.ndarray | sp.csr_matr
 
 
 @dataclass(frozen=True, eq=False)
+def weighted_rows(est: Any, X: Any) -> Any:
+    """`est.weights_ ⊙ x` for every row of X (a fitted weight learner's transform; sparse stays sparse)."""
+    check_is_fitted(est)
+    X = validate_data(est, X, accept_sparse="csr", dtype=np.float64, reset=False)
+    if sp.issparse(X):
+        return sp.csr_matrix(X.multiply(est.weights_[None, :]))
+    return X * est.weights_[None, :]
+
+
 class WeightStream:
     """The running statistics of I2S / XS under `partial_fit` (design §7.5).
 
@@ -204,11 +214,7 @@ class _WeightLearner(TransformerMixin, BaseEstimator):
 
     def transform(self, X):
         """`w ⊙ x` for every row (sparse input stays sparse)."""
-        check_is_fitted(self)
-        X = validate_data(self, X, accept_sparse="csr", dtype=np.float64, reset=False)
-        if sp.issparse(X):
-            return sp.csr_matrix(X.multiply(self.weights_[None, :]))
-        return X * self.weights_[None, :]
+        return weighted_rows(self, X)
 
     def state_tensors(self) -> tuple[dict, dict]:
         """The fitted state: the weight vector, and the sizes of S and I; under partial_fit also the stream.
