@@ -78,7 +78,6 @@ def stack_rows(old: "np.ndarray | sp.csr_matrix", new: "np.ndarray | sp.csr_matr
     return np.concatenate([old, new])
 
 
-@dataclass(frozen=True, eq=False)
 def weighted_rows(est: Any, X: Any) -> Any:
     """`est.weights_ ⊙ x` for every row of X (a fitted weight learner's transform; sparse stays sparse)."""
     check_is_fitted(est)
@@ -88,6 +87,7 @@ def weighted_rows(est: Any, X: Any) -> Any:
     return X * est.weights_[None, :]
 
 
+@dataclass(frozen=True, eq=False)
 class WeightStream:
     """The running statistics of I2S / XS under `partial_fit` (design §7.5).
 
