@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TRAIN_TINY = """
 runs = 4
+first_task = 8
 [search]
 max_evals = 1500
 [learners.autoencoder]
@@ -40,8 +41,8 @@ epochs = 3
 hidden = [8]
 code_size = 2
 
-# The pre-0.2 DNN (design §4.5): its tiny searches solve Simple tasks within 1,500
-# evaluations, which these tests of files and resumes need; the paper's does not.
+# The pre-0.2 DNN (design §4.5) from training task 8: its tiny searches solve some of their tasks
+# within 1,500 evaluations (on Complex and the forest sources too), which these tests need.
 [dnn]
 init_weight = 1.0
 mutation_order = "structure_first"

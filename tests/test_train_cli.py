@@ -34,6 +34,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 TINY = """
 source = "simple"
 runs = 6
+first_task = 6
 batch_runs = 3
 
 [search]
@@ -44,8 +45,8 @@ epochs = 5
 hidden = [16]
 code_size = 3
 
-# The pre-0.2 DNN (design §4.5): its tiny searches solve Simple tasks within 1,500
-# evaluations, which these tests of files and resumes need; the paper's does not.
+# The pre-0.2 DNN (design §4.5) from training task 6: three of its six tiny searches solve their
+# Simple task within 1,500 evaluations, which these tests of files and resumes need.
 [dnn]
 init_weight = 1.0
 mutation_order = "structure_first"
@@ -102,7 +103,7 @@ def test_train_writes_every_output(trained: Path) -> None:
     for fig in ("figure4.png", "figure5.png"):
         assert (trained / fig).read_bytes()[:8] == PNG_MAGIC
     rows = list(csv.DictReader(open(trained / "runs.csv")))
-    assert [int(r["task_seed"]) for r in rows] == list(range(6))  # the first 6 tasks of the training range
+    assert [int(r["task_seed"]) for r in rows] == list(range(6, 12))  # tasks 6.. of the training range (first_task)
     assert all(int(r["evaluations"]) <= 1500 for r in rows)
     solved = [r["solved"] == "1" for r in rows]
     s = json.loads((trained / "summary.json").read_text())

@@ -89,7 +89,7 @@ def test_unknown_commit_is_one_line_error(tmp_path):
 STUB = """import argparse, os
 p = argparse.ArgumentParser()
 for f in {flags!r}:
-    p.add_argument(f)
+    p.add_argument(f, action="store_true") if f.startswith("--no-") else p.add_argument(f)
 p.add_argument("--quiet", action="store_true")
 a = p.parse_args()
 os.makedirs(a.out)
@@ -134,7 +134,7 @@ def test_a_newer_tree_runs_the_dnn_of_a_commit_before_0_2(tmp_path):
     """Against a commit whose evaluate.py has no --init-weight, the new tree gets the legacy DNN flags."""
     base = ("--target", "--tasks", "--max-evals", "--methods", "--threads", "--out")
     old = fake_tree(tmp_path / "a", 300)
-    new = fake_tree(tmp_path / "b", 300, flags=(*base, "--init-weight", "--mutation-order"))
+    new = fake_tree(tmp_path / "b", 300, flags=(*base, "--init-weight", "--mutation-order", "--no-hidden-bias"))
     assert "--init-weight" not in vc.probe("old", old, ["--target"])[1]
     assert "--init-weight" in vc.probe("new", new, ["--target"])[1]
     cmd = vc.evaluate_cmd(settings(), "simple", new, tmp_path / "o", vc.LEGACY_DNN_FLAGS)

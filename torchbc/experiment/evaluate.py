@@ -31,6 +31,7 @@ from torchbc.experiment.settings import EvalConfig
 from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic
 from torchbc.learners import LEARNERS
+from torchbc.learners.registry import default_learners
 from torchbc.maze import DOMAINS, get_domain
 from torchbc.sensors import GOAL_FRAMES, n_spirit_features
 
@@ -201,7 +202,10 @@ def find_trained_bcs(cfg: EvalConfig) -> tuple[list[BCFolder], str]:
             continue
         found.append(folder)
         used.append(f"{path} ({why})")
-    learned = [m for m, e in methods().items() if e.learner is not None and (not cfg.methods or m in cfg.methods)]
+    fitted = {LEARNERS[n].method for n in default_learners()}  # what a default training adds
+    learned = [
+        m for m, e in methods().items() if e.learner is not None and (m in cfg.methods if cfg.methods else m in fitted)
+    ]
     if found:
         parts = [f"using learned BCs from {' and '.join(used)}"]
         parts += [f"{cmd} would add those from {src}" for src, cmd, _ in commands] + notes + ["give --bcs to choose"]
