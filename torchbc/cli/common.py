@@ -169,6 +169,17 @@ def _lock(path: str) -> None:
     _held[key] = f
 
 
+def release_inherited_locks() -> None:
+    """In a worker forked from a command: close its copies of the command's folder locks, so that the
+    locks end with the command (the command's own copies keep them held while it runs)."""
+    for f in _held.values():
+        try:
+            f.close()
+        except OSError:
+            pass
+    _held.clear()
+
+
 def versions() -> dict:
     """The versions a result was made with (summary.json's "versions"). scikit-learn's is read from its
     installed metadata: importing it only for its version would cost a run that never fits a learner ≈ 1 s."""
@@ -226,15 +237,20 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
     return load_config(cls, args.config, overrides)
 
 
-def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any], int]) -> int:
-    """`body(executor)` with the executor that `settings` (RaySettings) and `device` name, closed afterwards.
+def run_with_executor(
+    settings: Any, device: str, need: Any, body: Callable[[Any], int], workers: "int | None" = None
+) -> int:
+    """`body(executor)` with the executor that `settings` (RaySettings), `device` and `workers` (--workers)
+    name, closed afterwards (its worker processes stopped, also after an error or Ctrl-C).
 
     The executor is made before anything is written, so a bad device, an unusable
     cluster or a memory estimate that cannot fit stops the command with nothing done.
     """
-    from torchbc.experiment.distributed import make_executor
+    from torchbc.experiment.shards import make_executor
 
-    executor = make_executor(settings, device, need)
+    if workers is not None and (isinstance(workers, bool) or not 1 <= workers <= 4096):
+        raise UsageError(f"--workers {workers} is out of range; allowed: 1 to 4096")
+    executor = make_executor(settings, device, need, workers)
     try:
         return body(executor)
     finally:
@@ -242,11 +258,11 @@ def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any
 
 
 def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ray: bool = True) -> None:
-    """The flags every run command has: --out, --config, --device, --resume, --ray, --threads, --quiet.
+    """The flags every run command has: --out, --config, --device, --resume, --ray, --workers, --threads, --quiet.
 
     out: how the command picks --out when none is given (for --help; the command fills it in:
     `args.out` is None then); what: what --resume continues ("training", "evaluation");
-    ray: whether the command can run on Ray (--ray).
+    ray: whether the command runs shards (--ray, --workers).
     """
     p.add_argument("--out", default=None, help=f"output folder; must be new or empty unless --resume (default {out})")
     p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
@@ -258,6 +274,15 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
     )
     if ray:
         add_ray_flag(p, cls)
+        p.add_argument(
+            "--workers",
+            type=int,
+            metavar="N",
+            help="worker processes that search the shards, one thread each (default: every core this process may "
+            "run on, e.g. 1 under taskset -c 0; fewer if the memory estimate fits fewer). 1 searches in this "
+            "process. The results are the same for any N; for several commands side by side on one machine give "
+            "each its share of the cores",
+        )
     add_setting(
         p,
         "--goal-frame",
@@ -306,8 +331,9 @@ def add_threads_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--threads",
         type=int,
-        help="CPU threads for torch (default: torch's choice, all cores). With "
-        "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here",
+        help="CPU threads for torch in this process: the search with --workers 1, and the learners' fit "
+        "(default: torch's choice, all cores; each worker process searches with one). With several jobs on one "
+        "machine use 1 per job: oversubscribed threads made searches ~5x slower here",
     )
 
 

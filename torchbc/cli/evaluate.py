@@ -131,6 +131,7 @@ def _main(argv: "list[str] | None") -> int:
         lambda executor: evaluate.run_evaluation(
             cfg, plans, args.out, executor, resume=args.resume, quiet=args.quiet, notice=notice
         ),
+        workers=args.workers,
     )
 
 

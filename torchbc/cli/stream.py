@@ -99,6 +99,7 @@ def _main(argv: "list[str] | None") -> int:
         args.device,
         need,
         lambda executor: stream.run_stream(cfg, args.out, executor, start, resume=args.resume, quiet=args.quiet),
+        workers=args.workers,
     )
 
 

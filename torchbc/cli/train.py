@@ -83,6 +83,7 @@ def _main(argv: "list[str] | None") -> int:
         args.device,
         need,
         lambda executor: train.run_training(cfg, args.out, executor, resume=args.resume, quiet=args.quiet),
+        workers=args.workers,
     )
 
 

@@ -1,25 +1,18 @@
-"""Shards of search runs, run in this process or on a Ray cluster (`--ray`).
-
-A shard is one batch of runs: one domain, one search method and BC, a list of
-task seeds. `train.py` and `evaluate.py` cut their work into shards and merge
-what comes back; an executor decides where the shards run. Because every run's
-random stream comes from (experiment seed, task seed) alone, how runs are
-grouped or where they run never changes a result: a sharded run writes the same
-files as a single-process one.
+"""Shards on a Ray cluster (`--ray`): `RayExecutor`, one of the executors of `torchbc.experiment.shards`.
 
 Ray is optional (`pip install 'torchbc[ray]'`). A shard whose worker dies is
 re-run by Ray (`RaySettings.retries` times); a shard reaches the caller exactly
 once, so nothing is lost or counted twice.
 
-Progress: `executor.map(shards, progress=f)` calls `f(shard, step)` as the
-shard's generations go by (`torchbc.core.run.Step`). In this process that is once
-per generation. On Ray each shard's worker sends its steps, gathered over at
-most `PROGRESS_EVERY_S`, to a small actor that the driver polls as it waits; when
-a shard's results arrive the driver sends one correcting step, so each shard's
+Progress: on Ray each shard's worker sends its steps, gathered over at most
+`PROGRESS_EVERY_S`, to a small actor that the driver polls as it waits; when a
+shard's results arrive the driver sends one correcting step, so each shard's
 steps add up exactly to its results (a re-run shard counts twice only while it
 runs again; steps that arrive later are dropped). If the actor cannot be used,
-progress falls back to one step per finished shard. Progress only reads
-counters: results are the same with and without it.
+progress falls back to one step per finished shard.
+
+`Shard`, `run_shard`, `shard_step`, `LocalExecutor`, `make_executor` and `log`
+live in `torchbc.experiment.shards` and are importable from here too.
 """
 
 from __future__ import annotations
@@ -28,87 +21,31 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import astuple, dataclass, replace
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterator, Sequence
+from dataclasses import astuple, replace
+from typing import Any
 
 import torch
 
-from torchbc.cli.common import parse_device, pick_device
-from torchbc.core.controllers import DNNConfig
-from torchbc.core.run import Job, Step, run_jobs
-from torchbc.core.search import RunResult, SearchConfig
+from torchbc.cli.common import parse_device
+from torchbc.core.run import Step
+from torchbc.core.search import RunResult
 from torchbc.errors import UsageError
-from torchbc.experiment.resources import available_mb, check_fits
-
-if TYPE_CHECKING:
-    from torchbc.maze import Domain
+from torchbc.experiment.shards import (  # noqa: F401  (importable from here as before)
+    LocalExecutor,
+    Progress,
+    Shard,
+    log,
+    make_executor,
+    run_shard,
+    shard_step,
+)
 
 RAY_INSTALL = "pip install 'torchbc[ray]'"
 PROBE_TIMEOUT_S = 120.0
 CONNECT_TIMEOUT_S = 5.0
 PROGRESS_EVERY_S = 0.5
 """A Ray shard sends its progress at most this often; the driver polls for it as often."""
-
-Progress = Callable[["Shard", Step], None]
-"""progress(shard, step): what some generations of `shard` did (see the module docstring)."""
-
-
-@dataclass(frozen=True)
-class Shard:
-    """A queue of runs on one domain, searched as one batch that stays full (torchbc.core.run.run_jobs).
-
-    index: its place in the caller's list; jobs: (method label, task seed) of
-    every run, in the order they start; methods: (label, scorer, BC) of each
-    method, the BC a registered name, a BC object or None; slots: runs searched
-    at once (0: every run from the start); tag: the caller's label for it.
-    """
-
-    index: int
-    domain: "str | Domain"
-    jobs: tuple[tuple[Any, int], ...]
-    methods: tuple[tuple[Any, str, Any], ...]
-    config: SearchConfig
-    seed: int
-    dnn: DNNConfig = DNNConfig()
-    slots: int = 0
-    tag: Any = None
-
-    @property
-    def n_runs(self) -> int:
-        return len(self.jobs)
-
-    @property
-    def domain_name(self) -> str:
-        return self.domain if isinstance(self.domain, str) else self.domain.name
-
-
-def run_shard(
-    shard: Shard, device: "str | torch.device", progress: "Callable[[Step], None] | None" = None
-) -> list[tuple[Any, RunResult]]:
-    """(method label, RunResult) of every job of the shard, in job order, in this process.
-
-    progress: called once per generation (`torchbc.core.run.run_jobs`); never changes a result.
-    """
-    jobs = [Job(key=(label, seed), group=label, task_seed=seed) for label, seed in shard.jobs]
-    methods = {label: (scorer, bc) for label, scorer, bc in shard.methods}
-    out = run_jobs(
-        shard.domain,
-        jobs,
-        methods,
-        shard.slots or len(jobs),
-        shard.config,
-        shard.dnn,
-        shard.seed,
-        device,
-        progress=progress,
-    )
-    return [(j.group, out[j.key]) for j in jobs]
-
-
-def shard_step(shard: Shard, results: Sequence[tuple[Any, RunResult]]) -> Step:
-    """The step a finished shard's generations add up to, from its results."""
-    return Step.of_results([r for _, r in results], shard.config.max_evals)
 
 
 class _ProgressSink:
@@ -153,26 +90,6 @@ def _ray_shard(shard: Shard, device: str, sink: Any, *bcs: Any) -> list[tuple[An
     methods = tuple((label, scorer, bc) for (label, scorer, _), bc in zip(shard.methods, bcs))
     relay = _Relay(sink, shard.index) if sink is not None else None
     return run_shard(replace(shard, methods=methods), device, progress=relay)
-
-
-class LocalExecutor:
-    """Shards one after another in this process."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.local_device = device
-        self.description = f"this process ({device})"
-
-    def map(
-        self, shards: Sequence[Shard], progress: "Progress | None" = None
-    ) -> Iterator[tuple[Shard, list[tuple[Any, RunResult]]]]:
-        """(shard, results) of each shard in turn; progress(shard, step) after each of its generations."""
-        for s in shards:
-            tick = None if progress is None else (lambda step, s=s: progress(s, step))
-            yield s, run_shard(s, self.device, tick)
-
-    def close(self) -> None:
-        pass
 
 
 def import_ray() -> Any:
@@ -305,6 +222,7 @@ class RayExecutor:
             )
         slots = gpus / s.gpus_per_shard if dev.type == "cuda" else cpus / s.cpus_per_shard
         self.slots = max(1, int(slots))
+        self.parallel = self.slots  # shards at once, what the callers cut their work for (shards.blocks)
         self.max_in_flight = s.max_in_flight or 2 * self.slots
         self.nodes = [n for n in ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
         most = max((n["Resources"].get("memory", 0) / 2**20 for n in self.nodes), default=0.0)
@@ -451,29 +369,3 @@ class RayExecutor:
         if self.started and self.ray.is_initialized():
             self.ray.shutdown()
         self.started = False
-
-
-def make_executor(settings: Any, device: str, need: Any = None) -> "LocalExecutor | RayExecutor":
-    """Where shards run: this process (no address) or the Ray cluster that `settings.address` names.
-
-    need: the memory estimate of one batch (torchbc.experiment.resources.Estimate): checked against
-    this machine's available memory, or asked of Ray for every shard.
-    """
-
-    if not settings.enabled:
-        dev = pick_device(device)
-        if need is not None and dev.type == "cpu":
-            check_fits(need, available_mb())
-        elif need is not None:  # the runs' tensors live on the GPU: check its free memory (not run on a GPU yet)
-            try:
-                free = torch.cuda.mem_get_info(dev)[0] / 2**20
-            except (RuntimeError, AttributeError):
-                free = None
-            check_fits(need, free, where=f"the GPU {dev}")
-        return LocalExecutor(dev)
-    return RayExecutor(settings, device, need.total_mb if need is not None else 0.0)
-
-
-def log(executor: Any, quiet: bool) -> None:
-    if not quiet:
-        print(f"shards run in {executor.description}", file=sys.stderr)

@@ -24,10 +24,10 @@ from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, from_dict, load_toml
-from torchbc.experiment.distributed import log
 from torchbc.experiment.methods import PAPER_SOURCES, get_method, method_names
 from torchbc.experiment.report import PER_TASK_HEADER, SUMMARY, table_markdown, write_outputs
 from torchbc.experiment.settings import EvalConfig
+from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic
 from torchbc.learners import LEARNERS
@@ -317,16 +317,17 @@ def run_all(
 ) -> None:
     """Every (target, method, task) not yet in `res`, a shard per block of tasks, checkpointing after each.
 
-    Tasks are taken a block of `batch_runs` at a time: a shard holds every method
-    on the block, searched `batch_runs` runs at once, a finished run's slot going
-    to the next (method, task) so the batch stays full. Only one block's mazes are
-    held in memory (forest mazes are large), and an interrupted evaluation already
-    has paired results for its first blocks. Shards may finish in any order (on
-    Ray); results are keyed by (target, method, task), so the order never shows in
-    the files.
+    A target's tasks still to do are cut into blocks of at most `batch_runs`, as
+    many as the executor runs at once or a multiple of it (`shards.blocks`): a
+    shard holds every method on the block, searched `batch_runs` runs at once, a
+    finished run's slot going to the next (method, task) so the batch stays full.
+    Only one block's mazes are held in memory per worker (forest mazes are large),
+    and an interrupted evaluation already has paired results for its first blocks.
+    Shards may finish in any order (worker processes, Ray); results are keyed by
+    (target, method, task), so the order never shows in the files.
     """
-    from torchbc.experiment.distributed import Shard
     from torchbc.experiment.progress import SearchProgress
+    from torchbc.experiment.shards import Shard, blocks
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
     bcs: dict[tuple[str, str], tuple[str, Any]] = {}
@@ -335,8 +336,9 @@ def run_all(
         for m in methods:
             if (target, m.label) not in bcs:
                 bcs[(target, m.label)] = m.search()
-        for lo in range(0, len(seeds), cfg.batch_runs):
-            block = seeds[lo : lo + cfg.batch_runs]
+        left = [s for s in seeds if any((target, m.label, s) not in res.rows for m in methods)]
+        for r in blocks(len(left), cfg.batch_runs, executor.parallel):
+            block = left[r.start : r.stop]
             jobs = tuple((m.label, s) for m in methods for s in block if (target, m.label, s) not in res.rows)
             if jobs:
                 specs = tuple((m.label, *bcs[(target, m.label)]) for m in methods)

@@ -13,13 +13,16 @@ measurements did not (allocator slack, other sizes).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from torchbc.errors import UsageError
 
 # one train.py / evaluate.py process without its runs: 250-600 MB measured with one thread; the
 # largest measured peaks (README "Memory", torch's default threads, 200-task evaluations) imply ~1.2 GB
 BASE_MB = 1200.0
+# a worker process (--workers N > 1) beyond its runs: forked from the command, it shares the imported
+# code and adds what it loads and allocates itself (measured: see README "Memory")
+WORKER_MB = 500.0
 # measured slope of peak memory per concurrent run, by kind of domain (the largest of its domains;
 # open domains simulate a 403 x 403 world, forests carry 196,608 SPIRIT features)
 PER_RUN_MB = {(False, False): 5.5, (True, False): 14.0, (False, True): 8.0, (True, True): 23.0}
@@ -41,22 +44,45 @@ def per_run_mb(domain: str, search) -> float:
 
 @dataclass(frozen=True)
 class Estimate:
-    """Peak memory of one process searching `runs` runs of `domain` at once."""
+    """Peak memory of a command searching `runs` runs of `domain` at once in each of `workers` processes.
+
+    One worker searches in the command's own process (BASE_MB + its runs); with
+    several, each worker process adds WORKER_MB and its runs to the parent's BASE_MB.
+    """
 
     domain: str
     runs: int
     run_mb: float
+    workers: int = 1
+
+    @property
+    def worker_mb(self) -> float:
+        """What each worker adds: its runs, and its process when it is not the command's own."""
+        return self.runs * self.run_mb + (WORKER_MB if self.workers > 1 else 0.0)
 
     @property
     def total_mb(self) -> float:
-        return BASE_MB + self.runs * self.run_mb
+        return BASE_MB + self.workers * self.worker_mb
+
+    def with_workers(self, workers: int) -> "Estimate":
+        return replace(self, workers=max(1, workers))
 
 
 def estimate(domains, search, batch_runs: int, total_runs: int) -> Estimate:
-    """The largest batch any of `domains` will hold (a batch never has more runs than there are)."""
+    """The largest batch any of `domains` will hold (a batch never has more runs than there are), one worker."""
     runs = max(1, min(batch_runs, total_runs))
     worst = max(domains, key=lambda d: per_run_mb(d, search))
     return Estimate(worst, runs, per_run_mb(worst, search))
+
+
+def workers_that_fit(est: Estimate, available: "float | None", most: int) -> int:
+    """The most workers (up to `most`) whose estimate fits in `available` MB; 0 if not even one does."""
+    if available is None:
+        return most
+    for n in range(most, 0, -1):
+        if est.with_workers(n).total_mb <= available:
+            return n
+    return 0
 
 
 def available_mb() -> "float | None":
@@ -91,12 +117,23 @@ def available_mb() -> "float | None":
 
 
 def check_fits(est: Estimate, available: "float | None", where: str = "this machine") -> None:
-    """UsageError, naming the setting to lower, if the estimate exceeds what is available."""
+    """UsageError, naming the setting to lower (workers or batch size), if the estimate exceeds what is available."""
     if available is None or est.total_mb <= available:
         return
-    fit = int((available - BASE_MB) // est.run_mb)
-    hint = f"--batch-runs {fit} or less would fit" if fit >= 1 else "no batch size fits; free memory first"
+    w = est.workers
+    if w > 1:
+        fewer = workers_that_fit(est, available, w - 1)
+        per = (available - BASE_MB) / w - WORKER_MB
+        batch = int(per // est.run_mb) if per > 0 else 0
+        hints = [f"--workers {fewer} or fewer would fit"] if fewer >= 1 else []
+        hints += [f"--batch-runs {batch} or less with {w} workers"] if batch >= 1 else []
+        hint = "; ".join(hints) or "no batch size fits; free memory first"
+        what = f"{w} workers × {est.runs} runs at once"
+    else:
+        fit = int((available - BASE_MB) // est.run_mb)
+        hint = f"--batch-runs {fit} or less would fit" if fit >= 1 else "no batch size fits; free memory first"
+        what = f"--batch-runs {est.runs}"
     raise UsageError(
-        f"--batch-runs {est.runs} on {est.domain!r} needs about {est.total_mb / 1024:.1f} GB "
+        f"{what} on {est.domain!r} needs about {est.total_mb / 1024:.1f} GB "
         f"({est.run_mb:.0f} MB per run at once), but {where} has {available / 1024:.1f} GB available; {hint}"
     )

@@ -718,8 +718,8 @@ def run_stream(
 
     from torchbc.cli.common import peak_rss_mb, prepare_out, versions
     from torchbc.experiment.config import dump_toml
-    from torchbc.experiment.distributed import Shard, log
     from torchbc.experiment.progress import SearchProgress
+    from torchbc.experiment.shards import Shard, blocks, log
     from torchbc.fileio import write_atomic
     from torchbc.learners.dataset import BehaviourSet
 
@@ -798,26 +798,30 @@ def run_stream(
             specs = [("stream", "novelty", bc if bc is not None else "spirit"), ("spirit", "novelty", "spirit")]
             if frozen is not None:
                 specs.append(("frozen", "novelty", frozen))
-            shard = Shard(
-                w,
-                domain,
-                tuple((m, cfg.seed_of(i)) for m in methods for i in todo),
-                tuple(specs),
-                cfg.search,
-                cfg.seed,
-                cfg.dnn,
-                slots=cfg.batch_runs,
-                tag=w,
-            )
-            for sh, runs in executor.map([shard], progress=bar.callback):
+            # the wave's tasks in blocks, one per worker (or a multiple): the learner updates after the whole wave
+            shards = [
+                Shard(
+                    k,
+                    domain,
+                    tuple((m, cfg.seed_of(i)) for m in methods for i in todo[r.start : r.stop]),
+                    tuple(specs),
+                    cfg.search,
+                    cfg.seed,
+                    cfg.dnn,
+                    slots=cfg.batch_runs,
+                    tag=w,
+                )
+                for k, r in enumerate(blocks(len(todo), len(todo), executor.parallel))
+            ]
+            stream_runs = []
+            for sh, runs in executor.map(shards, progress=bar.callback):
                 bar.shard_done(sh, runs)
-                stream_runs = []
                 for label, r in runs:
                     st.rows[(label, r.task_seed - cfg.seed_of(0))] = (bool(r.solved), int(r.evaluations))
                     if label == "stream":
                         stream_runs.append(r)
-                stream_runs.sort(key=lambda r: r.task_seed)
-                st.parts.append(BehaviourSet.from_runs(cfg.target, stream_runs))
+            stream_runs.sort(key=lambda r: r.task_seed)
+            st.parts.append(BehaviourSet.from_runs(cfg.target, stream_runs))
             if hi % cfg.every == 0:
                 st.update(hi, extra, device)
             now = time.perf_counter()

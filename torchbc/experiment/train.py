@@ -26,8 +26,8 @@ from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
-from torchbc.experiment.distributed import log
 from torchbc.experiment.settings import TrainConfig
+from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TRAIN
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
 from torchbc.learners.dataset import BehaviourSet
@@ -40,8 +40,8 @@ SUMMARY_FORMAT = "torchbc.train"
 
 
 SHARD_BATCHES = 2
-"""A shard (and a checkpoint) holds this many batches of source runs; its batch of `batch_runs` stays
-full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
+"""A shard (and a checkpoint) holds at most this many batches of source runs; its batch of `batch_runs`
+stays full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
 
 # Settings a resume may change. batch_runs only schedules the work (runs are
 # batch-independent). runs may grow or shrink: source run i always uses training
@@ -157,28 +157,29 @@ class Progress:
 def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progress) -> Progress:
     """Run the remaining source runs shard by shard, checkpointing and logging each finished prefix of them.
 
-    Shards may finish out of order (on Ray); they are taken into the results, the
+    The runs are cut into shards of at most SHARD_BATCHES batches, as many as the
+    executor runs at once or a multiple of it (`shards.blocks`). Shards may finish
+    out of order (worker processes, Ray); they are taken into the results, the
     checkpoint and TensorBoard in task order, so the files never depend on it.
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchbc.experiment.distributed import Shard
     from torchbc.experiment.progress import SearchProgress
+    from torchbc.experiment.shards import Shard, blocks
 
-    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
-    per = SHARD_BATCHES * cfg.batch_runs
+    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)[prog.done :]
     shards = [
         Shard(
             i,
             cfg.domain(cfg.source),
-            tuple(("novelty", s) for s in seeds[lo : lo + per]),
+            tuple(("novelty", s) for s in seeds[r.start : r.stop]),
             (("novelty", "novelty", "spirit"),),
             cfg.search,
             cfg.seed,
             cfg.dnn,
             slots=cfg.batch_runs,
         )
-        for i, lo in enumerate(range(prog.done, cfg.runs, per))
+        for i, r in enumerate(blocks(len(seeds), SHARD_BATCHES * cfg.batch_runs, executor.parallel))
     ]
     # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
     writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
