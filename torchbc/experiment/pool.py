@@ -28,8 +28,9 @@ this process (PR_SET_PDEATHSIG on Linux; everywhere it checks its parent every
 generation), so a killed command leaves no orphan searching or holding a lock.
 
 For tests, the environment variable TORCHBC_POOL_FAULT (comma-separated
-`kill:I` or `stall:I`) makes the worker that takes shard I kill itself with
-SIGKILL as it starts it, or wait there until it is stopped.
+`kill:I`, `stall:I` or `raise:I`) makes the worker that takes shard I kill
+itself with SIGKILL as it starts it, wait there until it is stopped, or raise
+an exception there.
 """
 
 from __future__ import annotations
@@ -83,7 +84,7 @@ def _faults() -> dict[int, str]:
     out = {}
     for item in os.environ.get(FAULT_ENV, "").split(","):
         what, _, index = item.strip().partition(":")
-        if what in ("kill", "stall") and index.strip().isdigit():
+        if what in ("kill", "stall", "raise") and index.strip().isdigit():
             out[int(index)] = what
     return out
 
@@ -170,6 +171,8 @@ def _worker(conn: Any, number: int, device: str, parent: int) -> None:
                     return
             relay = _Relay(conn, shard.index, report, parent)
             try:
+                if fault == "raise":
+                    raise RuntimeError(f"{FAULT_ENV} raised this in shard {shard.index}")
                 results = run_shard(shard, device, relay)
                 relay.flush()
             except (_ParentGone, KeyboardInterrupt):
