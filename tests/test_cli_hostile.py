@@ -26,6 +26,7 @@ TRAIN_BAD = [
     ("--runs", bad_int),
     ("--batch-runs", bad_int),
     ("--threads", bad_int),
+    ("--workers", bad_int),
     ("--learners", text.filter(lambda t: t.strip(", ") and not set(t.split(",")) <= {"i2s", "xs", "autoencoder"})),
     ("--seed", st.integers(max_value=-1).map(str)),
     ("--config", text.map(lambda t: t + "-missing.toml")),
@@ -36,6 +37,7 @@ EVAL_BAD = [
     ("--tasks", bad_int),
     ("--max-evals", bad_int),
     ("--batch-runs", bad_int),
+    ("--workers", bad_int),
     (
         "--methods",
         text.filter(lambda t: t.strip(", ") and not set(x.strip() for x in t.split(",") if x.strip()) <= set(METHODS)),

@@ -429,3 +429,13 @@ def test_bad_input_is_one_line_naming_the_value_and_what_is_allowed(work: Path, 
     (copy / ".lock").unlink(missing_ok=True)
     one_line_error(stream("--out", str(copy), "--resume", "--wave", "2", cwd=work), "other settings", "wave")
     one_line_error(stream(*base, "--out", str(copy), cwd=work), "is not empty")
+
+
+def test_the_number_of_worker_processes_changes_no_output(work: Path, streamed: Path, trained: Path) -> None:
+    """Each wave's tasks are cut into blocks for the workers and the learner updates after the whole wave,
+    so one worker (this process) and three write what the default (every core) wrote."""
+    for n in ("1", "3"):
+        args = (*STREAM_ARGS, "--learner", "i2s", "--bcs", str(trained), "--config", "stream.toml")
+        r = stream(*args, "--out", f"workers{n}", "--workers", n, cwd=work)
+        assert r.returncode == 0, r.stderr
+        same_outputs(streamed, work / f"workers{n}")

@@ -63,6 +63,7 @@ def _step(main, folder: str, fresh: list[str], args, extend: "tuple[str, int] | 
     argv += [extend[0], str(extend[1])] if extend and resume else []
     argv += ["--quiet"] if args.quiet else []
     argv += ["--threads", str(args.threads)] if args.threads else []
+    argv += ["--workers", str(args.workers)] if getattr(args, "workers", None) else []
     argv += ["--ray", args.ray] if args.ray else []
     code = main(argv)
     if code != 0:
@@ -140,6 +141,9 @@ def build_parser() -> Parser:
     r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see train.py --help")
     r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see train.py --help)")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument(
+        "--workers", type=int, help="worker processes of every step (default: every core; see train.py --help)"
+    )
     r.add_argument("--distances", choices=DISTANCE_MODES, help="exact or fast SPIRIT distances (see train.py --help)")
     r.add_argument(
         "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)"

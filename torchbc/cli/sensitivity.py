@@ -168,6 +168,9 @@ def build_parser() -> Parser:
     r.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
     r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument(
+        "--workers", type=int, help="worker processes of every step (default: every core; see train.py --help)"
+    )
     r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see train.py --help)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     c = sub.add_parser("report", help="tables and paired tests from the finished cells")

@@ -20,9 +20,10 @@ from torchbc.errors import UsageError
 # one train.py / evaluate.py process without its runs: 250-600 MB measured with one thread; the
 # largest measured peaks (README "Memory", torch's default threads, 200-task evaluations) imply ~1.2 GB
 BASE_MB = 1200.0
-# a worker process (--workers N > 1) beyond its runs: forked from the command, it shares the imported
-# code and adds what it loads and allocates itself (measured: see README "Memory")
-WORKER_MB = 500.0
+# a worker process (--workers N > 1) beyond its runs: forked from the command it shares the imported code
+# (measured: 120-190 MB private, runs included); spawned (another OS, or other threads running) it imports
+# everything again, like a command of its own (300-400 MB resident)
+WORKER_MB = 400.0
 # measured slope of peak memory per concurrent run, by kind of domain (the largest of its domains;
 # open domains simulate a 403 x 403 world, forests carry 196,608 SPIRIT features)
 PER_RUN_MB = {(False, False): 5.5, (True, False): 14.0, (False, True): 8.0, (True, True): 23.0}
