@@ -79,7 +79,10 @@ def trained(tmp_path_factory) -> Path:
     kept in terminal.txt). The resume tests below, run with --quiet and so without any progress
     callback, must end with the same files: progress never changes a result."""
     tmp = tmp_path_factory.mktemp("train")
-    r = run_on_terminal("train.py", "--config", str(tiny_config(tmp)), cwd=tmp)
+    # TQDM_MININTERVAL=0 (tqdm's own override): every update drawn, however fast the machine runs the tiny search
+    # (with tqdm's 0.1 s an idle machine drew 4 states, too few to tell per-generation progress from per-shard)
+    env = dict(os.environ, TQDM_MININTERVAL="0")
+    r = run_on_terminal("train.py", "--config", str(tiny_config(tmp)), cwd=tmp, env=env)
     assert r.returncode == 0, r.stderr
     (tmp / "terminal.txt").write_text(r.stderr)
     return tmp / "runs" / "train_simple"
@@ -137,7 +140,8 @@ def test_the_progress_bar_moves_per_generation_and_ends_at_exactly_100_percent(t
     solved = sum(r["solved"] == "1" for r in rows)
     assert "0%|" in states[0] and "/9.00k" in states[0] and "runs 0/6, 0 solved" in states[0]
     assert "100%|" in states[-1] and f"runs 6/6, {solved} solved" in states[-1] and "evals/s" in states[-1]
-    # the whole search is one shard (2 batches of 3 runs): a bar fed per shard would show 0 % and 100 % only
+    # two shards of 3 runs on two workers (one of 6 on one core): a bar fed per shard would show
+    # 0 %, 100 % and at most one state between
     assert len({s.split("%|")[0] for s in states}) >= 5
     summary = [line for line in terminal.splitlines() if line.startswith("source runs (simple): 6 runs searched")]
     assert summary and f"{solved} solved, {total:,} evaluations in " in summary[0]

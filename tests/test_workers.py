@@ -256,6 +256,41 @@ def test_a_killed_command_leaves_no_worker_and_resumes_to_the_same_files(work, o
     same_files(one_train, out, TRAIN_FILES)
 
 
+def test_a_shard_that_finishes_before_an_earlier_one_is_checkpointed_at_once(work, one_train) -> None:
+    """Shard 0 of the training (source runs 0 and 1) stalls while the other worker finishes shards 1-3:
+    each goes into the checkpoint as it finishes, so a kill then loses only shard 0."""
+    import numpy as np
+
+    from torchbc.experiment.tasks import TRAIN as RANGE
+
+    out = work / "train_gap"
+    proc = start(
+        "train.py", *TRAIN, "--config", "ae.toml", "--workers", "2", "--out", out.name, cwd=work, fault="stall:0"
+    )
+    later = set(RANGE.seeds(2, 4))  # shards 1-3: blocks(6, 2, 2) = [0, 1], [2, 3], [4], [5]
+    deadline, held = time.time() + 300, set()
+    while held != later and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+        try:
+            held = {int(s) for s in np.load(out / "checkpoint.npz")["runs"][:, 0]}
+        except (OSError, ValueError, KeyError):
+            continue
+    workers = children(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    assert held == later, held
+    assert all_gone(workers)
+    r = run("train.py", "--out", out.name, "--resume", "--workers", "1", cwd=work)
+    assert r.returncode == 0, r.stderr
+    assert "6 source runs on 'simple'" in r.stderr and "4 already done" in r.stderr, r.stderr
+    same_files(one_train, out, TRAIN_FILES)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(out / "tb" / "collect"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("collect/successes")] == list(range(1, 7))
+
+
 # ----------------------------------------------------------------------------- progress, memory, flags
 
 
@@ -268,10 +303,35 @@ def test_the_progress_bar_adds_up_every_worker(work) -> None:
     total, solved = sum(int(x.split(",")[2]) for x in rows), sum(x.split(",")[1] == "1" for x in rows)
     assert "0%|" in states[0] and "runs 0/6, 0 solved" in states[0], states[0]
     assert "100%|" in states[-1] and f"runs 6/6, {solved} solved" in states[-1], states[-1]
-    assert len({s.split("%|")[0] for s in states}) >= 4  # it moved while the workers searched
     summary = [line for line in r.stderr.splitlines() if line.startswith("source runs (simple): 6 runs searched")]
     assert summary and f"{total:,} evaluations in " in summary[0]
     assert "shards run in 2 worker processes of this machine" in r.stderr
+
+
+def test_workers_report_every_generation_and_the_steps_add_up_to_the_results() -> None:
+    from torchbc.core.run import Step
+    from torchbc.core.search import SearchConfig
+    from torchbc.experiment.pool import PoolExecutor
+    from torchbc.experiment.shards import Shard, shard_step
+
+    cfg = SearchConfig(max_evals=1500)
+    methods = (("fit", "fitness", None), ("xy", "novelty", "xy"))
+    work = [Shard(i, "simple", tuple((m, s) for m in ("fit", "xy") for s in (i, i + 3)), methods, cfg, 0, slots=2)
+            for i in range(3)]  # fmt: skip
+    steps: dict[int, list[Step]] = {}
+    ex = PoolExecutor(2)
+    handles = list(ex.workers)
+    try:
+        got = {s.index: res for s, res in ex.map(work, progress=lambda s, st: steps.setdefault(s.index, []).append(st))}
+    finally:
+        ex.close()
+    assert len(handles) == 2 and not [w for w in handles if w.proc.is_alive()]  # closed: every worker ended
+    local = {s.index: res for s, res in LocalExecutor(__import__("torch").device("cpu")).map(work)}
+    key = lambda res: [(label, r.task_seed, r.solved, r.evaluations, r.best_fitness) for label, r in res]  # noqa: E731
+    for s in work:
+        assert key(got[s.index]) == key(local[s.index])
+        assert sum(steps[s.index], Step()) == shard_step(s, got[s.index])  # exactly
+        assert len(steps[s.index]) >= 15  # one per generation: a run not solved within 1,500 takes 15
 
 
 def test_the_memory_estimate_counts_every_worker(monkeypatch) -> None:

@@ -13,9 +13,9 @@ worker imports torch and torchbc again, ≈ 2 s of a core each); otherwise (othe
 threads running, or another OS) they are spawned. Each worker is started once
 per command and takes shards until it is closed.
 
-Progress: when asked (the bar is drawn), a worker sends what its generations
-did at most every PROGRESS_EVERY_S, and what is left before its shard's
-results, so each shard's steps add up exactly to its results.
+Progress: when asked (the bar is drawn), a worker sends what each generation did
+(`torchbc.core.run.Step`) as it ends, before its shard's results, so the bar
+moves every generation and each shard's steps add up exactly to its results.
 
 Faults: a worker that dies (killed, out of memory, crashed) is a `UsageError`
 naming it, how it ended and the shard it held; the other workers are stopped,
@@ -51,8 +51,6 @@ from torchbc.core.search import RunResult
 from torchbc.errors import UsageError
 from torchbc.experiment.shards import Progress, Shard, run_shard
 
-PROGRESS_EVERY_S = 0.2
-"""A worker sends its progress at most this often."""
 STOP_WAIT_S = 5.0
 FAULT_ENV = "TORCHBC_POOL_FAULT"
 
@@ -110,28 +108,17 @@ def _die_with_parent(parent: int) -> None:
 
 
 class _Relay:
-    """A worker's progress callback for one shard: checks the parent every generation, and sends steps
-    (when asked) at most every PROGRESS_EVERY_S."""
+    """A worker's progress callback for one shard: checks the parent every generation and (when asked)
+    sends it the generation's step (a hundred bytes; a generation takes milliseconds or more)."""
 
     def __init__(self, conn: Any, index: int, report: bool, parent: int) -> None:
         self.conn, self.index, self.report, self.parent = conn, index, report, parent
-        self.pending = Step()
-        self.last = time.monotonic()
 
     def __call__(self, step: Step) -> None:
         if os.getppid() != self.parent:
             raise _ParentGone
         if self.report:
-            self.pending += step
-            now = time.monotonic()
-            if now - self.last >= PROGRESS_EVERY_S:
-                self.last = now
-                self.flush()
-
-    def flush(self) -> None:
-        if self.report and self.pending != Step():
-            _send(self.conn, ("step", self.index, self.pending))
-            self.pending = Step()
+            _send(self.conn, ("step", self.index, step))
 
 
 def _peak_mb() -> float:
@@ -174,7 +161,6 @@ def _worker(conn: Any, number: int, device: str, parent: int) -> None:
                 if fault == "raise":
                     raise RuntimeError(f"{FAULT_ENV} raised this in shard {shard.index}")
                 results = run_shard(shard, device, relay)
-                relay.flush()
             except (_ParentGone, KeyboardInterrupt):
                 raise
             except UsageError as e:

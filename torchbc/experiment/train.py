@@ -76,7 +76,13 @@ def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
 
 
 class Progress:
-    """The source runs finished so far, with their behaviours; saved atomically after each batch."""
+    """The source runs finished so far, with their behaviours; saved atomically after each finished shard.
+
+    rows are kept in task order. Shards may finish out of order (worker processes,
+    Ray), and each is checkpointed when it finishes, so the rows may have gaps
+    (runs of a shard still searching); `prefix` counts the runs up to the first gap
+    (what TensorBoard has logged).
+    """
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
@@ -92,8 +98,26 @@ class Progress:
     def successes(self) -> int:
         return sum(r[1] for r in self.rows)
 
+    def prefix(self) -> int:
+        """How many of the source runs, from the first, are finished without a gap."""
+        seeds = TRAIN.seeds(self.cfg.first_task, self.cfg.runs)
+        n = 0
+        while n < len(self.rows) and n < len(seeds) and self.rows[n][0] == seeds[n]:
+            n += 1
+        return n
+
+    def add(self, results: list) -> None:
+        """A finished shard's runs (RunResults), wherever they fall in task order."""
+        self.rows = sorted(self.rows + [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results])
+        self.parts.append(BehaviourSet.from_runs(self.cfg.source, results))
+
     def behaviours(self) -> BehaviourSet:
-        return BehaviourSet.concat(self.cfg.source, self.parts)
+        """I and S in task order (each solved run's first behaviour, then its success), however its shards came."""
+        d = BehaviourSet.concat(self.cfg.source, self.parts)
+        order = np.argsort(d.task_seed, kind="stable")
+        if np.any(order != np.arange(len(order))):
+            d = BehaviourSet(d.domain, d.states[order], d.actions[order], d.success[order], d.task_seed[order])
+        return d
 
     def save(self, ckpt: Checkpoint) -> None:
         data = self.behaviours()
@@ -128,9 +152,9 @@ class Progress:
 
     def truncated(self, runs: int) -> "Progress":
         """Only the first `runs` source runs (a resume with fewer runs)."""
-        if self.done > runs:
-            keep = {r[0] for r in self.rows[:runs]}
-            self.rows = self.rows[:runs]
+        keep = set(TRAIN.seeds(self.cfg.first_task, runs))
+        if any(r[0] not in keep for r in self.rows):
+            self.rows = [r for r in self.rows if r[0] in keep]
             d = self.behaviours()
             m = np.isin(d.task_seed, list(keep))
             self.parts = [BehaviourSet(self.cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
@@ -141,12 +165,16 @@ class Progress:
         header, z = ckpt.load({"runs": "f", "states": "i", "actions": "i", "success": "b", "task_seed": "i"})
         prog = cls(cfg)
         try:
-            prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"]]
+            prog.rows = sorted((int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"])
             prog.elapsed = float(header.get("elapsed_s", 0.0))
             prog.parts = [BehaviourSet.from_arrays(cfg.source, z)]
         except (UsageError, ValueError, TypeError, IndexError) as e:
             raise ckpt.damaged(type(e).__name__) from None
-        if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
+        if (
+            prog.done != header.get("runs_done")
+            or len({r[0] for r in prog.rows}) != prog.done
+            or prog.behaviours().n_success != prog.successes
+        ):
             raise UsageError(f"checkpoint {ckpt.path!r} is inconsistent; start again in another --out")
         return prog.truncated(cfg.runs)
 
@@ -155,19 +183,22 @@ class Progress:
 
 
 def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progress) -> Progress:
-    """Run the remaining source runs shard by shard, checkpointing and logging each finished prefix of them.
+    """Run the remaining source runs shard by shard, checkpointing each shard as it finishes.
 
-    The runs are cut into shards of at most SHARD_BATCHES batches, as many as the
-    executor runs at once or a multiple of it (`shards.blocks`). Shards may finish
-    out of order (worker processes, Ray); they are taken into the results, the
-    checkpoint and TensorBoard in task order, so the files never depend on it.
+    The runs still to do are cut into shards of at most SHARD_BATCHES batches, as
+    many as the executor runs at once or a multiple of it (`shards.blocks`). Shards
+    may finish out of order (worker processes, Ray): each is checkpointed when it
+    finishes (a kill loses only the shards still searching), its rows kept in task
+    order, and TensorBoard logs the runs in task order as the finished prefix grows,
+    so the files never depend on the order.
     """
     from torch.utils.tensorboard import SummaryWriter
 
     from torchbc.experiment.progress import SearchProgress
     from torchbc.experiment.shards import Shard, blocks
 
-    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)[prog.done :]
+    have = {r[0] for r in prog.rows}
+    seeds = [s for s in TRAIN.seeds(cfg.first_task, cfg.runs) if s not in have]
     shards = [
         Shard(
             i,
@@ -181,8 +212,9 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
         )
         for i, r in enumerate(blocks(len(seeds), SHARD_BATCHES * cfg.batch_runs, executor.parallel))
     ]
-    # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
-    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
+    logged = prog.prefix()
+    # purge_step: on resume, TensorBoard drops any point logged after the checkpoint's prefix
+    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=logged + 1)
     bar = SearchProgress(
         cfg.runs - prog.done,
         cfg.search.max_evals,
@@ -191,33 +223,27 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
         runs_before=prog.done,
         solved_before=prog.successes,
     )
-    finished: dict[int, list] = {}
-    taken = 0  # shards taken into prog, in order
     t_last = time.perf_counter()
     try:
         for shard, results in executor.map(shards, progress=bar.callback):
             bar.shard_done(shard, results)
-            finished[shard.index] = [r for _, r in results]
-            while taken in finished:
-                results = finished.pop(taken)
-                taken += 1
-                before = prog.done
-                prog.rows += [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results]
-                prog.parts.append(BehaviourSet.from_runs(cfg.source, results))
-                now = time.perf_counter()
-                prog.elapsed += now - t_last
-                t_last = now
-                # TensorBoard first, then the checkpoint: a kill between the two leaves logged steps
-                # past the checkpoint, which the resume's purge_step drops; never a checkpointed run unlogged
-                succ = sum(r[1] for r in prog.rows[:before])
-                for i, r in enumerate(results):
-                    succ += r.solved
-                    step = before + i + 1
-                    writer.add_scalar("collect/successes", succ, step)
-                    writer.add_scalar("collect/behaviours", 2 * succ, step)
-                    writer.add_scalar("collect/success_rate", succ / step, step)
-                writer.flush()
-                prog.save(checkpoint(cfg, out))
+            prog.add([r for _, r in results])
+            now = time.perf_counter()
+            prog.elapsed += now - t_last
+            t_last = now
+            # TensorBoard first, then the checkpoint: a kill between the two leaves logged steps
+            # past the checkpoint, which the resume's purge_step drops; never a checkpointed run unlogged
+            # once the prefix reaches it
+            upto = prog.prefix()
+            succ = sum(r[1] for r in prog.rows[:logged])
+            for step in range(logged + 1, upto + 1):
+                succ += prog.rows[step - 1][1]
+                writer.add_scalar("collect/successes", succ, step)
+                writer.add_scalar("collect/behaviours", 2 * succ, step)
+                writer.add_scalar("collect/success_rate", succ / step, step)
+            logged = upto
+            writer.flush()
+            prog.save(checkpoint(cfg, out))
     finally:
         bar.close()
         writer.close()
