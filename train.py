@@ -1,8 +1,7 @@
 """Learn BCs on a source domain: `python train.py --source complex` (see `--help`)."""
 
-import sys
-
+from torchbc.cli.common import script_exit
 from torchbc.cli.train import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    script_exit(main())

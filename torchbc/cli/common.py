@@ -41,6 +41,23 @@ def run_main(body: Callable[[], int], interrupted: str = "interrupted; run again
         return 130
 
 
+def script_exit(code: int) -> None:
+    """End a command-line process with `code`, once its files are written and closed.
+
+    The interpreter's last garbage collections walk every object torch, numba and
+    matplotlib made (0.4-0.6 s here, at the end of every command); frozen
+    (`gc.freeze`), those objects are left to the operating system, which frees the
+    memory anyway. Only for a process that ends now: in-process callers of main()
+    (tests, notebooks) never get here.
+    """
+    import gc
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    gc.freeze()
+    sys.exit(code)
+
+
 def _setting_type(cls: type, key: str) -> Any:
     """The annotation of dotted settings key `key` of dataclass `cls` (KeyError if there is none)."""
     import dataclasses

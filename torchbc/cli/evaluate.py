@@ -10,7 +10,6 @@ finishes an interrupted evaluation with the same results.
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 from torchbc.cli import common
@@ -140,4 +139,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

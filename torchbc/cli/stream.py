@@ -11,8 +11,6 @@ larger --tasks, with the same results as an uninterrupted run.
 
 from __future__ import annotations
 
-import sys
-
 from torchbc.cli import common
 from torchbc.core.distance import require_mode
 from torchbc.experiment import stream
@@ -108,4 +106,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

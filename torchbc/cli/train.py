@@ -10,8 +10,6 @@ interrupted training without losing or repeating a source run.
 
 from __future__ import annotations
 
-import sys
-
 from torchbc.cli import common
 from torchbc.core.distance import require_mode
 from torchbc.experiment import train
@@ -92,4 +90,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

@@ -35,6 +35,7 @@ an exception there.
 
 from __future__ import annotations
 
+import gc
 import os
 import pickle
 import signal
@@ -227,6 +228,8 @@ class PoolExecutor:
         self.peak_mb = 0.0
         self.broken = False
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # no Ctrl-C inside a half-made worker
+        if self.method == "fork":  # the workers' collections skip what they inherit (and leave its pages shared)
+            gc.freeze()
         try:
             for i in range(workers):
                 self.workers.append(_Handle(ctx, i, device))
@@ -234,6 +237,8 @@ class PoolExecutor:
             self.close()
             raise
         finally:
+            if self.method == "fork":
+                gc.unfreeze()  # this process collects as before
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
     @property
