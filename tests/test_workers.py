@@ -32,6 +32,7 @@ EVAL += [*DNN, "--quiet"]
 EVAL_FILES = ("per_task.csv", "curves.csv", "table.md")
 TRAIN = ["--source", "simple", "--runs", "6", "--batch-runs", "1", *DNN, "--quiet"]
 TRAIN_FILES = ("runs.csv", "dataset.npz", "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/autoencoder.safetensors")
+TRAIN_FILES += ("figure4.png", "figure5.png")  # drawn by an idle worker while the learners fit
 AE = "[search]\nmax_evals = 1500\n[learners.autoencoder]\nepochs = 3\nhidden = [8]\ncode_size = 2\n"
 
 
@@ -332,6 +333,35 @@ def test_workers_report_every_generation_and_the_steps_add_up_to_the_results() -
         assert key(got[s.index]) == key(local[s.index])
         assert sum(steps[s.index], Step()) == shard_step(s, got[s.index])  # exactly
         assert len(steps[s.index]) >= 15  # one per generation: a run not solved within 1,500 takes 15
+
+
+def _refuse(what: str) -> None:
+    from torchbc.errors import UsageError
+
+    raise UsageError(f"refused {what}")
+
+
+def test_a_call_aside_runs_on_an_idle_worker_or_here_when_asked() -> None:
+    import torch
+
+    from torchbc.errors import UsageError
+    from torchbc.experiment.pool import PoolExecutor
+    from torchbc.experiment.shards import Later, aside
+
+    ex = PoolExecutor(2)
+    try:
+        a, b = aside(ex, os.getpid), aside(ex, os.getpid)  # both workers busy with one each
+        c = aside(ex, os.getpid)  # none idle: here, when asked
+        assert isinstance(c, Later)
+        pids = {a.result(), b.result()}
+        assert pids == {w.proc.pid for w in ex.workers} and c.result() == os.getpid()
+        with pytest.raises(UsageError, match="^refused this$"):  # a UsageError keeps its message
+            aside(ex, _refuse, "this").result()
+    finally:
+        ex.close()
+    later = aside(LocalExecutor(torch.device("cpu")), _refuse, "later")
+    with pytest.raises(UsageError, match="refused later"):  # one process: called when its result is asked for
+        later.result()
 
 
 def test_the_memory_estimate_counts_every_worker(monkeypatch) -> None:

@@ -338,19 +338,31 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         "CPU: 1.2-1.4x faster novelty searches; roundings apart from exact off MKL's AVX path; needs the kernels "
         "on the CPU; design 6.4)",
     )
-    add_threads_flag(p)
+    add_threads_flag(p, workers=ray)
     p.add_argument(
         "--quiet", action="store_true", help="no progress bars or progress lines (bars are drawn only on a terminal)"
     )
 
 
-def add_threads_flag(p: argparse.ArgumentParser) -> None:
+def add_threads_flag(p: argparse.ArgumentParser, workers: bool = False) -> None:
+    """--threads: torch's threads in the command's own process. workers: the command searches on worker
+    processes (one thread each), so its own process fits learners and, with --workers 1, searches; then the
+    default is one thread, whose sums give the same bits on any machine."""
+    if workers:
+        p.add_argument(
+            "--threads",
+            type=int,
+            default=1,
+            help="CPU threads for torch in this process: the learners' fit and, with --workers 1, the search "
+            "(default 1; each worker process searches with one). The results do not depend on it for the "
+            "search; a second thread added ~1.07x to a search here, against ~2x for a second worker",
+        )
+        return
     p.add_argument(
         "--threads",
         type=int,
-        help="CPU threads for torch in this process: the search with --workers 1, and the learners' fit "
-        "(default: torch's choice, all cores; each worker process searches with one). With several jobs on one "
-        "machine use 1 per job: oversubscribed threads made searches ~5x slower here",
+        help="CPU threads for torch (default: torch's choice, all cores). With several jobs on one machine "
+        "use 1 per job: oversubscribed threads made searches ~5x slower here",
     )
 
 

@@ -128,6 +128,20 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
+def _call(conn: Any, fn: Any, args: tuple) -> None:
+    """A worker's side of `PoolExecutor.call`: fn(*args), its value or its error sent back."""
+    try:
+        value = fn(*args)
+    except UsageError as e:
+        _send(conn, ("usage", str(e)))
+        return
+    except Exception as e:
+        traceback.print_exc()
+        _send(conn, ("error", -1, f"{type(e).__name__}: {e}".splitlines()[0]))
+        return
+    _send(conn, ("returned", value))
+
+
 def _worker(conn: Any, number: int, device: str, parent: int) -> None:
     """A worker process: take shards from `conn` and send back their progress and results, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the workers
@@ -149,6 +163,9 @@ def _worker(conn: Any, number: int, device: str, parent: int) -> None:
                 return
             if msg[0] == "stop":
                 return
+            if msg[0] == "call":
+                _call(conn, *msg[1:])
+                continue
             _, shard, report = msg
             fault = faults.get(shard.index)
             if fault == "kill":
@@ -193,6 +210,7 @@ class _Handle:
         theirs.close()
         self.conn = ours
         self.shard: Shard | None = None
+        self.call: str | None = None  # the function it is running for `PoolExecutor.call`, if any
 
     def how_it_ended(self) -> str:
         self.proc.join(timeout=1.0)
@@ -252,6 +270,7 @@ class PoolExecutor:
 
     def _fail(self, w: _Handle, what: str) -> UsageError:
         held = f" while running {w.shard.describe()}" if w.shard is not None else ""
+        held = f" while running {w.call}()" if w.call is not None else held
         return UsageError(
             f"{w.name()} {what}{held}; the other workers were stopped and the checkpoint holds every shard "
             "finished before: run again with --resume"
@@ -274,7 +293,7 @@ class PoolExecutor:
         report = progress is not None
         try:
             for w in self.workers:
-                if todo:
+                if todo and w.call is None:
                     self._give(w, todo.popleft(), report)
             while any(w.shard is not None for w in self.workers):
                 busy = [w for w in self.workers if w.shard is not None]
@@ -306,9 +325,25 @@ class PoolExecutor:
             self._stop(force=True)
             raise
 
+    def call(self, fn: Any, *args: Any) -> Any:
+        """fn(*args) (a module-level function, its arguments picklable) on an idle worker while this process
+        goes on; `.result()` of what it returns waits for the value (or raises the worker's error). With no
+        idle worker it runs here, when its result is asked for (`shards.Later`)."""
+        from torchbc.experiment.shards import Later
+
+        w = next((w for w in self.workers if w.shard is None and w.call is None and w.proc.is_alive()), None)
+        if self.broken or w is None:
+            return Later(fn, args)
+        w.call = getattr(fn, "__name__", "a function")
+        try:
+            _send(w.conn, ("call", fn, args))
+        except OSError:
+            raise self._fail(w, w.how_it_ended()) from None
+        return _Pending(self, w)
+
     def _stop(self, force: bool) -> None:
         for w in self.workers:
-            if w.proc.is_alive() and not force and w.shard is None:
+            if w.proc.is_alive() and not force and w.shard is None and w.call is None:
                 try:
                     _send(w.conn, ("stop",))
                 except OSError:
@@ -332,3 +367,29 @@ class PoolExecutor:
         """Stop every worker (those still busy at once) and wait for them to end."""
         self._stop(force=False)
         self.workers = []
+
+
+class _Pending:
+    """The value of a `PoolExecutor.call` still being computed by worker `w`."""
+
+    def __init__(self, pool: PoolExecutor, w: _Handle) -> None:
+        self.pool, self.w = pool, w
+
+    def result(self) -> Any:
+        w = self.w
+        try:
+            connection.wait([w.conn, w.proc.sentinel])
+            try:
+                msg = _recv(w.conn)
+            except (EOFError, OSError):
+                raise self.pool._fail(w, w.how_it_ended()) from None
+            if msg[0] == "usage":
+                raise UsageError(msg[1])
+            if msg[0] == "error":
+                raise self.pool._fail(w, f"failed: {msg[2]}")
+            w.call = None
+            return msg[1]
+        except BaseException:
+            self.pool.broken = True
+            self.pool._stop(force=True)
+            raise

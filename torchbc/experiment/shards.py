@@ -150,6 +150,24 @@ class LocalExecutor:
         pass
 
 
+class Later:
+    """fn(*args), called in this process when its result is asked for: what `aside` gives an executor without
+    idle worker processes, so that the work happens where and when it did before."""
+
+    def __init__(self, fn: Callable[..., Any], args: tuple) -> None:
+        self.fn, self.args = fn, args
+
+    def result(self) -> Any:
+        return self.fn(*self.args)
+
+
+def aside(executor: Any, fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args) on an idle worker process while this process goes on (`PoolExecutor.call`), else here
+    when `.result()` is asked for. fn and its arguments must pickle (a module-level function)."""
+    call = getattr(executor, "call", None)
+    return call(fn, *args) if call is not None else Later(fn, args)
+
+
 def cores() -> int:
     """The CPU cores this process may run on (its affinity: `taskset -c 0` gives 1)."""
     try:

@@ -283,7 +283,7 @@ def fit_learners(
     return facts
 
 
-def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
+def make_figures(source: str, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1).
 
     Returns their statistics; `images`, if given, receives the figures by name (for TensorBoard).
@@ -293,7 +293,7 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
     from torchbc.learners import I2S, XS
     from torchbc.maze.render import save_figure
 
-    n_sensors = get_domain(cfg.source).n_sensors
+    n_sensors = get_domain(source).n_sensors
     curves, stats = {}, {}
     for lam in (1.0, 8.0):
         for cls, name in ((I2S, "i2s"), (XS, "xs")):
@@ -314,7 +314,7 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
         raise UsageError("every I2S weight is zero (initial and successful behaviours are identical); nothing to learn")
     figs = {
         "figure4": figure4(curves, top=500),
-        "figure5": figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {cfg.source}"),
+        "figure5": figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {source}"),
     }
     for name, fig in figs.items():
         write_atomic(os.path.join(out, f"{name}.png"), lambda f, fig=fig: save_figure(fig, f, "png"), binary=True)
@@ -322,6 +322,16 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
         images.update(figs)
     greedy = {k: against_greedy_stats(curves[k], n_sensors) for k in ("i2s λ=1", "i2s λ=8") if k in curves}
     return {"figure4": stats, "figure5_against_greedy": greedy}
+
+
+def draw_figures(source: str, x: Any, y: np.ndarray, out: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """`make_figures`, returning its statistics and the figures' RGB pixels (for TensorBoard): all of it pickles,
+    so an idle worker process can draw them while this process fits the learners."""
+    from torchbc.experiment.tblog import figure_array
+
+    images: dict = {}
+    stats = make_figures(source, x, y, out, images)
+    return stats, {name: figure_array(fig) for name, fig in images.items()}
 
 
 def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
@@ -333,20 +343,21 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out: str) -> None:
-    """tb/summary: Figures 4 and 5 as images, and the settings with the headline results as hparams.
+    """tb/summary: Figures 4 and 5 as images (`images`: name → RGB pixels), and the settings with the headline
+    results as hparams.
 
     Written whole at the end (a resumed training rewrites it), like the figures.
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchbc.experiment.tblog import add_figure, add_hparams
+    from torchbc.experiment.tblog import add_hparams
 
     tb = os.path.join(out, "tb", "summary")
     shutil.rmtree(tb, ignore_errors=True)
     writer = SummaryWriter(tb)
     try:
-        for name, fig in images.items():
-            add_figure(writer, f"figures/{name}", fig)
+        for name, rgb in images.items():
+            writer.add_image(f"figures/{name}", rgb, 0, dataformats="HWC")  # as tblog.add_figure
         metrics = {
             "result/success_rate": summary["success_rate"],
             "result/successful_runs": summary["successful_runs"],
@@ -361,9 +372,12 @@ def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out
         writer.close()
 
 
-def write_results(
-    cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool, ran_on: str = "this process"
-) -> dict:
+def write_results(cfg: TrainConfig, prog: Progress, out: str, executor: Any, quiet: bool) -> dict:
+    """Fit the learners and draw Figures 4 and 5 (side by side when a worker process is idle), then write
+    every output, summary.json last."""
+    from torchbc.experiment.shards import aside
+
+    device, ran_on = executor.local_device, executor.description
     data = prog.behaviours()
     if data.n_success == 0:
         raise UsageError(
@@ -372,9 +386,9 @@ def write_results(
         )
     t0 = time.perf_counter()
     x, y = data.spirit(), data.success.astype(np.int64)
+    figures = aside(executor, draw_figures, cfg.source, x, y, out)  # on an idle worker, or here after the fit
     learners = fit_learners(cfg, data, x, y, out, device, quiet)
-    images: dict = {}
-    figs = make_figures(cfg, x, y, out, images)
+    figs, images = figures.result()
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))
     write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER, [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
@@ -429,7 +443,6 @@ def write_results(
 
 def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False, quiet: bool = False) -> int:
     """The whole of train.py once its settings are resolved: search, learn, write (or continue with `resume`)."""
-    device = executor.local_device
     prepare_out(out, resume, CONFIG)
     ckpt = checkpoint(cfg, out)
     if resume and ckpt.exists():
@@ -459,7 +472,7 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
         )
     log(executor, quiet)
     prog = collect(cfg, out, executor, quiet, prog)
-    s = write_results(cfg, prog, out, device, quiet, executor.description)
+    s = write_results(cfg, prog, out, executor, quiet)
     print(
         f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
         f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}"
