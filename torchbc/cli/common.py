@@ -40,6 +40,23 @@ def run_main(body: Callable[[], int], interrupted: str = "interrupted; run again
         return 130
 
 
+def script_exit(code: int) -> None:
+    """End a command-line process with `code`, once its files are written and closed.
+
+    The interpreter's last garbage collections walk every object torch, numba and
+    matplotlib made (0.4-0.6 s here, at the end of every command); frozen
+    (`gc.freeze`), those objects are left to the operating system, which frees the
+    memory anyway. Only for a process that ends now: in-process callers of main()
+    (tests, notebooks) never get here.
+    """
+    import gc
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    gc.freeze()
+    sys.exit(code)
+
+
 def _setting_type(cls: type, key: str) -> Any:
     """The annotation of dotted settings key `key` of dataclass `cls` (KeyError if there is none)."""
     import dataclasses
@@ -168,6 +185,17 @@ def _lock(path: str) -> None:
     _held[key] = f
 
 
+def release_inherited_locks() -> None:
+    """In a worker forked from a command: close its copies of the command's folder locks, so that the
+    locks end with the command (the command's own copies keep them held while it runs)."""
+    for f in _held.values():
+        try:
+            f.close()
+        except OSError:
+            pass
+    _held.clear()
+
+
 def versions() -> dict:
     """The versions a result was made with (summary.json's "versions"). scikit-learn's is read from its
     installed metadata: importing it only for its version would cost a run that never fits a learner ≈ 1 s."""
@@ -223,15 +251,20 @@ def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[s
     return load_config(cls, args.config, overrides)
 
 
-def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any], int]) -> int:
-    """`body(executor)` with the executor that `settings` (RaySettings) and `device` name, closed afterwards.
+def run_with_executor(
+    settings: Any, device: str, need: Any, body: Callable[[Any], int], workers: "int | None" = None
+) -> int:
+    """`body(executor)` with the executor that `settings` (RaySettings), `device` and `workers` (--workers)
+    name, closed afterwards (its worker processes stopped, also after an error or Ctrl-C).
 
     The executor is made before anything is written, so a bad device, an unusable
     cluster or a memory estimate that cannot fit stops the command with nothing done.
     """
-    from torchbc.experiment.distributed import make_executor
+    from torchbc.experiment.shards import make_executor
 
-    executor = make_executor(settings, device, need)
+    if workers is not None and (isinstance(workers, bool) or not 1 <= workers <= 4096):
+        raise UsageError(f"--workers {workers} is out of range; allowed: 1 to 4096")
+    executor = make_executor(settings, device, need, workers)
     try:
         return body(executor)
     finally:
@@ -239,11 +272,11 @@ def run_with_executor(settings: Any, device: str, need: Any, body: Callable[[Any
 
 
 def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ray: bool = True) -> None:
-    """The flags every run command has: --out, --config, --device, --resume, --ray, --threads, --quiet.
+    """The flags every run command has: --out, --config, --device, --resume, --ray, --workers, --threads, --quiet.
 
     out: how the command picks --out when none is given (for --help; the command fills it in:
     `args.out` is None then); what: what --resume continues ("training", "evaluation");
-    ray: whether the command can run on Ray (--ray).
+    ray: whether the command runs shards (--ray, --workers).
     """
     p.add_argument("--out", default=None, help=f"output folder; must be new or empty unless --resume (default {out})")
     p.add_argument("--config", help="a TOML settings file (e.g. configs/paper.toml); flags override it")
@@ -255,6 +288,15 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
     )
     if ray:
         add_ray_flag(p, cls)
+        p.add_argument(
+            "--workers",
+            type=int,
+            metavar="N",
+            help="worker processes that search the shards, one thread each (default: every core this process may "
+            "run on, e.g. 1 under taskset -c 0; fewer if the memory estimate fits fewer). 1 searches in this "
+            "process. The results are the same for any N; for several commands side by side on one machine give "
+            "each its share of the cores",
+        )
     add_setting(
         p,
         "--goal-frame",
@@ -292,18 +334,31 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
         "lineages of the paper's DNN do); --no-hidden-bias: torchbc 0.2's DNN, where a hidden neuron got a bias only "
         "if an add-connection picked it. The 0.2 DNN: --init-weight 5 --mutation-order weights_first --no-hidden-bias",
     )
-    add_threads_flag(p)
+    add_threads_flag(p, workers=ray)
     p.add_argument(
         "--quiet", action="store_true", help="no progress bars or progress lines (bars are drawn only on a terminal)"
     )
 
 
-def add_threads_flag(p: argparse.ArgumentParser) -> None:
+def add_threads_flag(p: argparse.ArgumentParser, workers: bool = False) -> None:
+    """--threads: torch's threads in the command's own process. workers: the command searches on worker
+    processes (one thread each), so its own process fits learners and, with --workers 1, searches; then the
+    default is one thread, whose sums give the same bits on any machine."""
+    if workers:
+        p.add_argument(
+            "--threads",
+            type=int,
+            default=1,
+            help="CPU threads for torch in this process: the learners' fit and, with --workers 1, the search "
+            "(default 1; each worker process searches with one). The results do not depend on it for the "
+            "search; a second thread added ~1.07x to a search here, against ~2x for a second worker",
+        )
+        return
     p.add_argument(
         "--threads",
         type=int,
-        help="CPU threads for torch (default: torch's choice, all cores). With "
-        "several jobs on one machine use 1 per job: oversubscribed threads made searches ~5x slower here",
+        help="CPU threads for torch (default: torch's choice, all cores). With several jobs on one machine "
+        "use 1 per job: oversubscribed threads made searches ~5x slower here",
     )
 
 

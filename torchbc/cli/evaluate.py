@@ -10,7 +10,6 @@ finishes an interrupted evaluation with the same results.
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 from torchbc.cli import common
@@ -129,6 +128,7 @@ def _main(argv: "list[str] | None") -> int:
         lambda executor: evaluate.run_evaluation(
             cfg, plans, args.out, executor, resume=args.resume, quiet=args.quiet, notice=notice
         ),
+        workers=args.workers,
     )
 
 
@@ -137,4 +137,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

@@ -11,8 +11,6 @@ larger --tasks, with the same results as an uninterrupted run.
 
 from __future__ import annotations
 
-import sys
-
 from torchbc.cli import common
 from torchbc.experiment import stream
 from torchbc.experiment.resources import estimate
@@ -97,6 +95,7 @@ def _main(argv: "list[str] | None") -> int:
         args.device,
         need,
         lambda executor: stream.run_stream(cfg, args.out, executor, start, resume=args.resume, quiet=args.quiet),
+        workers=args.workers,
     )
 
 
@@ -105,4 +104,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

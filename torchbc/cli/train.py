@@ -10,8 +10,6 @@ interrupted training without losing or repeating a source run.
 
 from __future__ import annotations
 
-import sys
-
 from torchbc.cli import common
 from torchbc.experiment import train
 from torchbc.experiment.resources import estimate
@@ -81,6 +79,7 @@ def _main(argv: "list[str] | None") -> int:
         args.device,
         need,
         lambda executor: train.run_training(cfg, args.out, executor, resume=args.resume, quiet=args.quiet),
+        workers=args.workers,
     )
 
 
@@ -89,4 +88,6 @@ def main(argv: "list[str] | None" = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from torchbc.cli.common import script_exit
+
+    script_exit(main())

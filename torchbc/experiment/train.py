@@ -26,8 +26,8 @@ from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
-from torchbc.experiment.distributed import log
 from torchbc.experiment.settings import TrainConfig
+from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TRAIN
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
 from torchbc.learners.dataset import BehaviourSet
@@ -40,8 +40,8 @@ SUMMARY_FORMAT = "torchbc.train"
 
 
 SHARD_BATCHES = 2
-"""A shard (and a checkpoint) holds this many batches of source runs; its batch of `batch_runs` stays
-full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
+"""A shard (and a checkpoint) holds at most this many batches of source runs; its batch of `batch_runs`
+stays full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
 
 # Settings a resume may change. batch_runs only schedules the work (runs are
 # batch-independent). runs may grow or shrink: source run i always uses training
@@ -76,7 +76,13 @@ def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
 
 
 class Progress:
-    """The source runs finished so far, with their behaviours; saved atomically after each batch."""
+    """The source runs finished so far, with their behaviours; saved atomically after each finished shard.
+
+    rows are kept in task order. Shards may finish out of order (worker processes,
+    Ray), and each is checkpointed when it finishes, so the rows may have gaps
+    (runs of a shard still searching); `prefix` counts the runs up to the first gap
+    (what TensorBoard has logged).
+    """
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
@@ -92,8 +98,26 @@ class Progress:
     def successes(self) -> int:
         return sum(r[1] for r in self.rows)
 
+    def prefix(self) -> int:
+        """How many of the source runs, from the first, are finished without a gap."""
+        seeds = TRAIN.seeds(self.cfg.first_task, self.cfg.runs)
+        n = 0
+        while n < len(self.rows) and n < len(seeds) and self.rows[n][0] == seeds[n]:
+            n += 1
+        return n
+
+    def add(self, results: list) -> None:
+        """A finished shard's runs (RunResults), wherever they fall in task order."""
+        self.rows = sorted(self.rows + [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results])
+        self.parts.append(BehaviourSet.from_runs(self.cfg.source, results))
+
     def behaviours(self) -> BehaviourSet:
-        return BehaviourSet.concat(self.cfg.source, self.parts)
+        """I and S in task order (each solved run's first behaviour, then its success), however its shards came."""
+        d = BehaviourSet.concat(self.cfg.source, self.parts)
+        order = np.argsort(d.task_seed, kind="stable")
+        if np.any(order != np.arange(len(order))):
+            d = BehaviourSet(d.domain, d.states[order], d.actions[order], d.success[order], d.task_seed[order])
+        return d
 
     def save(self, ckpt: Checkpoint) -> None:
         data = self.behaviours()
@@ -128,9 +152,9 @@ class Progress:
 
     def truncated(self, runs: int) -> "Progress":
         """Only the first `runs` source runs (a resume with fewer runs)."""
-        if self.done > runs:
-            keep = {r[0] for r in self.rows[:runs]}
-            self.rows = self.rows[:runs]
+        keep = set(TRAIN.seeds(self.cfg.first_task, runs))
+        if any(r[0] not in keep for r in self.rows):
+            self.rows = [r for r in self.rows if r[0] in keep]
             d = self.behaviours()
             m = np.isin(d.task_seed, list(keep))
             self.parts = [BehaviourSet(self.cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
@@ -141,12 +165,16 @@ class Progress:
         header, z = ckpt.load({"runs": "f", "states": "i", "actions": "i", "success": "b", "task_seed": "i"})
         prog = cls(cfg)
         try:
-            prog.rows = [(int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"]]
+            prog.rows = sorted((int(r[0]), bool(r[1]), int(r[2]), float(r[3])) for r in z["runs"])
             prog.elapsed = float(header.get("elapsed_s", 0.0))
             prog.parts = [BehaviourSet.from_arrays(cfg.source, z)]
         except (UsageError, ValueError, TypeError, IndexError) as e:
             raise ckpt.damaged(type(e).__name__) from None
-        if prog.done != header.get("runs_done") or prog.behaviours().n_success != prog.successes:
+        if (
+            prog.done != header.get("runs_done")
+            or len({r[0] for r in prog.rows}) != prog.done
+            or prog.behaviours().n_success != prog.successes
+        ):
             raise UsageError(f"checkpoint {ckpt.path!r} is inconsistent; start again in another --out")
         return prog.truncated(cfg.runs)
 
@@ -155,33 +183,38 @@ class Progress:
 
 
 def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progress) -> Progress:
-    """Run the remaining source runs shard by shard, checkpointing and logging each finished prefix of them.
+    """Run the remaining source runs shard by shard, checkpointing each shard as it finishes.
 
-    Shards may finish out of order (on Ray); they are taken into the results, the
-    checkpoint and TensorBoard in task order, so the files never depend on it.
+    The runs still to do are cut into shards of at most SHARD_BATCHES batches, as
+    many as the executor runs at once or a multiple of it (`shards.blocks`). Shards
+    may finish out of order (worker processes, Ray): each is checkpointed when it
+    finishes (a kill loses only the shards still searching), its rows kept in task
+    order, and TensorBoard logs the runs in task order as the finished prefix grows,
+    so the files never depend on the order.
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchbc.experiment.distributed import Shard
     from torchbc.experiment.progress import SearchProgress
+    from torchbc.experiment.shards import Shard, blocks
 
-    seeds = TRAIN.seeds(cfg.first_task, cfg.runs)
-    per = SHARD_BATCHES * cfg.batch_runs
+    have = {r[0] for r in prog.rows}
+    seeds = [s for s in TRAIN.seeds(cfg.first_task, cfg.runs) if s not in have]
     shards = [
         Shard(
             i,
             cfg.domain(cfg.source),
-            tuple(("novelty", s) for s in seeds[lo : lo + per]),
+            tuple(("novelty", s) for s in seeds[r.start : r.stop]),
             (("novelty", "novelty", "spirit"),),
             cfg.search,
             cfg.seed,
             cfg.dnn,
             slots=cfg.batch_runs,
         )
-        for i, lo in enumerate(range(prog.done, cfg.runs, per))
+        for i, r in enumerate(blocks(len(seeds), SHARD_BATCHES * cfg.batch_runs, executor.parallel))
     ]
-    # purge_step: on resume, TensorBoard drops any point logged after the checkpoint
-    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=prog.done + 1)
+    logged = prog.prefix()
+    # purge_step: on resume, TensorBoard drops any point logged after the checkpoint's prefix
+    writer = SummaryWriter(os.path.join(out, "tb", "collect"), purge_step=logged + 1)
     bar = SearchProgress(
         cfg.runs - prog.done,
         cfg.search.max_evals,
@@ -190,33 +223,27 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
         runs_before=prog.done,
         solved_before=prog.successes,
     )
-    finished: dict[int, list] = {}
-    taken = 0  # shards taken into prog, in order
     t_last = time.perf_counter()
     try:
         for shard, results in executor.map(shards, progress=bar.callback):
             bar.shard_done(shard, results)
-            finished[shard.index] = [r for _, r in results]
-            while taken in finished:
-                results = finished.pop(taken)
-                taken += 1
-                before = prog.done
-                prog.rows += [(r.task_seed, r.solved, r.evaluations, r.best_fitness) for r in results]
-                prog.parts.append(BehaviourSet.from_runs(cfg.source, results))
-                now = time.perf_counter()
-                prog.elapsed += now - t_last
-                t_last = now
-                # TensorBoard first, then the checkpoint: a kill between the two leaves logged steps
-                # past the checkpoint, which the resume's purge_step drops; never a checkpointed run unlogged
-                succ = sum(r[1] for r in prog.rows[:before])
-                for i, r in enumerate(results):
-                    succ += r.solved
-                    step = before + i + 1
-                    writer.add_scalar("collect/successes", succ, step)
-                    writer.add_scalar("collect/behaviours", 2 * succ, step)
-                    writer.add_scalar("collect/success_rate", succ / step, step)
-                writer.flush()
-                prog.save(checkpoint(cfg, out))
+            prog.add([r for _, r in results])
+            now = time.perf_counter()
+            prog.elapsed += now - t_last
+            t_last = now
+            # TensorBoard first, then the checkpoint: a kill between the two leaves logged steps
+            # past the checkpoint, which the resume's purge_step drops; never a checkpointed run unlogged
+            # once the prefix reaches it
+            upto = prog.prefix()
+            succ = sum(r[1] for r in prog.rows[:logged])
+            for step in range(logged + 1, upto + 1):
+                succ += prog.rows[step - 1][1]
+                writer.add_scalar("collect/successes", succ, step)
+                writer.add_scalar("collect/behaviours", 2 * succ, step)
+                writer.add_scalar("collect/success_rate", succ / step, step)
+            logged = upto
+            writer.flush()
+            prog.save(checkpoint(cfg, out))
     finally:
         bar.close()
         writer.close()
@@ -256,7 +283,7 @@ def fit_learners(
     return facts
 
 
-def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
+def make_figures(source: str, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1).
 
     Returns their statistics; `images`, if given, receives the figures by name (for TensorBoard).
@@ -266,7 +293,7 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
     from torchbc.learners import I2S, XS
     from torchbc.maze.render import save_figure
 
-    n_sensors = get_domain(cfg.source).n_sensors
+    n_sensors = get_domain(source).n_sensors
     curves, stats = {}, {}
     for lam in (1.0, 8.0):
         for cls, name in ((I2S, "i2s"), (XS, "xs")):
@@ -287,7 +314,7 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
         raise UsageError("every I2S weight is zero (initial and successful behaviours are identical); nothing to learn")
     figs = {
         "figure4": figure4(curves, top=500),
-        "figure5": figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {cfg.source}"),
+        "figure5": figure5(curves["i2s λ=1"], n_sensors, n=10, title=f"I2S (λ = 1) features learned on {source}"),
     }
     for name, fig in figs.items():
         write_atomic(os.path.join(out, f"{name}.png"), lambda f, fig=fig: save_figure(fig, f, "png"), binary=True)
@@ -295,6 +322,16 @@ def make_figures(cfg: TrainConfig, x: Any, y: np.ndarray, out: str, images: "dic
         images.update(figs)
     greedy = {k: against_greedy_stats(curves[k], n_sensors) for k in ("i2s λ=1", "i2s λ=8") if k in curves}
     return {"figure4": stats, "figure5_against_greedy": greedy}
+
+
+def draw_figures(source: str, x: Any, y: np.ndarray, out: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """`make_figures`, returning its statistics and the figures' RGB pixels (for TensorBoard): all of it pickles,
+    so an idle worker process can draw them while this process fits the learners."""
+    from torchbc.experiment.tblog import figure_array
+
+    images: dict = {}
+    stats = make_figures(source, x, y, out, images)
+    return stats, {name: figure_array(fig) for name, fig in images.items()}
 
 
 def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
@@ -306,20 +343,21 @@ def _mean_se(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out: str) -> None:
-    """tb/summary: Figures 4 and 5 as images, and the settings with the headline results as hparams.
+    """tb/summary: Figures 4 and 5 as images (`images`: name → RGB pixels), and the settings with the headline
+    results as hparams.
 
     Written whole at the end (a resumed training rewrites it), like the figures.
     """
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchbc.experiment.tblog import add_figure, add_hparams
+    from torchbc.experiment.tblog import add_hparams
 
     tb = os.path.join(out, "tb", "summary")
     shutil.rmtree(tb, ignore_errors=True)
     writer = SummaryWriter(tb)
     try:
-        for name, fig in images.items():
-            add_figure(writer, f"figures/{name}", fig)
+        for name, rgb in images.items():
+            writer.add_image(f"figures/{name}", rgb, 0, dataformats="HWC")  # as tblog.add_figure
         metrics = {
             "result/success_rate": summary["success_rate"],
             "result/successful_runs": summary["successful_runs"],
@@ -334,9 +372,12 @@ def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out
         writer.close()
 
 
-def write_results(
-    cfg: TrainConfig, prog: Progress, out: str, device: Any, quiet: bool, ran_on: str = "this process"
-) -> dict:
+def write_results(cfg: TrainConfig, prog: Progress, out: str, executor: Any, quiet: bool) -> dict:
+    """Fit the learners and draw Figures 4 and 5 (side by side when a worker process is idle), then write
+    every output, summary.json last."""
+    from torchbc.experiment.shards import aside
+
+    device, ran_on = executor.local_device, executor.description
     data = prog.behaviours()
     if data.n_success == 0:
         raise UsageError(
@@ -345,9 +386,9 @@ def write_results(
         )
     t0 = time.perf_counter()
     x, y = data.spirit(), data.success.astype(np.int64)
+    figures = aside(executor, draw_figures, cfg.source, x, y, out)  # on an idle worker, or here after the fit
     learners = fit_learners(cfg, data, x, y, out, device, quiet)
-    images: dict = {}
-    figs = make_figures(cfg, x, y, out, images)
+    figs, images = figures.result()
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))
     write_csv(os.path.join(out, "runs.csv"), RUNS_HEADER, [(t, int(s), e, repr(float(b))) for t, s, e, b in prog.rows])
@@ -402,7 +443,6 @@ def write_results(
 
 def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False, quiet: bool = False) -> int:
     """The whole of train.py once its settings are resolved: search, learn, write (or continue with `resume`)."""
-    device = executor.local_device
     prepare_out(out, resume, CONFIG)
     ckpt = checkpoint(cfg, out)
     if resume and ckpt.exists():
@@ -432,7 +472,7 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
         )
     log(executor, quiet)
     prog = collect(cfg, out, executor, quiet, prog)
-    s = write_results(cfg, prog, out, device, quiet, executor.description)
+    s = write_results(cfg, prog, out, executor, quiet)
     print(
         f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
         f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}"
