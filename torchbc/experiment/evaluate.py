@@ -331,7 +331,7 @@ def run_all(
     (target, method, task), so the order never shows in the files.
     """
     from torchbc.experiment.progress import SearchProgress
-    from torchbc.experiment.shards import Shard, blocks
+    from torchbc.experiment.shards import Shard, blocks, tasks_per_shard
 
     seeds = list(TEST.seeds(cfg.first_test, cfg.tasks))
     bcs: dict[tuple[str, str], tuple[str, Any]] = {}
@@ -341,7 +341,7 @@ def run_all(
             if (target, m.label) not in bcs:
                 bcs[(target, m.label)] = m.search()
         left = [s for s in seeds if any((target, m.label, s) not in res.rows for m in methods)]
-        for r in blocks(len(left), cfg.batch_runs, executor.parallel):
+        for r in blocks(len(left), tasks_per_shard(cfg.domain(target), cfg.batch_runs), executor.parallel):
             block = left[r.start : r.stop]
             jobs = tuple((m.label, s) for m in methods for s in block if (target, m.label, s) not in res.rows)
             if jobs:

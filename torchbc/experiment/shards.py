@@ -105,6 +105,22 @@ def shard_step(shard: Shard, results: Sequence[tuple[Any, RunResult]]) -> Step:
     return Step.of_results([r for _, r in results], shard.config.max_evals)
 
 
+WORLD_BYTES = 192 << 20  # the most a shard's World tables may take (design §8.7)
+
+
+def tasks_per_shard(domain: str, most: int) -> int:
+    """`most`, or fewer where the domain's World tables (§3.1: 16 bytes a pose, over the extent an
+    episode can reach) for that many tasks would exceed WORLD_BYTES: an open maze's extent is 403 × 403
+    cells, 10.4 MB a task, and a shard's World of 64 of them (665 MB) made a 128-task
+    `complex_open_forest` evaluation slower on one core than four shards of 16 (27.9 vs 21.4 s) and kept
+    two workers at 1.08× (1.79× with 16)."""
+    from torchbc.maze import get_domain
+
+    xmin, ymin, xmax, ymax = get_domain(domain).task(0).extent
+    per_task = (xmax - xmin + 1) * (ymax - ymin + 1) * 4 * 16
+    return max(1, min(most, WORLD_BYTES // per_task))
+
+
 def blocks(n: int, most: int, parallel: int = 1) -> list[range]:
     """0 .. n − 1 cut into consecutive ranges of at most `most` items, their sizes as equal as can be and
     their number a multiple of `parallel` (when there are that many items).
