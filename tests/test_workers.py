@@ -30,7 +30,8 @@ DNN = ["--init-weight", "1", "--mutation-order", "structure_first"]
 EVAL = ["--target", "simple", "--methods", "fitness,ns_xy", "--tasks", "6", "--max-evals", "1500", "--batch-runs", "2"]
 EVAL += [*DNN, "--quiet"]
 EVAL_FILES = ("per_task.csv", "curves.csv", "table.md")
-TRAIN = ["--source", "simple", "--runs", "6", "--batch-runs", "1", *DNN, "--quiet"]
+# from training task 6: three of the six tiny source runs solve within 1,500 evaluations (tasks 0-5 none)
+TRAIN = ["--source", "simple", "--runs", "6", "--first-task", "6", "--batch-runs", "1", *DNN, "--quiet"]
 TRAIN_FILES = ("runs.csv", "dataset.npz", "bcs/i2s.safetensors", "bcs/xs.safetensors", "bcs/autoencoder.safetensors")
 TRAIN_FILES += ("figure4.png", "figure5.png")  # drawn by an idle worker while the learners fit
 AE = "[search]\nmax_evals = 1500\n[learners.autoencoder]\nepochs = 3\nhidden = [8]\ncode_size = 2\n"
@@ -268,7 +269,7 @@ def test_a_shard_that_finishes_before_an_earlier_one_is_checkpointed_at_once(wor
     proc = start(
         "train.py", *TRAIN, "--config", "ae.toml", "--workers", "2", "--out", out.name, cwd=work, fault="stall:0"
     )
-    later = set(RANGE.seeds(2, 4))  # shards 1-3: blocks(6, 2, 2) = [0, 1], [2, 3], [4], [5]
+    later = set(RANGE.seeds(6 + 2, 4))  # shards 1-3: blocks(6, 2, 2) = [0, 1], [2, 3], [4], [5] from task 6
     deadline, held = time.time() + 300, set()
     while held != later and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
