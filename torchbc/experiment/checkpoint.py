@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from torchbc.core.controllers import ADDED_KEYS
 from torchbc.errors import UsageError
 from torchbc.fileio import load_npz, meta_string, save_npz
 
@@ -36,7 +37,7 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
 
 # Settings added after checkpoints were first written, with the value that gives the results of the versions
 # before them: left out of the hash at that value, so that those checkpoints still resume.
-ADDED_LATER = {"dnn.hidden_bias": False}
+ADDED_LATER = {f"dnn.{k}": v for k, v in ADDED_KEYS.items()}
 
 
 def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:
