@@ -5,7 +5,7 @@ GPU machine.
 What CUDA must give: every path runs (simulator, controllers, every BC including learned
 ones, novelty, the autoencoder's training), the random draws equal the CPU's, results are
 well formed, and the learners stay usable on the CPU afterwards. Bit-identical results to
-the CPU are not expected (README "Determinism")."""
+the CPU are not expected (docs/reproducibility.md "Determinism")."""
 
 from __future__ import annotations
 

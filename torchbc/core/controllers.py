@@ -8,7 +8,7 @@ hidden slots, then the outputs. So a connection goes from any non-output
 neuron to any non-input neuron, recurrent links (hidden → hidden, a neuron to
 itself) included, as in sferes2's nn2.
 
-Activation (the project's choices, documented in the README): every neuron
+Activation (the project's choices, design §4.2): every neuron
 updates once per time step (nn2 semantics). At step t the inputs are the current
 sensor bits, hidden neurons take tanh of their weighted input from the inputs
 (now) and the hidden neurons (last step), outputs take their weighted input
