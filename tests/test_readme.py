@@ -68,7 +68,7 @@ def test_results_table_is_the_committed_table_md():
 
 def test_a_changed_figure_makes_the_check_fail(tmp_path):
     """A copy of the files the generator reads: editing a committed number or a source file is caught."""
-    for rel in ["README.md", "docs/benchmarks.md", "results/benchmarks"]:
+    for rel in ["README.md", "docs/benchmarks.md", "docs/replication.md", "results/benchmarks"]:
         src, dst = ROOT / rel, tmp_path / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
@@ -87,6 +87,14 @@ def test_a_changed_figure_makes_the_check_fail(tmp_path):
     row = json.loads(bench.read_text(encoding="utf-8"))
     bench.write_text(json.dumps({**row, "date": "2027-01-01"}), encoding="utf-8")
     assert readme.stale(str(tmp_path)) == ["docs/benchmarks.md"]
+
+
+def test_the_results_prose_quotes_the_table():
+    """Every "NN.N %" the README's results section writes is a cell of the generated table."""
+    section = _section("Results")
+    cells = set(re.findall(r"\| (\d+\.\d) ±", section))
+    quoted = re.findall(r"(\d+\.\d) %", section.split("<!-- end results -->")[1])
+    assert quoted and set(quoted) <= cells, set(quoted) - cells
 
 
 def test_benchmark_files_are_complete():

@@ -14,6 +14,7 @@ and is made from files only, never from a run:
 - `results` (README.md): the replication's table, from `results/paper/summary.json` (each target's
   methods: solved fraction ± standard error) and the summaries of the BC folders it names
   (`results/paper/train_<source>/summary.json`). The table is the one `results/paper/table.md` holds.
+- `results-table` (docs/replication.md): the same table alone.
 - `benchmarks` (docs/benchmarks.md): one row per file of `results/benchmarks/*.json` (what, command,
   figure, date, machine, where the figure comes from), in file-name order.
 
@@ -135,6 +136,7 @@ def benchmarks_block(root: str = ROOT) -> str:
 BLOCKS: dict[str, dict[str, Callable[[str], str]]] = {
     "README.md": {"results": results_block},
     "docs/benchmarks.md": {"benchmarks": benchmarks_block},
+    "docs/replication.md": {"results-table": lambda root: results_table(root)},
 }
 
 
