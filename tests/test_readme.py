@@ -285,3 +285,18 @@ def test_tour_tiny_through_the_scripts(tmp_path):
 @pytest.mark.slow
 def test_tour_as_written(tmp_path):
     _tour("module" if HAS_MAIN else "scripts", tmp_path, tiny=False)
+
+
+def test_cited_kernel_names_exist():
+    """`kernels.name` (design §3.3's shorthand) is a kernel submodule or something one of them defines."""
+    import pkgutil
+
+    kernels = importlib.import_module("torchbc.core.kernels")
+    subs = [importlib.import_module(f"torchbc.core.kernels.{m.name}") for m in pkgutil.iter_modules(kernels.__path__)]
+    names = {m.__name__.rsplit(".", 1)[1] for m in subs}
+    missing = [
+        (doc, name)
+        for doc, name in _cited(r"(?<![\w.])kernels\.(\w+)")
+        if name not in names and not any(hasattr(m, name) for m in [kernels, *subs])
+    ]
+    assert missing == []
