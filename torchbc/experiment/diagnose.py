@@ -691,8 +691,8 @@ def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], di
     behaviour's neighbours changed); and for weight learners 1 − the cosine of the
     old and new weight vectors.
     """
-    from torchbc.cli.common import saved_settings
     from torchbc.experiment.config import from_dict
+    from torchbc.experiment.runfolder import saved_settings
     from torchbc.experiment.stream import (
         CONFIG as STREAM_CONFIG,
     )

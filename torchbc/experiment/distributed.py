@@ -27,10 +27,10 @@ from typing import Any
 
 import torch
 
-from torchbc.cli.common import parse_device
 from torchbc.core.run import Step
 from torchbc.core.search import RunResult
 from torchbc.errors import UsageError
+from torchbc.experiment.devices import parse_device
 from torchbc.experiment.shards import (  # noqa: F401  (importable from here as before)
     LocalExecutor,
     Progress,

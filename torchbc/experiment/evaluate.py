@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from torchbc.cli.common import prepare_out
 from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, from_dict, load_toml
 from torchbc.experiment.methods import PAPER_SOURCES, get_method, method_names
 from torchbc.experiment.report import PER_TASK_HEADER, SUMMARY, table_markdown, write_outputs
+from torchbc.experiment.runfolder import prepare_out
 from torchbc.experiment.settings import EvalConfig
 from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TEST

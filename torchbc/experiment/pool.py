@@ -149,7 +149,7 @@ def _worker(conn: Any, number: int, device: str, parent: int) -> None:
         _die_with_parent(parent)
         for end in _parent_ends:  # copies a fork gave this worker: only the parent may hold them
             end.close()
-        from torchbc.cli.common import release_inherited_locks
+        from torchbc.experiment.runfolder import release_inherited_locks
 
         release_inherited_locks()
         import torch

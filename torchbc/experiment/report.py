@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_stats
-from torchbc.cli.common import peak_rss_mb, versions
 from torchbc.errors import UsageError
 from torchbc.experiment.config import to_dict
+from torchbc.experiment.runfolder import peak_rss_mb, versions
 from torchbc.experiment.settings import EvalConfig
 from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json

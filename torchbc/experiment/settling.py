@@ -174,10 +174,10 @@ def reuse_training(src: str, dst: str, cell: Cell, source: str, runs: int, confi
     so the copy gets this experiment's learners and `train.py --resume --runs N` extends it.
     Anything else that differs is a UsageError naming it.
     """
-    from torchbc.cli.common import saved_settings
     from torchbc.experiment import train
     from torchbc.experiment.checkpoint import result_settings
     from torchbc.experiment.config import dump_toml, from_dict
+    from torchbc.experiment.runfolder import saved_settings
     from torchbc.experiment.settings import TrainConfig
     from torchbc.fileio import write_atomic
 

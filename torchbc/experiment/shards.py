@@ -201,7 +201,7 @@ def make_executor(settings: Any, device: str, need: Any = None, workers: "int | 
     as many as the memory estimate fits. One worker searches in this process. On a GPU one
     process drives it (workers must be 1).
     """
-    from torchbc.cli.common import pick_device
+    from torchbc.experiment.devices import pick_device
     from torchbc.experiment.resources import available_mb, check_fits, workers_that_fit
 
     if settings.enabled:

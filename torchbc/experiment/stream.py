@@ -716,9 +716,9 @@ def run_stream(
     """The whole stream once its settings are resolved and its --bcs folder checked (`load_start`)."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from torchbc.cli.common import peak_rss_mb, prepare_out, versions
     from torchbc.experiment.config import dump_toml
     from torchbc.experiment.progress import SearchProgress
+    from torchbc.experiment.runfolder import peak_rss_mb, prepare_out, versions
     from torchbc.experiment.shards import Shard, blocks, log
     from torchbc.fileio import write_atomic
     from torchbc.learners.dataset import BehaviourSet

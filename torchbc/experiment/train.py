@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from torchbc.cli.common import peak_rss_mb, prepare_out, versions
 from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
 from torchbc.experiment.config import dump_toml, to_dict
+from torchbc.experiment.runfolder import peak_rss_mb, prepare_out, versions
 from torchbc.experiment.settings import TrainConfig
 from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TRAIN
