@@ -62,7 +62,7 @@ def batched(
 
 def vs_eager(world: World, batch: int, repeats: int, device: str) -> None:
     """The compiled table path against the torch one (the form CUDA runs), alternating; identical episodes?"""
-    from torchbc.core import kernels
+    from torchbc import kernels
 
     enabled = kernels.enabled
     rates: dict[str, float] = {"kernels": 0.0, "eager": 0.0}

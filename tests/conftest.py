@@ -7,7 +7,7 @@ took 35 s with 2 threads and 1.1 s with 1). So each worker computes on one
 thread; the tests that are about threads set their own counts and restore them.
 Results never depend on the thread count (design §5.4), which tests check.
 
-In a fresh checkout the compiled kernels (torchbc.core.kernels) are not yet in
+In a fresh checkout the compiled kernels (torchbc.kernels) are not yet in
 numba's on-disk cache, and every process that needs one compiles it (≈ 15 s for
 all) until one has written it. So the session's first process compiles them once,
 before the workers start, by running a small search of each kind (`warm_kernels`).
@@ -20,7 +20,7 @@ torch.set_num_threads(1)
 
 def warm_kernels() -> None:
     """Compile (or load) every kernel the searches use, so that later processes find them cached."""
-    from torchbc.core import kernels
+    from torchbc import kernels
 
     if not kernels.enabled():
         return

@@ -20,8 +20,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save as st_save
 
-from torchbc.core.kernels import mlp as K
 from torchbc.errors import UsageError
+from torchbc.kernels import mlp as K
 from torchbc.learners import SpiritAutoencoder, load_learner, save_learner
 from torchbc.learners.autoencoder import _input_rows
 from torchbc.learners.mlp import Network, Rows

@@ -241,7 +241,7 @@ def test_mutation_equals_the_plain_python_reference(
 ) -> None:
     """Both paths of `mutate` (the compiled CPU kernel, and torch's, which CUDA runs) give the children
     `reference_mutate` reads off design §4.4 / §5.4, bit for bit (uniforms of 0 and just below 1 included)."""
-    from torchbc.core import kernels
+    from torchbc import kernels
 
     cfg = DNNConfig(n_sensors=n_sensors, max_hidden=h, mutation_order=order, hidden_bias=bias, init_weight=init, **WILD)
     gen = torch.Generator().manual_seed(seed)

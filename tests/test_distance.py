@@ -1,6 +1,6 @@
 """The CPU distance kernels and kNN novelty against plain NumPy/Python references of their own fixed orders.
 
-Each reference implements the order its kernel's docstring states (torchbc.core.kernels.novelty), with
+Each reference implements the order its kernel's docstring states (torchbc.kernels.novelty), with
 elementwise NumPy operations only (each one IEEE operation per element, no reductions), so the kernels
 must match it bit for bit on any CPU. The eager torch formula (the CUDA path) is an oracle at a stated
 tolerance: it sums in BLAS's order.
@@ -14,7 +14,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.core.distance import eager_euclidean, pairwise_euclidean, pairwise_hamming
 from torchbc.core.novelty import Archive, knn_novelty
 

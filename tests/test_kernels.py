@@ -1,4 +1,4 @@
-"""The compiled kernels (torchbc.core.kernels) against the eager forms a CUDA device runs, bit for bit
+"""The compiled kernels (torchbc.kernels) against the eager forms a CUDA device runs, bit for bit
 where the computation is elementwise or integer (SPIRIT features, mutation, table rollouts, world
 tables, maze rejection sampling), and the numba cache stamp. The DNN episodes are checked against a
 NumPy reference of their order in test_policy.py, tanh in test_tanh.py, distances in test_distance.py.
@@ -15,7 +15,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.core.bcs import SpiritBC
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, init_genomes, mutate
 from torchbc.core.rollout import rollout
@@ -289,7 +289,7 @@ def test_mazes_are_the_same_with_and_without_the_compiled_rejection() -> None:
 def test_cached_kernels_are_stamped_with_the_whole_package(tmp_path) -> None:
     """A kernel's machine code holds the kernels it calls from other modules, so its cache must go stale
     when any module of the package changes, not only its own file (numba's stamp)."""
-    from torchbc.core.kernels import base
+    from torchbc.kernels import base
 
     if not base._CACHE:
         pytest.skip("numba's caching is not laid out as known: kernels are not cached")

@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_controllers import reference_action  # noqa: E402
 
 from torchbc.core.controllers import N_SCALAR_DRAWS, DNNConfig, Genomes, init_genomes, mutate  # noqa: E402
-from torchbc.core.kernels.tanh import tanh32_reference  # noqa: E402
 from torchbc.core.policy import DNNPolicy  # noqa: E402
 from torchbc.core.rollout import rollout  # noqa: E402
 from torchbc.core.sim import World  # noqa: E402
+from torchbc.kernels.tanh import tanh32_reference  # noqa: E402
 from torchbc.maze import FREE, get_domain  # noqa: E402
 
 # Mutation rates well above design §4.5's so that a few rounds give rich topologies

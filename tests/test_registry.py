@@ -182,3 +182,52 @@ def test_a_cli_that_fits_no_learner_imports_neither_scikit_learn_nor_scipy_stats
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
     assert out == ["[] ['autoencoder', 'i2s', 'seen_goals', 'xs']", "torchbc.learners.weights True"]
+
+
+def test_one_registry_idiom_duplicates_replace_and_lazy_entries() -> None:
+    from torchbc.registry import Registry
+
+    reg: Registry = Registry("thing")
+    reg.register("a", 1)
+    with pytest.raises(UsageError, match="thing 'a' is already registered"):
+        reg.register("a", 2)
+    reg.register("a", 2, replace=True)
+    reg.register("later", "torchbc.learners.weights:I2S", lazy=True)
+    assert reg.names() == ("a", "later") and "later" in reg and len(reg) == 2
+    assert reg.get("a") == 2 and reg["a"] == 2
+    from torchbc.learners.weights import I2S
+
+    assert reg.get("later") is I2S  # imported when first read
+    with pytest.raises(UsageError, match="unknown thing 'b'; known: a, later"):
+        reg.get("b")
+    with pytest.raises(UsageError, match="module:attribute"):
+        reg.register("bad", "no_colon", lazy=True)
+    reg.register("gone", "torchbc.nothing_here:X", lazy=True)
+    with pytest.raises(UsageError, match="cannot be loaded"):
+        reg.get("gone")
+    assert reg.pop("gone") == "torchbc.nothing_here:X" and "gone" not in reg
+
+
+def test_every_registry_refuses_a_taken_name_unless_replaced() -> None:
+    from torchbc.core.bcs import XyBC, register_bc
+    from torchbc.core.scorers import FitnessScorer, register_scorer
+    from torchbc.experiment.methods import BASELINES, register_method
+    from torchbc.maze import register_domain
+
+    taken = [
+        lambda **k: register_domain(get_domain("complex"), **k),
+        lambda **k: register_bc(XyBC, **k),
+        lambda **k: register_scorer(FitnessScorer, **k),
+        lambda **k: register_learner("torchbc.learners.weights:I2S", name="i2s", method="ns_spirit_i2s", **k),
+        lambda **k: register_method(BASELINES["ns_xy"], **k),
+    ]
+    for again in taken:
+        with pytest.raises(UsageError, match="already registered"):
+            again()
+    for again in taken[:3] + taken[4:]:
+        again(replace=True)  # the same entry again: allowed when asked for
+    with pytest.raises(UsageError, match="already registered"):  # a learner's method is taken too
+        from torchbc.experiment.methods import MethodEntry
+
+        register_method(MethodEntry("ns_spirit_i2s", "novelty", bc="spirit"))
+    assert method_names()[:4] == ("fitness", "ns_xy", "ns_action_history", "ns_spirit")

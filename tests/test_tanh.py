@@ -1,4 +1,4 @@
-"""tanh32 (torchbc.core.kernels.tanh): our own formula, the same float32 everywhere, within 1 ulp of torch."""
+"""tanh32 (torchbc.kernels.tanh): our own formula, the same float32 everywhere, within 1 ulp of torch."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from torchbc.core.kernels.tanh import tanh, tanh32_reference
+from torchbc.kernels.tanh import tanh, tanh32_reference
 
 
 def spread(n: int, seed: int) -> np.ndarray:

@@ -22,6 +22,7 @@ from cli_helpers import ROOT, bar_states, one_line_error, run_here, run_on_termi
 from hypothesis import given
 from hypothesis import strategies as st
 
+from torchbc.experiment import executors as executors_mod
 from torchbc.experiment import shards as shards_mod
 from torchbc.experiment.shards import LocalExecutor, blocks
 
@@ -195,7 +196,7 @@ def test_shards_finishing_in_any_order_give_the_same_files(work, one_eval, one_t
     from torchbc.cli.evaluate import main as evaluate_main
     from torchbc.cli.train import main as train_main
 
-    monkeypatch.setattr(shards_mod, "make_executor", lambda *a, **k: _Reversed(torch.device("cpu")))
+    monkeypatch.setattr(executors_mod, "make_executor", lambda *a, **k: _Reversed(torch.device("cpu")))
     assert run_here(evaluate_main, *EVAL, "--out", "eval_rev", cwd=work, capsys=capsys).returncode == 0
     same_files(one_eval, work / "eval_rev", EVAL_FILES)
     r = run_here(train_main, *TRAIN, "--config", "ae.toml", "--out", "train_rev", cwd=work, capsys=capsys)
@@ -381,15 +382,15 @@ def test_the_memory_estimate_counts_every_worker(monkeypatch) -> None:
         resources.check_fits(four, room)
     monkeypatch.setattr(resources, "available_mb", lambda: room)
     monkeypatch.setattr(shards_mod, "cores", lambda: 4)
-    ex = shards_mod.make_executor(RaySettings(), "cpu", one)  # the default: as many as fit
+    ex = executors_mod.make_executor(RaySettings(), "cpu", one)  # the default: as many as fit
     try:
         assert isinstance(ex, PoolExecutor) and ex.parallel == 2 and "2 of 4 cores" in ex.description
     finally:
         ex.close()
     with pytest.raises(UsageError, match="--workers 2 or fewer would fit"):
-        shards_mod.make_executor(RaySettings(), "cpu", one, workers=3)  # asked for: refused, nothing started
+        executors_mod.make_executor(RaySettings(), "cpu", one, workers=3)  # asked for: refused, nothing started
     monkeypatch.setattr(resources, "available_mb", lambda: one.total_mb + 1)
-    ex = shards_mod.make_executor(RaySettings(), "cpu", one)
+    ex = executors_mod.make_executor(RaySettings(), "cpu", one)
     assert isinstance(ex, LocalExecutor) and "1 of 4 cores" in ex.description
 
 

@@ -20,6 +20,11 @@ import numpy as np
 
 from torchbc.errors import UsageError
 
+CONFIG = "config.toml"
+"""The settings a run folder was made with (the first file a pipeline writes)."""
+SUMMARY = "summary.json"
+"""A finished run folder's summary (the last file a pipeline writes)."""
+
 
 def write_atomic(
     path: "str | os.PathLike", write: Callable[[IO], None], binary: bool = False, what: str = "--out"

@@ -23,9 +23,8 @@ import numpy as np
 
 from torchbc.analysis.curves import mcnemar
 from torchbc.errors import UsageError
-from torchbc.experiment.methods import PAPER_SOURCES
-from torchbc.experiment.report import SUMMARY
-from torchbc.fileio import read_csv
+from torchbc.fileio import SUMMARY, read_csv
+from torchbc.maze.domains import PAPER_SOURCES
 
 ALPHA = 0.05
 NON_SPIRIT_BASELINES = ("fitness", "ns_xy", "ns_action_history")  # what SPIRIT is compared with

@@ -119,7 +119,7 @@ def run_with_executor(
     The executor is made before anything is written, so a bad device, an unusable
     cluster or a memory estimate that cannot fit stops the command with nothing done.
     """
-    from torchbc.experiment.shards import make_executor
+    from torchbc.experiment.executors import make_executor
 
     if workers is not None and (isinstance(workers, bool) or not 1 <= workers <= 4096):
         raise UsageError(f"--workers {workers} is out of range; allowed: 1 to 4096")

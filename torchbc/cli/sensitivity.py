@@ -249,8 +249,8 @@ def _settle_parser(sub) -> None:
 
 
 def _settle(args) -> int:
-    from torchbc.analysis.settling import report as settle_report
     from torchbc.experiment import settling as st
+    from torchbc.experiment.settling_report import report as settle_report
 
     if args.step != "report":
         st.check_sizes(args)

@@ -30,10 +30,11 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.core.distance import PRECISIONS, pairwise_euclidean, pairwise_hamming
 from torchbc.core.sim import Episodes, World
 from torchbc.errors import UsageError, check_choice
+from torchbc.registry import Registry
 from torchbc.sensors import N_ACTIONS, PAD_ACTION
 
 
@@ -291,7 +292,7 @@ class SpiritBC(BC):
         return _deviation(counts).reshape(n_runs, p, ctx.max_local * N_ACTIONS)
 
     def _features_kernel(self, episodes: Episodes, ctx: SpiritContext, n_runs: int, p: int) -> torch.Tensor:
-        """`features` in one compiled pass (torchbc.core.kernels.spirit): the same floats."""
+        """`features` in one compiled pass (torchbc.kernels.spirit): the same floats."""
         out = torch.zeros(episodes.states.shape[0], ctx.max_local * N_ACTIONS, dtype=torch.float32)
         touched = np.empty(episodes.states.shape[1], np.int64)
         states = episodes.states.to(torch.int32).contiguous().numpy()
@@ -401,10 +402,20 @@ def select_context(ctx: Any, idx: torch.Tensor) -> Any:
 
 # -------------------------------------------------------------------- registry
 
-BCS: dict[str, type] = {c.name: c for c in (XyBC, ActionHistoryBC, SpiritBC, WeightedBC)}
+BCS: Registry[type] = Registry("BC")
+"""BC classes by name (`register_bc`); `get_bc` builds one."""
+
+
+def register_bc(cls: type, *, replace: bool = False) -> type:
+    """Add a BC class under `cls.name` (usable as a class decorator); a taken name is an error unless `replace`."""
+    BCS.register(cls.name, cls, replace=replace)
+    return cls
+
+
+for _cls in (XyBC, ActionHistoryBC, SpiritBC, WeightedBC):
+    register_bc(_cls)
 
 
 def get_bc(name: str, **kwargs: Any) -> BC:
     """A new BC of the registered `name`, built with `kwargs`; UsageError for unknown names."""
-    check_choice("BC", name, sorted(BCS))
-    return BCS[name](**kwargs)
+    return BCS.get(name)(**kwargs)

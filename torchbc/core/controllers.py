@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
 

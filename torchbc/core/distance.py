@@ -2,7 +2,7 @@
 
 Every function takes features `[R, n, D]` and `[R, m, D]` (R runs, compared only
 within a run) and returns float32 `[R, n, m]`. On the CPU every distance is computed
-by torchbc's own kernels (`torchbc.core.kernels.novelty`) in a fixed order stated
+by torchbc's own kernels (`torchbc.kernels.novelty`) in a fixed order stated
 there, so the bits are the same on every x86-64 CPU and for any thread count; on
 other devices (CUDA) by the eager torch formulas below, which agree with the kernels
 up to floating-point rounding (statistically equivalent, not bit-identical).
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.errors import UsageError, check_choice
 from torchbc.sensors import PAD_ACTION
 

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.errors import UsageError, check_float_range, check_int_range
 
 Distance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

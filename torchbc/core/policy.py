@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.core.controllers import DNNConfig, Genomes
 
 if TYPE_CHECKING:

@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.core.sim import Episodes, Policy, TablePolicy, World
 from torchbc.errors import UsageError
 from torchbc.sensors import PAD_ACTION, PAD_STATE

@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import torch
 
 from torchbc.core.novelty import Archive
-from torchbc.errors import check_choice
+from torchbc.registry import Registry
 
 
 class Scorer(ABC):
@@ -42,12 +42,15 @@ class Scorer(ABC):
         """
 
 
-SCORERS: dict[str, type[Scorer]] = {}
+SCORERS: Registry[type[Scorer]] = Registry("search method")
 
 
-def register_scorer(cls: type[Scorer]) -> type[Scorer]:
-    """Class decorator: add a scorer to `SCORERS` under `cls.name`."""
-    SCORERS[cls.name] = cls
+def register_scorer(cls: "type[Scorer] | None" = None, *, replace: bool = False) -> Any:
+    """Class decorator: add a scorer to `SCORERS` under `cls.name` (a taken name is an error unless
+    `replace`: `@register_scorer(replace=True)`)."""
+    if cls is None:
+        return lambda c: register_scorer(c, replace=replace)
+    SCORERS.register(cls.name, cls, replace=replace)
     return cls
 
 
@@ -55,7 +58,7 @@ def get_scorer(name: "str | Scorer") -> Scorer:
     """The registered scorer called `name` (a Scorer is returned as is); UsageError for unknown names."""
     if isinstance(name, Scorer):
         return name
-    return SCORERS[check_choice("search method", name, tuple(SCORERS))]()
+    return SCORERS.get(name)()
 
 
 @register_scorer

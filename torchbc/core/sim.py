@@ -18,7 +18,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.errors import UsageError
 from torchbc.maze.generate import FREE, TREE, WALL, Maze
 from torchbc.sensors import (

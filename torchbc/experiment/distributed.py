@@ -11,7 +11,7 @@ steps add up exactly to its results (a re-run shard counts twice only while it
 runs again; steps that arrive later are dropped). If the actor cannot be used,
 progress falls back to one step per finished shard.
 
-`Shard`, `run_shard`, `shard_step`, `LocalExecutor`, `make_executor` and `log`
+`Shard`, `run_shard`, `shard_step`, `LocalExecutor` and `log`
 live in `torchbc.experiment.shards` and are importable from here too.
 """
 
@@ -36,7 +36,6 @@ from torchbc.experiment.shards import (  # noqa: F401  (importable from here as 
     Progress,
     Shard,
     log,
-    make_executor,
     run_shard,
     shard_step,
 )

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from torchbc.errors import check_choice
+from torchbc.errors import UsageError
 from torchbc.learners import LEARNERS
+from torchbc.maze.domains import PAPER_SOURCES  # noqa: F401  (which sources serve each target)
+from torchbc.registry import Registry
 
 
 @dataclass(frozen=True)
@@ -25,40 +27,41 @@ class MethodEntry:
     learner: "str | None" = None
 
 
-BASELINES: dict[str, MethodEntry] = {
-    m.name: m
-    for m in (
-        MethodEntry("fitness", "fitness"),
-        MethodEntry("ns_xy", "novelty", bc="xy"),
-        MethodEntry("ns_action_history", "novelty", bc="action_history"),
-        MethodEntry("ns_spirit", "novelty", bc="spirit"),
-    )
-}
-"""The methods that need no learned BC."""
+BASELINES: Registry[MethodEntry] = Registry("method")
+"""The methods that need no learned BC (`register_method` adds one)."""
 
 
-def methods() -> dict[str, MethodEntry]:
-    """Every method: the baselines, then one per registered learner."""
-    learned = {e.method: MethodEntry(e.method, "novelty", learner=e.name) for e in LEARNERS.values()}
-    return {**BASELINES, **learned}
+def register_method(entry: MethodEntry, *, replace: bool = False) -> MethodEntry:
+    """Add a method that needs no learned BC (a learned BC's method comes with its learner,
+    `torchbc.learners.register_learner(..., method=...)`); a taken name is an error unless `replace`."""
+    if entry.name in methods() and not (replace and entry.name in BASELINES):
+        raise UsageError(f"method {entry.name!r} is already registered" + (" (replace=True replaces it)" * replace))
+    return BASELINES.register(entry.name, entry, replace=replace)
+
+
+def methods() -> Registry[MethodEntry]:
+    """Every method: the baselines, then one per registered learner (nothing imported)."""
+    every: Registry[MethodEntry] = Registry("method")
+    for name, entry in BASELINES.items():
+        every.register(name, entry)
+    for e in LEARNERS.values():
+        every.register(e.method, MethodEntry(e.method, "novelty", learner=e.name))
+    return every
+
+
+for _m in (
+    MethodEntry("fitness", "fitness"),
+    MethodEntry("ns_xy", "novelty", bc="xy"),
+    MethodEntry("ns_action_history", "novelty", bc="action_history"),
+    MethodEntry("ns_spirit", "novelty", bc="spirit"),
+):
+    register_method(_m)
 
 
 def method_names() -> tuple[str, ...]:
-    return tuple(methods())
+    return methods().names()
 
 
 def get_method(name: str) -> MethodEntry:
     """The method called `name`; UsageError listing the known ones otherwise."""
-    every = methods()
-    return every[check_choice("method", name, tuple(every))]
-
-
-PAPER_SOURCES = {
-    "simple": ("complex",),
-    "complex": ("complex",),
-    "simple_open": ("complex",),
-    "complex_open": ("complex",),
-    "simple_open_forest": ("simple_forest", "simple_open_forest"),
-    "complex_open_forest": ("simple_forest", "simple_open_forest"),
-}
-"""Which source domains' learned BCs the paper used on each target (design §8)."""
+    return methods().get(name)

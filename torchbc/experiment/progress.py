@@ -87,7 +87,7 @@ class SearchProgress:
     def shard_done(self, shard: Any, results: Sequence[tuple[Any, Any]]) -> None:
         """A shard's results: counted here when no per-generation steps came for it (bar off)."""
         if not self.enabled:
-            from torchbc.experiment.distributed import shard_step
+            from torchbc.experiment.shards import shard_step
 
             self.step(shard, shard_step(shard, results))
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from torchbc.errors import UsageError
+from torchbc.fileio import CONFIG, SUMMARY  # noqa: F401  (the names every run folder uses)
 
 LOCK = ".lock"
 _held: dict = {}  # folder -> its open lock file: released when the process ends, however it ends

@@ -129,17 +129,37 @@ def _finished(folder: str, key: str) -> "int | None":
         raise UsageError(f"{folder!r}: summary.json is unreadable; remove the folder to redo that step") from None
 
 
-def _forward(args: Any) -> list[str]:
-    """The scheduling flags every step gets (they never change a result)."""
-    argv = ["--quiet"] if args.quiet else []
-    argv += ["--threads", str(args.threads)] if args.threads else []
-    return argv + (["--ray", args.ray] if args.ray else [])
+def _settings(cls: type, folder: str, overrides: dict, not_results: tuple, config: "str | None", fresh: dict) -> Any:
+    """A step's settings: its saved ones with `overrides` (the folder holds a started step, which this
+    resumes), else `fresh` over `config`'s, with `overrides`."""
+    from types import SimpleNamespace
+
+    from torchbc.experiment.config import load_config
+    from torchbc.experiment.runfolder import CONFIG, resolve_settings
+
+    if os.path.isfile(os.path.join(folder, CONFIG)):
+        args = SimpleNamespace(out=folder, resume=True, config=None)
+        return resolve_settings(cls, args, overrides, not_results, CONFIG), True
+    return load_config(cls, config, {**fresh, **overrides}), False
 
 
-def _call(main: Any, argv: list[str], folder: str) -> None:
-    code = main(argv)
-    if code != 0:
-        raise UsageError(f"step {folder!r} failed (exit status {code}); fix the cause above and run the command again")
+def _run(folder: str, args: Any, device: str, need: Any, body: Any) -> None:
+    """body(executor) for one step, on the executor its settings name; an error names the step."""
+    import torch
+
+    from torchbc.experiment.executors import make_executor
+
+    if args.threads:
+        check_int_range("--threads", args.threads, 1, 4096)
+        torch.set_num_threads(args.threads)
+    try:
+        executor = make_executor(need[0], device, need[1])
+        try:
+            body(executor)
+        finally:
+            executor.close()
+    except UsageError as e:
+        raise UsageError(f"step {folder!r}: {e}") from None
 
 
 def train_folder(out: str, cell: Cell, source: str) -> str:
@@ -155,16 +175,18 @@ def _train_config(cell: Cell, source: str, runs: int, config: "str | None") -> A
     from torchbc.experiment.config import load_config
     from torchbc.experiment.settings import TrainConfig
 
-    overrides = {
-        "source": source,
-        "runs": runs,
-        "learners.names": list(SOURCES[source]),
+    overrides = {"source": source, "runs": runs, "learners.names": list(SOURCES[source]), **_cell_overrides(cell)}
+    return load_config(TrainConfig, config, overrides)
+
+
+def _cell_overrides(cell: Cell) -> dict:
+    """The settings keys of a cell's setting, every one spelled out (what `Cell.flags` says as flags)."""
+    return {
         "goal_frame": cell.goal_frame,
         "dnn.init_weight": cell.init_weight,
         "dnn.mutation_order": cell.mutation_order,
         "dnn.hidden_bias": cell.hidden_bias,
     }
-    return load_config(TrainConfig, config, overrides)
 
 
 def reuse_training(src: str, dst: str, cell: Cell, source: str, runs: int, config: "str | None") -> None:
@@ -202,8 +224,6 @@ def reuse_training(src: str, dst: str, cell: Cell, source: str, runs: int, confi
 
 def train_cells(args: Any) -> None:
     """Train (or extend) each cell's sources to their run counts."""
-    from torchbc.cli.train import main as train_main
-
     cells = parse_cells(args.cells)
     sources = parse_subset("source", args.sources, tuple(SOURCES))
     runs = {"complex": args.runs, "simple_forest": args.forest_runs}
@@ -225,18 +245,25 @@ def train_cells(args: Any) -> None:
             reuse = os.path.join(args.reuse, cell.name, f"train_{src}") if args.reuse else None
             if not os.path.exists(folder) and reuse and os.path.isfile(os.path.join(reuse, SUMMARY)):
                 reuse_training(reuse, folder, cell, src, runs[src], args.config)
-            if os.path.isfile(os.path.join(folder, "config.toml")):
-                argv = ["--out", folder, "--resume", "--runs", str(runs[src])]
-            else:
-                argv = ["--source", src, "--runs", str(runs[src]), "--learners", *SOURCES[src], *cell.flags()]
-                argv += ["--device", args.device, "--out", folder] + (["--config", args.config] if args.config else [])
-            _call(train_main, argv + _forward(args), folder)
+            _train_step(folder, cell, src, runs[src], args)
+
+
+def _train_step(folder: str, cell: Cell, src: str, runs: int, args: Any) -> None:
+    """Train (or resume, or extend) one source of one cell in `folder` (experiment.train's pipeline)."""
+    from torchbc.experiment import train
+    from torchbc.experiment.resources import estimate
+    from torchbc.experiment.settings import TrainConfig
+
+    overrides = {"runs": runs, "ray.address": args.ray}
+    fresh = _cell_overrides(cell) | {"source": src, "learners.names": list(SOURCES[src])}
+    cfg, resume = _settings(TrainConfig, folder, overrides, train.NOT_RESULTS, args.config, fresh)
+    need = estimate([cfg.source], cfg.search, cfg.batch_runs * train.SHARD_BATCHES, cfg.runs)
+    device = "cpu" if resume else args.device
+    _run(folder, args, device, (cfg.ray, need), lambda ex: train.run_training(cfg, folder, ex, resume, args.quiet))
 
 
 def evaluate_cells(args: Any) -> None:
     """Evaluate (or extend) each cell's targets on the first --tasks / --forest-tasks test tasks."""
-    from torchbc.cli.evaluate import main as evaluate_main
-
     cells = parse_cells(args.cells)
     targets = parse_subset("target", args.targets, tuple(TARGETS))
     need = {"complex": args.runs, "simple_forest": args.forest_runs}
@@ -256,16 +283,30 @@ def evaluate_cells(args: Any) -> None:
             have = _finished(folder, "tasks")
             if have is not None and have >= tasks:
                 continue
-            if os.path.isfile(os.path.join(folder, "config.toml")):
-                argv = ["--out", folder, "--resume", "--tasks", str(tasks)]
-            else:
-                ms = [*methods, *([CONTROL[(cell.name, t)]] if (cell.name, t) in CONTROL else [])]
-                argv = ["--target", t, "--bcs", bcs, "--methods", *ms, "--tasks", str(tasks), *cell.flags()]
-                argv += ["--device", args.device, "--out", folder]
-                argv += (["--config", args.config] if args.config else []) + (
-                    ["--max-evals", str(args.max_evals)] if args.max_evals else []
-                )
-            _call(evaluate_main, argv + _forward(args), folder)
+            _evaluate_step(folder, cell, t, bcs, tasks, args)
+
+
+def _evaluate_step(folder: str, cell: Cell, target: str, bcs: str, tasks: int, args: Any) -> None:
+    """Evaluate (or resume, or extend) one target of one cell in `folder` (experiment.evaluate's pipeline)."""
+    from torchbc.experiment import evaluate
+    from torchbc.experiment.resources import estimate
+    from torchbc.experiment.settings import EvalConfig
+
+    methods = [*TARGETS[target][1], *([CONTROL[(cell.name, target)]] if (cell.name, target) in CONTROL else [])]
+    overrides = {"tasks": tasks, "ray.address": args.ray}
+    fresh = _cell_overrides(cell) | {"targets": [target], "bcs": [bcs], "methods": methods}
+    fresh["search.max_evals"] = args.max_evals or None
+    cfg, resume = _settings(EvalConfig, folder, overrides, evaluate.NOT_RESULTS, args.config, fresh)
+    plans = {t: evaluate.plan_methods(cfg, t, [evaluate.load_bc_folder(p) for p in cfg.bcs]) for t in cfg.targets}
+    need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
+    device = "cpu" if resume else args.device
+    _run(
+        folder,
+        args,
+        device,
+        (cfg.ray, need),
+        lambda ex: evaluate.run_evaluation(cfg, plans, folder, ex, resume, args.quiet),
+    )
 
 
 def check_sizes(args: Any) -> None:

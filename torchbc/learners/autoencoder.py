@@ -11,7 +11,7 @@ memory scales with the vocabulary, not with 2**16 states.
 Encoder: Linear → tanh per hidden layer → Linear to `code_size`; the decoder
 mirrors it. Loss: mean squared reconstruction error, Adam. On the CPU every value
 (training, codes, errors) is computed by torchbc's own kernels in one fixed order
-(`torchbc.core.kernels.mlp`, design §7.3), so with a fixed `seed` fitting gives
+(`torchbc.kernels.mlp`, design §7.3), so with a fixed `seed` fitting gives
 the same network bit for bit on any x86-64 CPU and thread count (initialisation
 and shuffling use their own generators; no global random state is touched). On a
 CUDA device training and codes run the same model in torch ops: statistically
@@ -39,9 +39,9 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from tqdm.auto import tqdm
 
 from torchbc.core.bcs import BC, SpiritBC, SpiritContext, pairwise_euclidean
-from torchbc.core.kernels import mlp as mlp_kernels
 from torchbc.core.sim import Episodes, World
 from torchbc.errors import UsageError
+from torchbc.kernels import mlp as mlp_kernels
 from torchbc.learners.mlp import AdamState, Network, Rows, torch_encode, torch_params, train_epochs, vocab_rows
 from torchbc.learners.replay import ReplayStream, load_stream, reservoir, rng_from_state, rng_state, stream_tensors
 from torchbc.learners.weights import check_stream_features, warn_no_stream

@@ -1,7 +1,7 @@
 """The SPIRIT autoencoder's network and its training, in torchbc's own arithmetic (design §7.3).
 
 `Network` holds the parameters as one float32 vector (the layout of
-`torchbc.core.kernels.mlp`: each layer's weight [in, out], then its bias); `AdamState`
+`torchbc.kernels.mlp`: each layer's weight [in, out], then its bias); `AdamState`
 Adam's moments in the same layout and the step count. `train_epochs` runs Adam epochs
 through the kernels on the CPU, so a seed gives the same network bit for bit on any
 x86-64 CPU and thread count; on a CUDA device it runs the same model and update in torch
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from torchbc.core.kernels import mlp as K
+from torchbc.kernels import mlp as K
 from torchbc.rng import stable_key
 
 ENCODE_CHUNK = 4096  # rows per kernel pass when encoding (bounds the scratch memory, not the results)
@@ -56,7 +56,7 @@ class Network:
     """Encoder Linear → tanh per hidden layer → Linear to the code, and the mirrored decoder.
 
     sizes: [n_inputs, *hidden, code_size, *reversed(hidden), n_inputs]; theta: float32, the
-    parameters in the kernels' layout (module docstring of torchbc.core.kernels.mlp).
+    parameters in the kernels' layout (module docstring of torchbc.kernels.mlp).
     """
 
     def __init__(self, sizes: "tuple[int, ...] | np.ndarray", theta: np.ndarray) -> None:

@@ -35,8 +35,8 @@ import math
 import numpy as np
 import scipy.sparse as sp
 
-from torchbc.core.kernels.base import _jit
 from torchbc.errors import UsageError
+from torchbc.kernels.base import _jit
 
 # --------------------------------------------------------------------------- log and exp (float64)
 

@@ -24,13 +24,13 @@ never imports it, nor scikit-learn (≈ 1 s of a CLI's start-up, measured; desig
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import inspect
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, get_type_hints
 
-from torchbc.errors import UsageError, check_choice
+from torchbc.errors import UsageError
+from torchbc.registry import Registry, load_reference
 
 RUNTIME_PARAMS = ("device", "log_dir", "progress")
 """Constructor parameters that say where and how a learner runs, never what it learns."""
@@ -96,17 +96,13 @@ class LearnerEntry:
         return est
 
 
-LEARNERS: dict[str, LearnerEntry] = {}
+LEARNERS: Registry[LearnerEntry] = Registry("learner")
+"""The learners by name; an entry registered by reference imports its class on first use (`LearnerEntry.cls`),
+so the registry can list names and methods without importing any learner (nor scikit-learn)."""
 
 
 def _resolve(source: "type | str") -> type:
-    if not isinstance(source, str):
-        return source
-    module, _, qualname = source.partition(":")
-    obj: Any = importlib.import_module(module)
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
-    return obj
+    return load_reference(source) if isinstance(source, str) else source
 
 
 def register_learner(
@@ -120,19 +116,17 @@ def register_learner(
 ) -> LearnerEntry:
     """Add a learner class, or a "module:QualName" reference to one, to the registry; `settings` defaults
     to every non-runtime constructor parameter."""
-    if name in LEARNERS and not replace:
-        raise UsageError(f"learner {name!r} is already registered")
     if isinstance(cls, str) and (cls.count(":") != 1 or not all(cls.split(":"))):
         raise UsageError(f"learner {name!r}: reference {cls!r} is not of the form 'package.module:ClassName'")
     declared = None if settings is None else tuple(settings)
     entry = LearnerEntry(name=name, source=cls, method=method, declared=declared, default=default)
-    LEARNERS[name] = entry
+    LEARNERS.register(name, entry, replace=replace)
     return entry
 
 
 def get_learner(name: str) -> LearnerEntry:
     """The registered learner called `name`; UsageError listing the known ones otherwise."""
-    return LEARNERS[check_choice("learner", name, tuple(LEARNERS))]
+    return LEARNERS.get(name)
 
 
 def learner_name(est: Any) -> str:

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from torchbc.errors import UsageError, check_choice, check_int_range
+from torchbc.maze.generate import Maze, generate_maze
+from torchbc.registry import Registry
 from torchbc.sensors import GOAL_FRAMES, n_sensors
 
 
@@ -68,35 +70,31 @@ class Domain:
         """Number of sensor states, 2**n_sensors (1024, or 65536 in forests)."""
         return 1 << self.n_sensors
 
-    def task(self, seed: int, max_steps: int = 200) -> "Maze":
+    def task(self, seed: int, max_steps: int = 200) -> Maze:
         """The task (maze) for `seed`; the same (domain, seed) always gives the same maze."""
-        from torchbc.maze.generate import generate_maze
-
         return generate_maze(self, seed, max_steps=max_steps)
 
-    def tasks(self, seeds: "range | list[int]", max_steps: int = 200) -> "list[Maze]":
+    def tasks(self, seeds: "range | list[int]", max_steps: int = 200) -> list[Maze]:
         """The tasks for each seed, in order."""
         return [self.task(s, max_steps=max_steps) for s in seeds]
 
 
-DOMAINS: dict[str, Domain] = {}
+def _check_domain(name: str, domain: object) -> None:
+    if not isinstance(domain, Domain) or domain.name != name:
+        raise UsageError(f"domain {name!r}: the entry must be a Domain called {name!r}, got {domain!r}")
+
+
+DOMAINS: Registry[Domain] = Registry("domain", _check_domain)
 
 
 def register_domain(domain: Domain, *, replace: bool = False) -> Domain:
-    """Add `domain` to the registry under `domain.name` and return it."""
-    if domain.name in DOMAINS and not replace:
-        raise UsageError(f"domain {domain.name!r} is already registered")
-    DOMAINS[domain.name] = domain
-    return domain
+    """Add `domain` to the registry under `domain.name` and return it (a taken name is an error unless `replace`)."""
+    return DOMAINS.register(getattr(domain, "name", None), domain, replace=replace)
 
 
 def get_domain(name: "str | Domain") -> Domain:
     """The registered domain called `name` (a `Domain` is returned as is)."""
-    if isinstance(name, Domain):
-        return name
-    if name not in DOMAINS:
-        raise UsageError(f"unknown domain {name!r}; known: {', '.join(DOMAINS)}")
-    return DOMAINS[name]
+    return name if isinstance(name, Domain) else DOMAINS.get(name)
 
 
 for _d in (
@@ -110,4 +108,12 @@ for _d in (
 ):
     register_domain(_d)
 
-from torchbc.maze.generate import Maze  # noqa: E402  (re-exported for type hints)
+PAPER_SOURCES = {
+    "simple": ("complex",),
+    "complex": ("complex",),
+    "simple_open": ("complex",),
+    "complex_open": ("complex",),
+    "simple_open_forest": ("simple_forest", "simple_open_forest"),
+    "complex_open_forest": ("simple_forest", "simple_open_forest"),
+}
+"""Which source domains' learned BCs the paper used on each target (design §8)."""

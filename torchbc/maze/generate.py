@@ -11,17 +11,29 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-from torchbc.core import kernels
+from torchbc import kernels
 from torchbc.errors import UsageError, check_int_range
 from torchbc.rng import SplitMix64, bernoulli_cells, stable_key
 from torchbc.sensors import n_sensors
 
-if TYPE_CHECKING:
-    from torchbc.maze.domains import Domain
+
+class DomainSpec(Protocol):
+    """What generation reads of a domain (`torchbc.maze.domains.Domain`, which sits above this module)."""
+
+    name: str
+    min_complexity: int
+    open: bool
+    forest: bool
+    p_tree: float
+    size: int
+    n_walls: int
+    max_attempts: int
+    goal_frame: str
+
 
 FREE, WALL, TREE = 0, 1, 2
 START = (0, 0)
@@ -266,7 +278,7 @@ def maze_extent(size: int, open_: bool, max_steps: int) -> tuple[int, int, int, 
     return (-r, -r, r, r)
 
 
-def _draw(domain: "Domain", seed: int, attempt: int) -> tuple:
+def _draw(domain: DomainSpec, seed: int, attempt: int) -> tuple:
     """One unfiltered draw: (walls, leaves, goal, complexity)."""
     rng = SplitMix64(stable_key("torchbc-maze-v1", domain.name, seed, attempt))
     n = domain.size
@@ -287,7 +299,7 @@ def _draw(domain: "Domain", seed: int, attempt: int) -> tuple:
     return walls, leaves, goal, _tree_path_length(leaves, walls, START, goal)
 
 
-def _build_box(domain: "Domain", walls: list, start_chamber: _Chamber) -> np.ndarray:
+def _build_box(domain: DomainSpec, walls: list, start_chamber: _Chamber) -> np.ndarray:
     n = domain.size
     box = np.zeros((n + 2, n + 2), dtype=np.uint8)
     box[0, :] = box[-1, :] = box[:, 0] = box[:, -1] = 1
@@ -304,7 +316,7 @@ def _build_box(domain: "Domain", walls: list, start_chamber: _Chamber) -> np.nda
     return box
 
 
-def generate_maze(domain: "Domain", seed: int, max_steps: int = 200) -> Maze:
+def generate_maze(domain: DomainSpec, seed: int, max_steps: int = 200) -> Maze:
     """Draw the task of `domain` for `seed` (rejection-sampled to `domain.min_complexity`)."""
     check_int_range("seed", seed, 0, (1 << 63) - 1)
     check_int_range("max_steps", max_steps, 1, 100_000)

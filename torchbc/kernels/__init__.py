@@ -15,10 +15,10 @@ tanh, spirit, evolve, novelty, world.
 
 from __future__ import annotations
 
-from torchbc.core.kernels.base import enabled, numba, require, why_disabled
-from torchbc.core.kernels.dnn import dnn_rollout
-from torchbc.core.kernels.evolve import gather_genomes, mutate
-from torchbc.core.kernels.novelty import (
+from torchbc.kernels.base import enabled, numba, require, why_disabled
+from torchbc.kernels.dnn import dnn_rollout
+from torchbc.kernels.evolve import gather_genomes, mutate
+from torchbc.kernels.novelty import (
     direct_dists,
     hamming_packed,
     knn,
@@ -26,10 +26,10 @@ from torchbc.core.kernels.novelty import (
     sparse_dists,
     sparse_rows,
 )
-from torchbc.core.kernels.rollout import table_rollout
-from torchbc.core.kernels.spirit import spirit
-from torchbc.core.kernels.tanh import tanh32, tanh_into
-from torchbc.core.kernels.world import maze_complexity, world_tables
+from torchbc.kernels.rollout import table_rollout
+from torchbc.kernels.spirit import spirit
+from torchbc.kernels.tanh import tanh32, tanh_into
+from torchbc.kernels.world import maze_complexity, world_tables
 
 __all__ = [
     "direct_dists",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchbc.core.kernels.base import _jit, numba
+from torchbc.kernels.base import _jit, numba
 
 
 def _insert_py(best, kk, v):

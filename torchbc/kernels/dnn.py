@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchbc.core.kernels.base import _jit
-from torchbc.core.kernels.tanh import tanh32
+from torchbc.kernels.base import _jit
+from torchbc.kernels.tanh import tanh32
 
 _SLOTS = 512  # an agent's cache of input sums by state (it senses at most max_steps ≤ 403 states)
 _SLOT_MASK = _SLOTS - 1

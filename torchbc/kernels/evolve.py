@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchbc.core.kernels.base import _jit
+from torchbc.kernels.base import _jit
 
 
 def _connections_py(mrow, mn, conn):

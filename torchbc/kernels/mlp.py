@@ -33,8 +33,8 @@ import math
 
 import numpy as np
 
-from torchbc.core.kernels.base import _jit
-from torchbc.core.kernels.tanh import tanh32
+from torchbc.kernels.base import _jit
+from torchbc.kernels.tanh import tanh32
 
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 _GAMMA, _M1, _M2 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB

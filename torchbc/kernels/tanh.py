@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchbc.core.kernels.base import _jit
+from torchbc.kernels.base import _jit
 
 _LN2_HI = 6.93147180369123816490e-01  # ln 2 split so that k·_LN2_HI is exact for |k| < 2**20 (fdlibm)
 _LN2_LO = 1.90821492927058770002e-10
