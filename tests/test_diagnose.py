@@ -321,3 +321,20 @@ def test_drift_replays_a_stream_exactly(work: Path, trained: Path) -> None:
         assert row["neighbour_drift"] == "" or 0.0 <= float(row["neighbour_drift"]) <= 1.0
         assert row["weight_change"] == "" or 0.0 <= float(row["weight_change"]) <= 2.0
     assert (work / "drift" / "drift.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_an_open_maze_coverage_map_zooms_on_the_maze_and_where_most_runs_went() -> None:
+    """A few runs far out on the open plane do not shrink the 20 x 20 maze to a corner of the map."""
+    from torchbc.analysis.figures_diagnose import coverage_maps, map_window
+    from torchbc.maze import get_domain
+
+    maze = get_domain("complex_open").task(1_500_000)
+    near = {int(cell_codes(torch.tensor([x, y]))): 3 for x in range(-3, 24) for y in range(-3, 24)}
+    far = {int(cell_codes(torch.tensor([200, 200 + i]))): 1 for i in range(5)}
+    (x0, y0, x1, y1), outside = map_window(maze, {**near, **far})
+    assert x1 - x0 < 60 and y1 - y0 < 60  # the maze and where most runs went, not the 200-cell reach
+    assert x0 <= -3 and x1 >= 23 and outside == 5
+    fig = coverage_maps(maze, "complex_open", 1_500_000, {"ns_xy": {**near, **far}, "fitness": {}})
+    assert "5 beyond the view" in fig.axes[0].get_title()
+    lo, hi = fig.axes[0].get_xlim()
+    assert hi - lo < 60

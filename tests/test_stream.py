@@ -439,3 +439,23 @@ def test_the_number_of_worker_processes_changes_no_output(work: Path, streamed: 
         r = stream(*args, "--out", f"workers{n}", "--workers", n, cwd=work)
         assert r.returncode == 0, r.stderr
         same_outputs(streamed, work / f"workers{n}")
+
+
+def test_the_stream_figure_says_what_its_window_shows() -> None:
+    """An 8-task stream with a 200-task window shows every task so far, and says so (not "last 200 tasks")."""
+    from torchbc.analysis.figures_stream import stream_figure, window_label
+    from torchbc.analysis.streams import segment_edges, window_curve
+
+    solved = np.array([1, 0, 1, 1, 0, 0, 1, 1], dtype=bool)
+    window = {"stream": window_curve(solved, 200), "spirit": window_curve(~solved, 200)}
+    segs = segment_edges(8, 4)
+    grid = np.array([0, 500, 1000])
+    seg_curves = {m: [(grid, np.zeros(3), np.zeros(3)) for _ in segs] for m in window}
+    fig = stream_figure(
+        target="complex_open", learner="i2s", wave=4, tasks=8, window_tasks=200, max_evals=1000,
+        window=window, segs=segs, seg_curves=seg_curves,
+    )  # fmt: skip
+    ax = fig.axes[0]
+    assert "200" not in ax.get_ylabel() and "so far" in ax.get_ylabel()
+    assert "8 tasks" in ax.get_title()
+    assert window_label(200, 1000) == "% solved (the last 200 tasks)"

@@ -145,3 +145,53 @@ def mean_se(values: Sequence[float]) -> tuple[float, float, int]:
         return float("nan"), float("nan"), 0
     se = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
     return float(v.mean()), se, int(v.size)
+
+
+# ----------------------------------------------------------------------------- ranking against a reference
+
+
+def mean_rho_test(pairs_by_target: list[list[tuple[float, float]]], n_perm: int = 20_000, seed: int = 0) -> dict:
+    """The mean over targets of Spearman's rho and its two-sided permutation p-value.
+
+    pairs_by_target: per target, (diagnostic, reference) of each method. Under the
+    null the reference ranking is unrelated to the diagnostic: each target's
+    reference values are shuffled among its methods, independently per target,
+    `n_perm` times (a fixed seed: the same p-value every time).
+    """
+    usable = [p for p in pairs_by_target if len(p) >= 3]
+    if not usable:
+        return {"mean_rho": None, "p_value": None, "targets": 0}
+    g = torch.Generator().manual_seed(seed)
+    obs, null = [], torch.zeros(n_perm, dtype=torch.float64)
+    for pairs in usable:
+        a = average_ranks(torch.tensor([[x for x, _ in pairs]], dtype=torch.float64))[0]
+        b = average_ranks(torch.tensor([[y for _, y in pairs]], dtype=torch.float64))[0]
+        a, b = a - a.mean(), b - b.mean()
+        den = float(a.norm() * b.norm())
+        if den == 0:
+            continue
+        obs.append(float(a @ b) / den)
+        perm = torch.argsort(torch.rand(n_perm, len(pairs), generator=g), dim=1)
+        null += (b[perm] @ a) / den
+    if not obs:
+        return {"mean_rho": None, "p_value": None, "targets": 0}
+    null /= len(obs)
+    mean = float(np.mean(obs))
+    p = (1 + int((null.abs() >= abs(mean) - 1e-12).sum())) / (1 + n_perm)
+    return {"mean_rho": mean, "p_value": p, "targets": len(obs)}
+
+
+def metric_pairs(methods: dict, reference: dict[str, float], metric: str) -> list[tuple[float, float]]:
+    labels = [m for m in methods if methods[m]["method"] != "fitness" and m in reference]
+    pairs = [(methods[label][metric]["mean"], reference[label]) for label in labels]
+    return [(a, b) for a, b in pairs if a is not None]
+
+
+def rank_correlations(methods: dict, reference: dict[str, float], metrics: "tuple[str, ...]") -> dict:
+    """{metric: {"rho": Spearman over the BC methods, "n": methods}} of each diagnostic against the reference."""
+    out = {}
+    for m in metrics:
+        pairs = metric_pairs(methods, reference, m)
+        rho = spearman([a for a, _ in pairs], [b for _, b in pairs]) if len(pairs) >= 3 else float("nan")
+        out[m] = {"rho": None if not math.isfinite(rho) else float(rho), "n": len(pairs)}
+    return out

@@ -16,6 +16,7 @@ from torchbc.experiment.devices import parse_device, pick_device  # noqa: F401  
 from torchbc.experiment.runfolder import (  # noqa: F401  (the run-folder helpers every command uses)
     LOCK,
     _held,
+    finish,
     peak_rss_mb,
     prepare_out,
     release_inherited_locks,
@@ -81,14 +82,21 @@ def _setting_type(cls: type, key: str) -> Any:
     return tp
 
 
-def add_setting(p: argparse.ArgumentParser, flag: str, cls: type, key: str, help: str, **kw: Any) -> None:
+def add_setting(
+    p: argparse.ArgumentParser, flag: str, cls: type, key: str, help: "str | None" = None, **kw: Any
+) -> None:
     """A flag that overrides settings key `key` of `cls` (checked to exist; its type comes from the field).
 
-    List settings take several values (`--learners i2s xs`) or one comma-separated value.
+    List settings take several values (`--learners i2s xs`) or one comma-separated value. Without `help`,
+    the flag's help is the one the setting's field declares, with its default (`torchbc.setting`).
     """
     from typing import get_origin
 
+    from torchbc.setting import flag_help
+
     tp = _setting_type(cls, key)
+    if help is None:
+        help = flag_help(cls, key)
     if get_origin(tp) in (tuple, list):
         kw.setdefault("nargs", "+")
     elif tp in (int, float):
@@ -144,6 +152,12 @@ def add_run_flags(p: argparse.ArgumentParser, cls: type, out: str, what: str, ra
     )
     p.add_argument(
         "--resume", action="store_true", help=f"continue the interrupted {what} in --out with its saved settings"
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete what --out holds and start again (only a torchbc run folder: one with config.toml or "
+        "summary.json)",
     )
     if ray:
         add_ray_flag(p, cls)

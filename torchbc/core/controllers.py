@@ -31,6 +31,7 @@ import torch
 from torchbc import kernels
 from torchbc.errors import UsageError, check_choice, check_float_range, check_int_range
 from torchbc.sensors import N_ACTIONS
+from torchbc.setting import added_later, setting
 
 LEGACY_DNN = {"init_weight": 1.0, "mutation_order": "structure_first", "hidden_bias": False}
 """torchbc 0.1's DNN defaults: a run folder whose saved config has no [dnn] section was made with them."""
@@ -38,9 +39,6 @@ LEGACY_DNN = {"init_weight": 1.0, "mutation_order": "structure_first", "hidden_b
 DNN_0_2 = {"init_weight": 5.0, "mutation_order": "weights_first", "hidden_bias": False}
 """torchbc 0.2's DNN defaults (the appendix read as sferes2's nn2), by flags `--init-weight 5
 --mutation-order weights_first --no-hidden-bias`."""
-
-ADDED_KEYS = {"hidden_bias": False}
-"""[dnn] keys added after [dnn] itself, with the value that means what a saved [dnn] without them was made with."""
 
 
 @dataclass(frozen=True)
@@ -80,9 +78,23 @@ class DNNConfig:
     p_weight: float = 0.1
     weight_step: float = 1.0
     weight_limit: float = 5.0
-    init_weight: float = 1.0
-    mutation_order: Literal["weights_first", "structure_first"] = "weights_first"
-    hidden_bias: bool = True
+    init_weight: float = setting(
+        1.0,
+        help="initial and new-connection weights are uniform in [-W, W] (1, as in the first author's own DNN "
+        "code; 5, the appendix's weight limit read as nn2's range, was torchbc 0.2's default; design 4.5)",
+    )
+    mutation_order: Literal["weights_first", "structure_first"] = setting(
+        "weights_first",
+        help="perturb the weights before changing the structure (weights_first: nn2's order) or after "
+        "(structure_first: torchbc's order before 0.2)",
+    )
+    hidden_bias: bool = setting(
+        True,
+        before=False,
+        help="give every neuron an add-node mutation makes a connection from the bias input (as both lineages "
+        "of the paper's DNN do); --no-hidden-bias: torchbc 0.2's DNN, where a hidden neuron got a bias only if an "
+        "add-connection picked it. The 0.2 DNN: --init-weight 5 --mutation-order weights_first --no-hidden-bias",
+    )
 
     def __post_init__(self) -> None:
         check_int_range("n_sensors", self.n_sensors, 1, 30)
@@ -114,6 +126,11 @@ class DNNConfig:
         """Uniforms per child for the structural mutations (design §5.4): N_SCALAR_DRAWS, or one fewer
         without hidden biases (slot 9 is then never drawn, so the streams are those of torchbc 0.2)."""
         return N_SCALAR_DRAWS if self.hidden_bias else N_SCALAR_DRAWS - 1
+
+
+ADDED_KEYS = added_later(DNNConfig)
+"""[dnn] keys added after [dnn] itself, with the value that means what a saved [dnn] without them was made with
+(their fields' `before`: {"hidden_bias": False})."""
 
 
 @dataclass(frozen=True, eq=False)

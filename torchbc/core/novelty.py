@@ -101,7 +101,13 @@ class Archive:
         size: int64 [R].
         max_size: the most members a run's archive holds (design §5: 1,000).
         chunk: the capacity grows to a multiple of this (at least doubling).
+        added: what the last `add` did, (candidate, slot), int64 [R, L] each: run r's l-th
+            addition wrote its candidate `candidate[r, l]` into row `slot[r, l]` (an append when
+            the slot is the size it had, a replacement otherwise); `candidate[r, l] == P` marks
+            no l-th addition. None before the first `add` (and in `select`/`extend` copies).
     """
+
+    added: "tuple[torch.Tensor, torch.Tensor] | None" = None
 
     def __init__(
         self,
@@ -180,6 +186,8 @@ class Archive:
             candidate replaces member floor(u_slot · max_size).
         p_add: probability of adding each candidate, in [0, 1].
 
+        What was added, and where, is kept in `added` (for observers such as the diagnostics).
+
         Additions are applied in candidate order, so a run that fills up part-way
         through a batch appends first and replaces afterwards, exactly as one at a
         time. The loop runs over the i-th addition of every run at once, so it
@@ -196,6 +204,8 @@ class Archive:
         n_add = adds.sum(1)
         levels = int(n_add.max()) if p else 0
         if levels == 0:
+            none = torch.zeros(n_runs, 0, dtype=torch.int64, device=dev)
+            self.added = (none, none)
             return self
         self._grow(int((self.size + n_add).max()))
         cand = candidates.to(device=dev, dtype=self.features.dtype)
@@ -204,6 +214,7 @@ class Archive:
         rand_slot = (u_slot.to(dev) * self.max_size).floor().to(torch.int64).clamp_(0, self.max_size - 1)
         runs = torch.arange(n_runs, device=dev)
         size = self.size.clone()
+        slots = []
         for i in range(levels):
             c = order[:, i]
             active = c < p
@@ -212,6 +223,8 @@ class Archive:
             # inactive runs write their current row back, so nothing syncs on `active`
             new = torch.where(active[:, None], cand[runs, c], self.features[runs, slot])
             self.features[runs, slot] = new
+            slots.append(slot)
             size = torch.where(active, (size + 1).clamp_max(self.max_size), size)
         self.size = size
+        self.added = (order, torch.stack(slots, 1))
         return self

@@ -43,6 +43,7 @@ from torchbc.core.scorers import Scorer, get_scorer
 from torchbc.core.sim import Episodes
 from torchbc.errors import UsageError, check_float_range, check_int_range
 from torchbc.rng import RunRandom
+from torchbc.setting import setting
 
 
 @dataclass(frozen=True)
@@ -63,14 +64,14 @@ class SearchConfig:
         max_steps: episode length.
     """
 
-    pop_size: int = 100
-    n_parents: int = 25
-    children_per_parent: int = 4
-    max_evals: int = 10_000
-    k: int = 15
-    archive_p: float = 0.01
-    archive_max: int = 1000
-    max_steps: int = 200
+    pop_size: int = setting(100, help="individuals per generation (= n_parents × children_per_parent)")
+    n_parents: int = setting(25, help="the best-scoring individuals that reproduce")
+    children_per_parent: int = setting(4, help="children each parent produces")
+    max_evals: int = setting(10_000, help="evaluation budget per run")
+    k: int = setting(15, help="nearest neighbours in the novelty score")
+    archive_p: float = setting(0.01, help="probability that an evaluated individual joins the novelty archive")
+    archive_max: int = setting(1000, help="archive capacity; a newcomer then replaces a random member")
+    max_steps: int = setting(200, help="episode length, in steps")
 
     def __post_init__(self) -> None:
         check_int_range("pop_size", self.pop_size, 1, 100_000)

@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from torchbc.core.controllers import ADDED_KEYS
 from torchbc.errors import UsageError
+from torchbc.experiment.settings import RunSettings
 from torchbc.fileio import load_npz, meta_string, save_npz
+from torchbc.setting import added_later
 
 CHECKPOINT = "checkpoint.npz"
 FORMAT = "torchbc.checkpoint"
@@ -37,7 +38,7 @@ def _flatten(d: Mapping, prefix: str = "") -> dict:
 
 # Settings added after checkpoints were first written, with the value that gives the results of the versions
 # before them: left out of the hash at that value, so that those checkpoints still resume.
-ADDED_LATER = {f"dnn.{k}": v for k, v in ADDED_KEYS.items()}
+ADDED_LATER = added_later(RunSettings)  # the fields' `before` values: {"dnn.hidden_bias": False}
 
 
 def result_settings(cfg: Any, not_results: tuple[str, ...]) -> dict:

@@ -3,8 +3,8 @@
 Every method evaluate.py would run on a target (the same BC folders, the same
 pairing, the same labels) runs on held-out test tasks with a short budget, and a
 `Collector` watches each generation (`torchbc.core.run.run_jobs`'s observer): the
-cells the evaluated individuals end in, the novelty archive (shadowed cell by
-cell from the archive's own draws), the BC's and the ground truth's neighbours,
+cells the evaluated individuals end in, the novelty archive (cell by cell, as
+`Archive.add` records its additions), the BC's and the ground truth's neighbours,
 and novelty against fitness. The runs themselves are exactly evaluate.py's runs
 on those tasks (same seeds, streams and settings; only the budget is shorter), so
 a diagnostic never changes what it measures.
@@ -19,49 +19,40 @@ from __future__ import annotations
 import math
 import os
 import time
-import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
-from torchbc.analysis.diagnostics import (
-    DistinctSet,
-    cell_codes,
-    cell_of_code,
-    mean_se,
-    neighbourhood_preservation,
-    spearman,
-    spearman_rows,
-    uniformity_cv,
+from torchbc.analysis.collector import METRICS, Collector
+from torchbc.analysis.diagnostics import mean_rho_test, mean_se, metric_pairs, rank_correlations
+from torchbc.analysis.figures_diagnose import (
+    correlation_figure,
+    correlation_markdown,
+    coverage_figure,
+    coverage_maps,
+    diagnostics_figure,
+    per_generation_figure,
 )
-from torchbc.core.run import Generation, Job, run_jobs
+from torchbc.core.run import Job, run_jobs
 from torchbc.core.search import SearchConfig
 from torchbc.errors import UsageError
 from torchbc.experiment.evaluate import Method, check_bc_files
+from torchbc.experiment.runfolder import CONFIG, SUMMARY, finish  # noqa: F401  (the run-folder protocol)
 from torchbc.experiment.settings import EvalConfig
+from torchbc.experiment.stream_drift import (  # noqa: F401  (diagnose --stream: the drift of a stream's BC)
+    DRIFT_HEADER,
+    check_stream_folder,
+    stream_drift,
+    write_drift,
+)
 from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
+from torchbc.setting import not_results, setting
 
-CONFIG = "config.toml"
-SUMMARY = "summary.json"
-NOT_RESULTS = ("batch_runs", "ray")
 EVERY = 1000  # coverage is reported every this many evaluations ("per 1,000 evaluations")
 MAP_TASK = 0  # the task whose visited cells the coverage maps show
 
-# The diagnostics of one run, in per_task.csv order: (column, what, which way is better).
-METRICS: tuple[tuple[str, str, int], ...] = (
-    ("solved", "solved within the short budget (fraction)", +1),
-    ("cells", "distinct final cells of the evaluated individuals", +1),
-    ("poses", "distinct final poses (cell and heading)", +1),
-    ("cells_per_1000", "distinct final cells per 1,000 evaluations used", +1),
-    ("archive_cells", "distinct final cells of the novelty archive's members", +1),
-    ("neighbours", "neighbourhood preservation: BC k-NN near in final position", +1),
-    ("neighbours_excess", "neighbourhood preservation above chance", +1),
-    ("novelty_progress", "Spearman(novelty, fitness) within a generation", +1),
-    ("archive_cv", "archive uniformity: CV of nearest-neighbour distances (lower: more even)", -1),
-)
 PER_TASK_HEADER = ("method", "task_index", "task_seed", "evaluations") + tuple(m for m, _, _ in METRICS)
 PER_GEN_HEADER = ("method", "generation", "runs", "neighbours", "neighbours_chance", "novelty_progress")
 COVERAGE_HEADER = ("method", "evaluations", "runs", "cells", "cells_stderr", "poses", "poses_stderr")
@@ -77,114 +68,18 @@ class DiagnoseConfig(EvalConfig):
     the paper.
     """
 
-    tasks: int = 32
-    first_test: int = 500_000
-    pairing: str = "paper"
-    search: SearchConfig = field(default_factory=lambda: SearchConfig(max_evals=2000))
+    tasks: int = setting(32, help="test tasks to diagnose on")  # affects results: a diagnosis never extends
+    first_test: int = setting(
+        500_000, help="offset of the first task in the test seed range (500,000: clear of evaluations' tasks)"
+    )
+    pairing: str = setting("paper", help="which BC folders serve a target (as evaluate.py)")
+    search: SearchConfig = setting(
+        default_factory=lambda: SearchConfig(max_evals=2000), help="the search's settings ([search])"
+    )
 
 
-@dataclass
-class _Run:
-    owner: int
-    evals: int = 0
-    coverage: list = field(default_factory=list)  # (evaluations, cells, poses) after each generation
-    archive: list = field(default_factory=list)  # final-cell codes of the archive's members, in slot order
-    neighbours: list = field(default_factory=list)
-    chance: list = field(default_factory=list)
-    progress: list = field(default_factory=list)
-    archive_cv: float = float("nan")
-
-
-class Collector:
-    """The observer of one target's searches: per run (job key) coverage, archive and per-generation measures."""
-
-    def __init__(self, k: int, map_tasks: "set | None" = None) -> None:
-        self.k = k
-        self.runs: dict[Any, _Run] = {}
-        self.cells, self.poses = DistinctSet(), DistinctSet()
-        self.map_tasks = map_tasks or set()
-        self.visits: dict[Any, dict[int, int]] = {}  # key -> {cell code: individuals ending there}
-        self.per_gen: dict[tuple[Any, int], list] = {}  # (group, run's generation) -> [(neighbours, chance, progress)]
-
-    def __call__(self, g: Generation) -> None:
-        search, cfg = g.search, g.search.config
-        r, p = len(g.keys), cfg.pop_size
-        for key in g.keys:
-            if key not in self.runs:
-                self.runs[key] = _Run(owner=len(self.runs))
-        runs = [self.runs[key] for key in g.keys]
-        evals = search.evaluations_now
-        inc = torch.tensor([e - run.evals for e, run in zip(evals, runs)])
-        counted = torch.arange(p)[None, :] < inc[:, None]  # [R, P]: the individuals this generation counted
-        xy = g.episodes.final_xy.reshape(r, p, 2).cpu()
-        cells = cell_codes(xy)
-        poses = cell_codes(xy, g.episodes.final_heading.reshape(r, p).cpu())
-        owner = torch.tensor([run.owner for run in runs])[:, None].expand(r, p)
-        self.cells.add(owner[counted], cells[counted])
-        self.poses.add(owner[counted], poses[counted])
-        n_cells = self.cells.count([run.owner for run in runs])
-        n_poses = self.poses.count([run.owner for run in runs])
-        for j, (key, run) in enumerate(zip(g.keys, runs)):
-            run.evals = evals[j]
-            run.coverage.append((run.evals, n_cells[j], n_poses[j]))
-            if key[1] in self.map_tasks:
-                v = self.visits.setdefault(key, {})
-                for c in cells[j][counted[j]].tolist():
-                    v[c] = v.get(c, 0) + 1
-        if g.features is None:  # no BC (fitness search): coverage only
-            return
-        d_bc = g.bc.distance(g.features, g.features)
-        d_true = torch.cdist(xy.to(torch.float64), xy.to(torch.float64))
-        nb, ch = neighbourhood_preservation(d_bc.cpu(), d_true, self.k)
-        prog = spearman_rows(search.scores.cpu(), g.fitness.cpu())
-        u_add, u_slot = (u.cpu() for u in search.draws)
-        # the replacement slot as Archive.add computes it: floor(u · max_size) in float32
-        slots = (u_slot * cfg.archive_max).floor().to(torch.int64).clamp_(0, cfg.archive_max - 1)
-        for j, run in enumerate(runs):
-            gen = len(run.neighbours)  # this run's own generation (runs of a method start at different times)
-            self.per_gen.setdefault((g.group, gen), []).append((float(nb[j]), float(ch[j]), float(prog[j])))
-            run.neighbours.append(float(nb[j]))
-            run.chance.append(float(ch[j]))
-            run.progress.append(float(prog[j]))
-            # the archive's additions, exactly as Archive.add makes them (in candidate order)
-            for i in (u_add[j] < cfg.archive_p).nonzero().squeeze(1).tolist():
-                code = int(cells[j, i])
-                if len(run.archive) < cfg.archive_max:
-                    run.archive.append(code)
-                else:
-                    run.archive[int(slots[j, i])] = code
-        for j in g.ended:
-            members = search.archive.members(j)
-            if members.shape[0] >= 3:
-                runs[j].archive_cv = uniformity_cv(g.bc.distance(members[None], members[None])[0].cpu())
-
-    def row(self, key: Any, max_evals: int, solved: bool) -> dict:
-        """The diagnostics of one finished run (see METRICS)."""
-        run = self.runs[key]
-        cov = run.coverage
-        nb, ch, pr = (mean_se(x)[0] for x in (run.neighbours, run.chance, run.progress))
-        return {
-            "evaluations": run.evals,
-            "solved": float(solved),
-            "cells": cov[-1][1],
-            "poses": cov[-1][2],
-            "cells_per_1000": cov[-1][1] * 1000.0 / max(run.evals, 1),
-            "archive_cells": len(set(run.archive)) if run.neighbours else float("nan"),
-            "neighbours": nb,
-            "neighbours_excess": nb - ch,
-            "novelty_progress": pr,
-            "archive_cv": run.archive_cv,
-        }
-
-    def coverage_at(self, key: Any, points: list[int]) -> np.ndarray:
-        """float [len(points), 2]: (cells, poses) after each evaluation count (a run that ended
-        earlier, by solving its task, keeps its last figures)."""
-        cov = self.runs[key].coverage
-        out = np.zeros((len(points), 2))
-        for i, e in enumerate(points):
-            last = [c for c in cov if c[0] <= e]
-            out[i] = last[-1][1:] if last else (0, 0)
-        return out
+NOT_RESULTS = not_results(DiagnoseConfig)
+"""Settings a resume may change (their fields say `results=False`): batch_runs and ray."""
 
 
 # ----------------------------------------------------------------------------- one target
@@ -257,7 +152,7 @@ def _fmt4(*xs: float) -> list[str]:
     return [_fmt(x) for x in xs]
 
 
-# ----------------------------------------------------------------------------- reference ranking
+# ----------------------------------------------------------------------------- the reference evaluation
 
 
 def reference_solved(folder: str, target: str) -> dict[str, float]:
@@ -281,55 +176,6 @@ def reference_solved(folder: str, target: str) -> dict[str, float]:
     )
 
 
-def mean_rho_test(pairs_by_target: list[list[tuple[float, float]]], n_perm: int = 20_000, seed: int = 0) -> dict:
-    """The mean over targets of Spearman's rho and its two-sided permutation p-value.
-
-    pairs_by_target: per target, (diagnostic, reference) of each method. Under the
-    null the reference ranking is unrelated to the diagnostic: each target's
-    reference values are shuffled among its methods, independently per target,
-    `n_perm` times (a fixed seed: the same p-value every time).
-    """
-    from torchbc.analysis.diagnostics import average_ranks
-
-    usable = [p for p in pairs_by_target if len(p) >= 3]
-    if not usable:
-        return {"mean_rho": None, "p_value": None, "targets": 0}
-    g = torch.Generator().manual_seed(seed)
-    obs, null = [], torch.zeros(n_perm, dtype=torch.float64)
-    for pairs in usable:
-        a = average_ranks(torch.tensor([[x for x, _ in pairs]], dtype=torch.float64))[0]
-        b = average_ranks(torch.tensor([[y for _, y in pairs]], dtype=torch.float64))[0]
-        a, b = a - a.mean(), b - b.mean()
-        den = float(a.norm() * b.norm())
-        if den == 0:
-            continue
-        obs.append(float(a @ b) / den)
-        perm = torch.argsort(torch.rand(n_perm, len(pairs), generator=g), dim=1)
-        null += (b[perm] @ a) / den
-    if not obs:
-        return {"mean_rho": None, "p_value": None, "targets": 0}
-    null /= len(obs)
-    mean = float(np.mean(obs))
-    p = (1 + int((null.abs() >= abs(mean) - 1e-12).sum())) / (1 + n_perm)
-    return {"mean_rho": mean, "p_value": p, "targets": len(obs)}
-
-
-def _pairs(methods: dict, reference: dict[str, float], metric: str) -> list[tuple[float, float]]:
-    labels = [m for m in methods if methods[m]["method"] != "fitness" and m in reference]
-    pairs = [(methods[label][metric]["mean"], reference[label]) for label in labels]
-    return [(a, b) for a, b in pairs if a is not None]
-
-
-def rank_correlations(methods: dict, reference: dict[str, float]) -> dict:
-    """{metric: {"rho": Spearman over the BC methods, "n": methods}} of each diagnostic against the reference."""
-    out = {}
-    for m, _, _ in METRICS:
-        pairs = _pairs(methods, reference, m)
-        rho = spearman([a for a, _ in pairs], [b for _, b in pairs]) if len(pairs) >= 3 else float("nan")
-        out[m] = {"rho": _num(rho), "n": len(pairs)}
-    return out
-
-
 # ----------------------------------------------------------------------------- outputs
 
 
@@ -346,7 +192,12 @@ def write_target(cfg: DiagnoseConfig, target: str, tables: dict, col: Collector,
     write_csv(os.path.join(folder, "coverage.csv"), COVERAGE_HEADER, tables["coverage"])
     figs = {
         "coverage": coverage_figure(target, tables),
-        "coverage_maps": coverage_maps(cfg, target, col, list(tables["methods"])),
+        "coverage_maps": coverage_maps(
+            cfg.domain(target).task(TEST.start + cfg.first_test + MAP_TASK, max_steps=cfg.search.max_steps),
+            target,
+            TEST.start + cfg.first_test + MAP_TASK,
+            {label: col.visits.get((label, MAP_TASK), {}) for label in tables["methods"]},
+        ),
         "diagnostics": diagnostics_figure(target, tables["methods"]),
         "per_generation": per_generation_figure(target, tables["per_gen"]),
     }
@@ -390,172 +241,6 @@ def write_target(cfg: DiagnoseConfig, target: str, tables: dict, col: Collector,
     return summary
 
 
-def _plt_figure(w: float, h: float) -> Any:
-    from torchbc.analysis.figures import _new_figure
-
-    return _new_figure((w, h), 110)
-
-
-def coverage_figure(target: str, tables: dict) -> Any:
-    """Distinct final cells (mean ± s.e. over tasks) against evaluations, one line per method."""
-    fig = _plt_figure(6.5, 4.2)
-    ax = fig.add_subplot(1, 1, 1)
-    by: dict[str, list] = {}
-    for label, e, _, cells, se, _, _ in tables["coverage"]:
-        by.setdefault(label, []).append((e, float(cells), float(se) if se else 0.0))
-    for label, pts in by.items():
-        a = np.array(pts)
-        ax.plot(a[:, 0], a[:, 1], marker="o", ms=3, label=label)
-        ax.fill_between(a[:, 0], a[:, 1] - a[:, 2], a[:, 1] + a[:, 2], alpha=0.2)
-    ax.set_xlabel("evaluations")
-    ax.set_ylabel("distinct final cells (mean ± s.e.)")
-    ax.set_title(f"{target}: coverage of the maze", fontsize=10)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-def coverage_maps(cfg: DiagnoseConfig, target: str, col: Collector, labels: list[str]) -> Any:
-    """Where the evaluated individuals of diagnostic task MAP_TASK ended, one panel per method, over the maze."""
-    from matplotlib.colors import LogNorm
-
-    from torchbc.maze.render import view_window, window_cells
-
-    maze = cfg.domain(target).task(TEST.start + cfg.first_test + MAP_TASK, max_steps=cfg.search.max_steps)
-    pts = [cell_of_code(list(col.visits.get((label, MAP_TASK), {}))) for label in labels]
-    allpts = np.concatenate([p for p in pts if len(p)] or [np.zeros((0, 2), dtype=np.int64)])
-    window = view_window(maze, allpts if len(allpts) else None)
-    x0, y0, x1, y1 = window
-    cells = window_cells(maze, window)
-    n = len(labels)
-    cols = min(4, n)
-    rows = -(-n // cols)
-    fig = _plt_figure(3.2 * cols, 3.7 * rows + 0.4)
-    for i, label in enumerate(labels):
-        ax = fig.add_subplot(rows, cols, i + 1)
-        ax.imshow(cells == 1, origin="lower", cmap="Greys", extent=(x0 - 0.5, x1 + 0.5, y0 - 0.5, y1 + 0.5))
-        if maze.forest:
-            ax.imshow(
-                np.ma.masked_where(cells != 2, cells),
-                origin="lower",
-                cmap="Greens",
-                vmin=0,
-                vmax=3,
-                extent=(x0 - 0.5, x1 + 0.5, y0 - 0.5, y1 + 0.5),
-            )
-        heat = np.zeros(cells.shape)
-        for code, count in col.visits.get((label, MAP_TASK), {}).items():
-            x, y = cell_of_code([code])[0]
-            if x0 <= x <= x1 and y0 <= y <= y1:
-                heat[y - y0, x - x0] = count
-        if heat.any():
-            ax.imshow(
-                np.ma.masked_where(heat == 0, heat),
-                origin="lower",
-                cmap="magma_r",
-                norm=LogNorm(vmin=1, vmax=max(heat.max(), 2)),
-                extent=(x0 - 0.5, x1 + 0.5, y0 - 0.5, y1 + 0.5),
-                alpha=0.85,
-            )
-        ax.plot(*maze.start, marker="o", color="#1f6fd1", ms=5)
-        ax.plot(*maze.goal, marker="*", color="#ffc61a", mec="black", ms=9)
-        ax.set_title(f"{label}\n{int((heat > 0).sum())} cells", fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.suptitle(
-        f"{target}, test task {TEST.start + cfg.first_test + MAP_TASK}: final cells of every evaluation", fontsize=9
-    )
-    fig.tight_layout()
-    return fig
-
-
-def per_generation_figure(target: str, per_gen: list[tuple]) -> Any:
-    """Neighbourhood preservation (solid; chance dotted) and novelty ↔ progress against the generation."""
-    fig = _plt_figure(11, 4.0)
-    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    by: dict[str, list] = {}
-    for label, gen, _, nb, ch, pr in per_gen:
-        by.setdefault(label, []).append((gen, *(float(v) if v != "" else np.nan for v in (nb, ch, pr))))
-    for label, pts in by.items():
-        a = np.array(pts, dtype=np.float64)
-        (line,) = ax1.plot(a[:, 0], a[:, 1], label=label)
-        ax1.plot(a[:, 0], a[:, 2], ls=":", color=line.get_color())
-        ax2.plot(a[:, 0], a[:, 3], label=label)
-    ax1.set_title(f"{target}: neighbourhood preservation (dotted: chance)", fontsize=9)
-    ax2.set_title(f"{target}: Spearman(novelty, fitness)", fontsize=9)
-    for ax in (ax1, ax2):
-        ax.set_xlabel("generation")
-    ax2.axhline(0, color="grey", lw=0.5)
-    ax2.legend(fontsize=6)
-    fig.tight_layout()
-    return fig
-
-
-def diagnostics_figure(target: str, methods: dict) -> Any:
-    """One bar panel per diagnostic (mean ± s.e. over tasks), a bar per method."""
-    shown = ("solved", "cells", "archive_cells", "neighbours_excess", "novelty_progress", "archive_cv")
-    fig = _plt_figure(12, 6)
-    labels = list(methods)
-    x = np.arange(len(labels))
-    for i, m in enumerate(shown):
-        ax = fig.add_subplot(2, 3, i + 1)
-        mean = [methods[label][m]["mean"] for label in labels]
-        err = [methods[label][m]["stderr"] or 0.0 for label in labels]
-        ax.bar(x, [v if v is not None else 0.0 for v in mean], yerr=err, color="#4c78a8", capsize=2)
-        ax.set_xticks(x)
-        ax.set_xticklabels(labels, rotation=60, ha="right", fontsize=6)
-        ax.set_title(m, fontsize=9)
-    fig.suptitle(f"{target}: BC diagnostics (mean ± s.e. over tasks)", fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def correlation_figure(correlations: dict) -> Any:
-    """A heat map: each diagnostic's rank correlation with the reference ranking, per target and on average."""
-    targets = list(correlations)
-    metrics = [m for m, _, _ in METRICS]
-    a = np.array(
-        [
-            [correlations[t][m]["rho"] if correlations[t][m]["rho"] is not None else np.nan for t in targets]
-            for m in metrics
-        ]
-    )
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a diagnostic with no finite value has no mean
-        mean = np.nanmean(a, axis=1, keepdims=True) if a.size else a
-    a = np.concatenate([a, mean], 1)
-    fig = _plt_figure(1.2 * len(targets) + 4, 0.45 * len(metrics) + 1.6)
-    ax = fig.add_subplot(1, 1, 1)
-    im = ax.imshow(a, cmap="RdBu", vmin=-1, vmax=1, aspect="auto")
-    ax.set_xticks(range(len(targets) + 1))
-    ax.set_xticklabels(targets + ["mean"], rotation=30, ha="right", fontsize=7)
-    ax.set_yticks(range(len(metrics)))
-    ax.set_yticklabels(metrics, fontsize=7)
-    for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            if np.isfinite(a[i, j]):
-                ax.text(j, i, f"{a[i, j]:+.2f}", ha="center", va="center", fontsize=6)
-    fig.colorbar(im, ax=ax, fraction=0.03)
-    ax.set_title("Spearman over BCs: diagnostic vs solved % of the reference evaluation", fontsize=9)
-    fig.tight_layout()
-    return fig
-
-
-def correlation_markdown(correlations: dict, overall: "dict | None" = None) -> str:
-    """The rank-correlation table (rows: diagnostics; columns: targets, their mean and its permutation p-value)."""
-    targets = list(correlations)
-    lines = ["| diagnostic | " + " | ".join(targets) + " | mean | p |", "|---" * (len(targets) + 3) + "|"]
-    for m, _, _ in METRICS:
-        vals = [correlations[t][m]["rho"] for t in targets]
-        fin = [v for v in vals if v is not None]
-        cells = [f"{v:+.2f}" if v is not None else "–" for v in vals]
-        mean = f"{np.mean(fin):+.2f}" if fin else "–"
-        p = (overall or {}).get(m, {}).get("p_value")
-        pv = f"{p:.3g}" if p is not None else "–"
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {mean} | {pv} |")
-    return "\n".join(lines) + "\n"
-
-
 def run_diagnosis(
     cfg: DiagnoseConfig,
     plans: dict[str, list[Method]],
@@ -593,9 +278,9 @@ def run_diagnosis(
     if reference:
         refs = {t: reference_solved(reference, t) for t in summaries}
         for target, s in summaries.items():
-            corr[target] = rank_correlations(s["methods"], refs[target])
+            corr[target] = rank_correlations(s["methods"], refs[target], tuple(m for m, _, _ in METRICS))
         for m, _, _ in METRICS:
-            overall[m] = mean_rho_test([_pairs(s["methods"], refs[t], m) for t, s in summaries.items()])
+            overall[m] = mean_rho_test([metric_pairs(s["methods"], refs[t], m) for t, s in summaries.items()])
     summary = {
         "format": "torchbc.diagnose",
         "version": 1,
@@ -617,6 +302,7 @@ def run_diagnosis(
         write_atomic(os.path.join(out, "rank_correlation.png"), lambda f: save_figure(fig, f, "png"), binary=True)
         write_atomic(os.path.join(out, "rank_correlation.md"), lambda f: f.write(correlation_markdown(corr, overall)))
     write_json(os.path.join(out, SUMMARY), summary)
+    finish(out)
     return summary
 
 
@@ -642,177 +328,3 @@ def summary_text(summary: dict) -> str:
             correlation_markdown(summary["rank_correlations"], summary.get("rank_correlation_over_targets")).rstrip()
         )
     return "\n".join(lines) + "\n"
-
-
-# ----------------------------------------------------------------------------- drift of a stream's BC
-
-DRIFT_HEADER = ("update", "tasks", "seen_I", "seen_S", "neighbour_drift", "weight_change", "probe")
-DRIFT_PROBE = 2000  # the most stream behaviours the neighbour drift is measured on
-
-
-def _weights(est: Any) -> "np.ndarray | None":
-    w = getattr(est, "weights_", None)
-    return None if w is None else np.array(w, dtype=np.float64)  # a copy: the learner's own may change
-
-
-def _distances(est: Any, x: Any) -> torch.Tensor:
-    """float64 [n, n]: the learned BC's distances between the rows of x (Euclidean in its transform),
-    from sparse products when the transform is sparse (forest SPIRIT rows have 196,608 columns)."""
-    import scipy.sparse as sp
-
-    z = est.transform(x)
-    if sp.issparse(z):
-        g = torch.from_numpy(np.asarray((z @ z.T).todense(), dtype=np.float64))
-    else:
-        zt = torch.from_numpy(np.asarray(z, dtype=np.float64))
-        g = zt @ zt.T
-    sq = torch.diagonal(g)
-    return (sq[:, None] + sq[None, :] - 2 * g).clamp_min_(0).sqrt_()
-
-
-def check_stream_folder(folder: str) -> None:
-    """UsageError unless `folder` holds a task stream (its config.toml and checkpoint.npz)."""
-    if not all(os.path.isfile(os.path.join(folder, f)) for f in ("config.toml", "checkpoint.npz")):
-        raise UsageError(
-            f"--stream {folder!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
-            "allowed: an output folder of python -m torchbc.stream"
-        )
-
-
-def stream_drift(folder: str, device: Any, k: int = 15) -> tuple[list[tuple], dict]:
-    """How much each update of a task stream's learner moved its BC (rows of DRIFT_HEADER, facts).
-
-    The updates are replayed from the stream's checkpoint: its start (--bcs) and
-    the stream runs' I and S fed in the same chunks, with `partial_fit`, which is
-    deterministic, so the replayed learner is the stream's (checked against the
-    learner the checkpoint holds). For every update, on a fixed probe (the first
-    DRIFT_PROBE stream behaviours): neighbour drift = 1 − the neighbourhood
-    preservation of the new BC's k nearest neighbours against the old BC's (0: no
-    behaviour's neighbours changed); and for weight learners 1 − the cosine of the
-    old and new weight vectors.
-    """
-    from torchbc.experiment.config import from_dict
-    from torchbc.experiment.runfolder import saved_settings
-    from torchbc.experiment.stream import (
-        CONFIG as STREAM_CONFIG,
-    )
-    from torchbc.experiment.stream import (
-        StreamConfig,
-        StreamState,
-        feed,
-        learned_bc,
-        load_start,
-        make_stream_learner,
-        start_learner,
-    )
-    from torchbc.experiment.stream import (
-        checkpoint as stream_checkpoint,
-    )
-
-    check_stream_folder(folder)
-    path = os.path.join(folder, STREAM_CONFIG)
-    cfg = from_dict(StreamConfig, saved_settings(path))  # as the version that wrote it ([dnn] keys added later)
-    st = StreamState.load(stream_checkpoint(cfg, folder), cfg, device)
-    start = load_start(cfg)
-    est = start_learner(cfg, start, device)[0] if start is not None else None
-    data = st.behaviours()
-    probe = data.spirit()[: min(DRIFT_PROBE, len(data))]
-    rows, fed, prev = [], 0, est
-    for u, h in enumerate(st.history[1:], 1):
-        chunk = st.between(fed, h["tasks"])
-        fed = h["tasks"]
-        if not len(chunk):
-            continue
-        old_bc = learned_bc(prev)
-        old_d = _distances(prev, probe) if old_bc is not None else None
-        old_w = _weights(prev) if old_bc is not None else None
-        if est is None:
-            est = make_stream_learner(cfg, device)
-        feed(est, chunk)
-        nd = wc = float("nan")
-        if old_d is not None and learned_bc(est) is not None and probe.shape[0] > 1:
-            keep, _ = neighbourhood_preservation(_distances(est, probe)[None], old_d[None], k)
-            nd = 1.0 - float(keep[0])
-            w0, w1 = old_w, _weights(est)
-            if w0 is not None and w1 is not None:
-                den = float(np.linalg.norm(w0) * np.linalg.norm(w1))
-                wc = 1.0 - float(w0 @ w1) / den if den > 0 else float("nan")
-        rows.append((u, h["tasks"], h["seen_I"], h["seen_S"], _fmt(nd), _fmt(wc), probe.shape[0]))
-        prev = _snapshot(est)
-    same = _same_learner(est, st.learner)
-    if not same:
-        raise UsageError(f"--stream {folder!r}: replaying its updates did not give the learner its checkpoint holds")
-    facts = {"stream": folder, "learner": cfg.learner, "tasks": st.done, "updates": len(rows), "replay_equal": same}
-    return rows, facts
-
-
-def _snapshot(est: Any) -> Any:
-    """An independent copy of a learner (the next partial_fit must not move it)."""
-    import copy
-
-    return copy.deepcopy(est)
-
-
-def _same_learner(a: Any, b: Any) -> bool:
-    if a is None or b is None:
-        return a is None and b is None
-    wa, wb = _weights(a), _weights(b)
-    if wa is not None or wb is not None:
-        return wa is not None and wb is not None and bool(np.array_equal(wa, wb))
-    sa, sb = a.encoder_.state_dict(), b.encoder_.state_dict()
-    return list(sa) == list(sb) and all(torch.equal(sa[n], sb[n]) for n in sa)
-
-
-def drift_figure(rows: list[tuple], facts: dict) -> Any:
-    """Neighbour drift (and weight change) against tasks seen, one point per update."""
-    fig = _plt_figure(6.5, 4.0)
-    ax = fig.add_subplot(1, 1, 1)
-    t = [r[1] for r in rows]
-    for col, label in ((4, "neighbour drift (1 − k-NN kept)"), (5, "1 − cos(w_old, w_new)")):
-        v = [float(r[col]) if r[col] != "" else np.nan for r in rows]
-        if np.isfinite(v).any():
-            ax.plot(t, v, marker="o", ms=3, label=label)
-    ax.set_xlabel("stream tasks fed")
-    ax.set_ylabel("change per update")
-    ax.set_yscale("log")
-    ax.set_title(f"drift of the {facts['learner']} stream BC ({facts['stream']})", fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-def write_drift(folder: str, out: str, device: Any, k: int, extra: dict) -> dict:
-    """drift.csv, drift.png, TensorBoard scalars and summary.json of a stream's drift, in `out`."""
-    import shutil
-
-    from torch.utils.tensorboard import SummaryWriter
-
-    from torchbc.experiment.tblog import add_figure
-    from torchbc.maze.render import save_figure
-
-    rows, facts = stream_drift(folder, device, k)
-    write_csv(os.path.join(out, "drift.csv"), DRIFT_HEADER, rows)
-    shutil.rmtree(os.path.join(out, "tb"), ignore_errors=True)  # rewritten whole
-    fig = drift_figure(rows, facts)
-    write_atomic(os.path.join(out, "drift.png"), lambda f: save_figure(fig, f, "png"), binary=True)
-    writer = SummaryWriter(os.path.join(out, "tb"))
-    try:
-        for r in rows:
-            if r[4] != "":
-                writer.add_scalar("drift/neighbours", float(r[4]), r[1])
-            if r[5] != "":
-                writer.add_scalar("drift/weights", float(r[5]), r[1])
-        add_figure(writer, "figures/drift", fig)
-    finally:
-        writer.close()
-    nd = [float(r[4]) for r in rows if r[4] != ""]
-    summary = {
-        "format": "torchbc.diagnose.drift",
-        "version": 1,
-        **facts,
-        "k": k,
-        "neighbour_drift": {"first": nd[0] if nd else None, "last": nd[-1] if nd else None},
-        **extra,
-    }
-    write_json(os.path.join(out, SUMMARY), summary)
-    return summary

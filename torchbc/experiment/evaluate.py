@@ -22,25 +22,24 @@ import numpy as np
 from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
-from torchbc.experiment.config import dump_toml, from_dict, load_toml
+from torchbc.experiment.config import from_dict, load_toml
 from torchbc.experiment.methods import PAPER_SOURCES, get_method, method_names
 from torchbc.experiment.report import PER_TASK_HEADER, SUMMARY, table_markdown, write_outputs
-from torchbc.experiment.runfolder import prepare_out
+from torchbc.experiment.runfolder import CONFIG, finish, prepare_out, write_config
 from torchbc.experiment.settings import EvalConfig
 from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TEST
-from torchbc.fileio import read_csv, write_atomic
+from torchbc.fileio import read_csv
 from torchbc.learners import LEARNERS
 from torchbc.learners.registry import default_learners
 from torchbc.maze import DOMAINS, get_domain
 from torchbc.sensors import GOAL_FRAMES, n_spirit_features
+from torchbc.setting import not_results
 
-CONFIG = "config.toml"
-# Settings a resume may change: batch_runs only schedules the work (runs are
-# batch-independent); tasks may grow or shrink, since test task i is always
-# first_test + i and each (method, task) result stands on its own, so a finished
-# evaluation can be extended to more tasks without redoing any.
-NOT_RESULTS = ("batch_runs", "tasks", "ray")
+NOT_RESULTS = not_results(EvalConfig)
+"""Settings a resume may change (declared in EvalConfig's fields, `results=False`): scheduling (batch_runs,
+ray) and the task count (test task i is always first_test + i and each (method, task) result stands on its
+own, so a finished evaluation can be extended to more tasks without redoing any)."""
 
 
 # ----------------------------------------------------------------------------- learned BCs
@@ -394,6 +393,7 @@ def run_evaluation(
     resume: bool = False,
     quiet: bool = False,
     notice: str = "",
+    overwrite: bool = False,
 ) -> int:
     """The whole of evaluate.py once its settings and methods are resolved (or continue it with `resume`).
 
@@ -401,13 +401,13 @@ def run_evaluation(
     which learned BCs were found for an evaluation given no --bcs (`find_trained_bcs`).
     """
     device = executor.local_device
-    prepare_out(out, resume, CONFIG)
+    prepare_out(out, resume, CONFIG, overwrite)
     if notice:
         print(notice, file=sys.stderr)
     ckpt = checkpoint(cfg, out)
     if resume and ckpt.exists():
         res = Results.load(ckpt, cfg)
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # tasks may have changed
+        write_config(out, cfg)  # tasks may have changed
     elif resume and os.path.isfile(os.path.join(out, SUMMARY)):
         res = Results.from_outputs(cfg, out)
         check_bc_files(res.bc_files, cfg, out)
@@ -417,10 +417,11 @@ def run_evaluation(
             and from_dict(EvalConfig, load_toml(os.path.join(out, CONFIG))).tasks == cfg.tasks
         ):
             print(f"{out}: evaluation already finished (summary.json exists); nothing to do")
+            finish(out)
             return 0
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        write_config(out, cfg)
     else:
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        write_config(out, cfg)
         res = Results(cfg)
     if not quiet:
         for t, ms in plans.items():
@@ -434,4 +435,5 @@ def run_evaluation(
     summary = write_outputs(cfg, plans, res, out, device, result_hash(cfg), executor.description, bc_files(cfg))
     ckpt.remove()
     print(table_markdown([summary] if "methods" in summary else summary["targets"]), end="")
+    finish(out)
     return 0

@@ -17,12 +17,15 @@ import numpy as np
 from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_stats
 from torchbc.errors import UsageError
 from torchbc.experiment.config import to_dict
-from torchbc.experiment.runfolder import peak_rss_mb, versions
+from torchbc.experiment.runfolder import (
+    SUMMARY,  # noqa: F401  (the run-folder protocol's names)
+    peak_rss_mb,
+    versions,
+)
 from torchbc.experiment.settings import EvalConfig
 from torchbc.experiment.tasks import TEST
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
 
-SUMMARY = "summary.json"
 PER_TASK_HEADER = ("method", "task_seed", "solved", "evaluations")
 CURVES_HEADER = ("target", "method", "evaluations", "solved_fraction", "stderr")
 

@@ -1,9 +1,15 @@
-"""A run folder (--out): checked, locked, resumed, and the facts its summary records.
+"""A run folder (--out): the one protocol every pipeline (train, evaluate, stream, diagnose, and the
+paper and settling experiments through them) writes its folder by.
 
-Every pipeline (train, evaluate, stream, diagnose, paper, settling) writes into one
-folder the same way: the folder is checked and locked (`prepare_out`), its settings
-are resolved against a saved config on --resume (`resolve_settings`), and its summary
-records the versions and peak memory of the run (`versions`, `peak_rss_mb`).
+1. settings: defaults <- --config <- flags, or on --resume the folder's saved ones, of which only
+   the settings that do not affect results may change (`resolve_settings`);
+2. the folder: new or empty, or with --resume one holding a run, or with --overwrite one that
+   looks like a torchbc run folder (config.toml or summary.json), whose contents are then
+   deleted; checked writable and locked against a second run (`prepare_out`);
+3. config.toml first (`write_config`), then the pipeline's checkpoints (`torchbc.experiment.checkpoint`)
+   as it goes;
+4. summary.json last (its presence marks a finished run; it records `versions` and `peak_rss_mb`),
+   then `finish`: the lock is released and its file removed, so no `.lock` stays in a finished folder.
 """
 
 from __future__ import annotations
@@ -23,17 +29,69 @@ LOCK = ".lock"
 _held: dict = {}  # folder -> its open lock file: released when the process ends, however it ends
 
 
-def prepare_out(path: str, resume: bool, marker: str) -> None:
-    """Make sure `path` can take a new run (absent or empty) or, with resume, holds one (has `marker`)."""
+_OVERWRITE: set = set()  # folders whose command asked for --overwrite (`resolve_settings`), for `prepare_out`
+
+
+def looks_like_run_folder(path: str) -> bool:
+    """Whether `path` holds a torchbc run (its config.toml or summary.json): what --overwrite may delete."""
+    return any(os.path.isfile(os.path.join(path, name)) for name in (CONFIG, SUMMARY))
+
+
+def check_overwrite(path: str, resume: bool = False) -> None:
+    """UsageError unless --overwrite may delete what `path` holds (nothing, or a torchbc run folder)."""
+    if resume:
+        raise UsageError("give --resume (continue the run in --out) or --overwrite (start it again), not both")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"--out {path!r} is a file; allowed: a folder (created if missing)")
+    if os.path.isdir(path) and set(os.listdir(path)) - {LOCK} and not looks_like_run_folder(path):
+        raise UsageError(
+            f"--overwrite: {path!r} does not look like a torchbc run folder (no {CONFIG} or {SUMMARY}), so "
+            "nothing in it is deleted; use another --out"
+        )
+
+
+def request_overwrite(path: str, resume: bool = False) -> None:
+    """Check --overwrite of `path` now (before anything runs) and let `prepare_out` delete its contents later."""
+    check_overwrite(path, resume)
+    _OVERWRITE.add(os.path.realpath(path))
+
+
+def _clear(path: str) -> None:
+    """Delete everything in `path` but the lock this process holds on it."""
+    import shutil
+
+    for name in os.listdir(path):
+        p = os.path.join(path, name)
+        if name == LOCK:
+            continue
+        try:
+            if os.path.isdir(p) and not os.path.islink(p):
+                shutil.rmtree(p)
+            else:
+                os.unlink(p)
+        except OSError as e:
+            raise UsageError(f"--overwrite: cannot delete {p!r}: {e.strerror}") from None
+
+
+def prepare_out(path: str, resume: bool, marker: str, overwrite: bool = False) -> None:
+    """Make sure `path` can take a new run (absent or empty) or, with resume, holds one (has `marker`);
+    with `overwrite` (or `request_overwrite`), a torchbc run folder's contents are deleted first, under the lock.
+    """
     if not path:
         raise UsageError("--out is empty; allowed: a folder path")
+    overwrite = overwrite or os.path.realpath(path) in _OVERWRITE
+    if overwrite:
+        check_overwrite(path, resume)
     if os.path.exists(path) and not os.path.isdir(path):
         raise UsageError(f"--out {path!r} is a file; allowed: a folder (created if missing)")
     if resume:
         if not os.path.isfile(os.path.join(path, marker)):
             raise UsageError(f"--resume: {path!r} holds no run to resume (no {marker}); drop --resume to start one")
-    elif os.path.isdir(path) and set(os.listdir(path)) - {LOCK}:
-        raise UsageError(f"--out {path!r} is not empty; use --resume to continue the run in it, or another folder")
+    elif not overwrite and os.path.isdir(path) and set(os.listdir(path)) - {LOCK}:
+        raise UsageError(
+            f"--out {path!r} is not empty; use --resume to continue the run in it, --overwrite to start it again, "
+            "or another folder"
+        )
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
@@ -46,8 +104,32 @@ def prepare_out(path: str, resume: bool, marker: str) -> None:
     except OSError as e:
         raise UsageError(f"cannot write in --out {path!r}: {e.strerror}") from None
     _lock(path)
+    if overwrite:
+        _clear(path)
+        _OVERWRITE.discard(os.path.realpath(path))
     if resume:
         _remove_stale_temporaries(path)
+
+
+def write_config(path: str, cfg: Any) -> None:
+    """config.toml: the settings the run in `path` is made with (written first; rewritten on a resume that
+    extends the run)."""
+    from torchbc.experiment.config import dump_toml
+    from torchbc.fileio import write_atomic
+
+    write_atomic(os.path.join(path, CONFIG), lambda f: f.write(dump_toml(cfg)))
+
+
+def finish(path: str) -> None:
+    """The run in `path` is finished (its summary written): release its lock and remove the lock file."""
+    f = _held.pop(os.path.realpath(path), None)
+    if f is None:
+        return
+    try:
+        os.unlink(os.path.join(path, LOCK))
+    except OSError:
+        pass
+    f.close()
 
 
 def _remove_stale_temporaries(path: str) -> None:
@@ -129,10 +211,13 @@ def saved_settings(path: str) -> dict:
 
 def resolve_settings(cls: type, args: Any, overrides: dict, not_results: tuple[str, ...], saved_name: str) -> Any:
     """Settings: defaults <- --config <- flags; with --resume the folder's saved settings are the base,
-    and only the `not_results` keys may change."""
+    and only the `not_results` keys may change. With --overwrite (`args.overwrite`), the folder is checked
+    now and its contents deleted when the pipeline takes it (`prepare_out`)."""
     from torchbc.experiment.checkpoint import result_settings
     from torchbc.experiment.config import from_dict, load_config
 
+    if getattr(args, "overwrite", False):
+        request_overwrite(args.out, args.resume)
     saved = os.path.join(args.out, saved_name)
     if args.resume and os.path.isfile(saved):
         data = saved_settings(saved)

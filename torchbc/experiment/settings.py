@@ -23,6 +23,12 @@ from torchbc.learners import LEARNERS
 from torchbc.learners.registry import default_learners
 from torchbc.maze import DOMAINS, Domain, get_domain
 from torchbc.sensors import GOAL_FRAMES
+from torchbc.setting import setting
+
+
+def fit_unused_keys() -> tuple[str, ...]:
+    """`<learner>.<setting>` of every registered learner's settings that `fit` never reads (`fit_unused`)."""
+    return tuple(f"{n}.{k}" for n, e in LEARNERS.items() for k in e.fit_unused)
 
 
 @dataclass(frozen=True)
@@ -34,7 +40,9 @@ class LearnerSettings:
     learner itself: see `torchbc.learners.registry`).
     """
 
-    names: tuple[str, ...] = field(default_factory=default_learners)
+    names: tuple[str, ...] = setting(
+        default_factory=default_learners, help="learners to fit, space- or comma-separated"
+    )
     params: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -90,12 +98,18 @@ class RaySettings:
     connect_timeout_s: how long to wait for the cluster to accept this process.
     """
 
-    address: str = ""
-    max_in_flight: int = 0
-    retries: int = 3
-    cpus_per_shard: int = 1
-    gpus_per_shard: float = 1.0
-    connect_timeout_s: float = 60.0
+    address: str = setting(
+        "",
+        help="run the batches as shards on Ray: auto (the cluster started on this machine with 'ray start "
+        "--head'), local (a private Ray instance), a head node's HOST:PORT or ray://HOST:PORT, or none (in this "
+        "process). Needs pip install 'torchbc[ray]'. Results equal a run without Ray; a --resume keeps the saved "
+        "choice unless given",
+    )
+    max_in_flight: int = setting(0, help="shards submitted at once (0: twice the cluster's CPUs / cpus_per_shard)")
+    retries: int = setting(3, help="re-runs of a shard whose worker died")
+    cpus_per_shard: int = setting(1, help="CPUs each shard asks of Ray")
+    gpus_per_shard: float = setting(1.0, help="GPUs each shard asks of Ray with --device cuda")
+    connect_timeout_s: float = setting(60.0, help="how long to wait for the cluster to accept this process")
 
     @property
     def enabled(self) -> bool:
@@ -128,12 +142,20 @@ class RunSettings:
     ray: where the batches run (see RaySettings).
     """
 
-    seed: int = 0
-    batch_runs: int = 64
-    goal_frame: Literal["egocentric", "compass"] = "egocentric"
-    search: SearchConfig = field(default_factory=SearchConfig)
-    dnn: DNNConfig = field(default_factory=DNNConfig)
-    ray: RaySettings = field(default_factory=RaySettings)
+    seed: int = setting(0, help="experiment seed: each run's random stream comes from (seed, task seed)")
+    batch_runs: int = setting(
+        64, results=False, help="runs searched together (runs are batch-independent); a checkpoint follows each batch"
+    )
+    goal_frame: Literal["egocentric", "compass"] = setting(
+        "egocentric",
+        help="goal sensors centred on the heading (egocentric: front/right/back/left) or on north (compass: "
+        "N/E/S/W); the mazes are the same. Learned BCs must come from the same frame",
+    )
+    search: SearchConfig = setting(default_factory=SearchConfig, help="the search's settings ([search])")
+    dnn: DNNConfig = setting(default_factory=DNNConfig, help="the controllers' settings ([dnn])")
+    ray: RaySettings = setting(
+        default_factory=RaySettings, results=False, help="where the batches run (never changes a result)"
+    )
 
     def __post_init__(self) -> None:
         check_int_range("seed", self.seed, 0, 2**63 - 1)
@@ -154,10 +176,18 @@ class TrainConfig(RunSettings):
     learners: which learners to fit, and their settings.
     """
 
-    source: str = "complex"
-    runs: int = 200
-    first_task: int = 0
-    learners: LearnerSettings = field(default_factory=LearnerSettings)
+    source: str = setting("complex", help="source domain")
+    runs: int = setting(
+        200,
+        results=False,  # source run i always uses training task first_task + i: finished runs are a prefix
+        help="number of source runs",
+    )
+    first_task: int = setting(0, help="offset of the first source task in the training seed range")
+    learners: LearnerSettings = setting(
+        default_factory=LearnerSettings,
+        help="which learners to fit, and their settings ([learners])",
+        not_results=fit_unused_keys,  # the learners' settings that `fit` never reads (design 7.5)
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -183,13 +213,27 @@ class EvalConfig(RunSettings):
     counts at which curves are reported, 0 to the budget.
     """
 
-    targets: tuple[str, ...] = ("simple_open",)
-    methods: tuple[str, ...] = ()
-    bcs: tuple[str, ...] = ()
-    pairing: Literal["compatible", "paper"] = "compatible"
-    tasks: int = 100
-    first_test: int = 0
-    curve_points: int = 101
+    targets: tuple[str, ...] = setting(("simple_open",), help="target domain(s)")
+    methods: tuple[str, ...] = setting(
+        (), help="methods, space- or comma-separated (default: all that the given BCs allow)"
+    )
+    bcs: tuple[str, ...] = setting(
+        (),
+        help="train.py output folder(s) holding learned BCs (default: the finished ones among "
+        "runs/train_<source> for the paper's sources of each target, the folders train.py --source writes by default)",
+    )
+    pairing: Literal["compatible", "paper"] = setting(
+        "compatible",
+        help="which BC folders serve a target: every one whose sensors fit (compatible) or only the target's "
+        "sources in design §8 (paper)",
+    )
+    tasks: int = setting(
+        100,
+        results=False,  # test task i never changes: a longer evaluation extends a shorter one
+        help="test tasks to run on (the paper used 5,000)",
+    )
+    first_test: int = setting(0, help="offset of the first task in the test seed range")
+    curve_points: int = setting(101, help="evaluation counts at which the curves are reported, 0 to the budget")
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -37,8 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchbc.errors import UsageError, check_int_range
-
-SUMMARY = "summary.json"
+from torchbc.experiment.runfolder import SUMMARY  # noqa: F401  (the run-folder protocol's names)
 
 
 @dataclass(frozen=True)

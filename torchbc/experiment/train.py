@@ -24,17 +24,16 @@ import numpy as np
 from torchbc.errors import UsageError
 from torchbc.experiment.checkpoint import CHECKPOINT, Checkpoint
 from torchbc.experiment.checkpoint import result_hash as _result_hash
-from torchbc.experiment.config import dump_toml, to_dict
-from torchbc.experiment.runfolder import peak_rss_mb, prepare_out, versions
+from torchbc.experiment.config import to_dict
+from torchbc.experiment.runfolder import CONFIG, SUMMARY, finish, peak_rss_mb, prepare_out, versions, write_config
 from torchbc.experiment.settings import TrainConfig
 from torchbc.experiment.shards import log
 from torchbc.experiment.tasks import TRAIN
 from torchbc.fileio import read_csv, write_atomic, write_csv, write_json
 from torchbc.learners.dataset import BehaviourSet
 from torchbc.maze import get_domain
+from torchbc.setting import not_results
 
-CONFIG = "config.toml"
-SUMMARY = "summary.json"
 RUNS_HEADER = ("task_seed", "solved", "evaluations", "best_fitness")
 SUMMARY_FORMAT = "torchbc.train"
 
@@ -43,19 +42,10 @@ SHARD_BATCHES = 2
 """A shard (and a checkpoint) holds at most this many batches of source runs; its batch of `batch_runs`
 stays full until the shard's runs are all started, so a slow last run no longer holds up a whole batch."""
 
-# Settings a resume may change. batch_runs only schedules the work (runs are
-# batch-independent). runs may grow or shrink: source run i always uses training
-# task first_task + i, so the finished runs are a prefix of any longer training.
-# ray: where batches run never changes a result.
-# Settings a resume may change: scheduling, the run count (runs are independent) and the
-# autoencoder's streaming settings, which `fit` never reads (design §7.5).
-NOT_RESULTS = (
-    "batch_runs",
-    "runs",
-    "ray",
-    "learners.autoencoder.replay_size",
-    "learners.autoencoder.partial_epochs",
-)
+NOT_RESULTS = not_results(TrainConfig)
+"""Settings a resume may change (declared in TrainConfig's fields, `results=False`): scheduling (batch_runs,
+ray), the run count (source run i always uses training task first_task + i, so the finished runs are a prefix
+of any longer training) and the learners' settings that `fit` never reads (design §7.5)."""
 
 
 result_hash = partial(_result_hash, not_results=NOT_RESULTS)
@@ -441,13 +431,15 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, executor: Any, qui
     return summary
 
 
-def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False, quiet: bool = False) -> int:
+def run_training(
+    cfg: TrainConfig, out: str, executor: Any, resume: bool = False, quiet: bool = False, overwrite: bool = False
+) -> int:
     """The whole of train.py once its settings are resolved: search, learn, write (or continue with `resume`)."""
-    prepare_out(out, resume, CONFIG)
+    prepare_out(out, resume, CONFIG, overwrite)
     ckpt = checkpoint(cfg, out)
     if resume and ckpt.exists():
         prog = Progress.load(ckpt, cfg)
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))  # runs may have changed
+        write_config(out, cfg)  # runs may have changed
     elif resume and os.path.isfile(os.path.join(out, SUMMARY)):
         try:
             with open(os.path.join(out, SUMMARY), encoding="utf-8") as f:
@@ -458,11 +450,12 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
             ) from None
         if finished == cfg.runs:
             print(f"{out}: training already finished (summary.json exists); nothing to do")
+            finish(out)
             return 0
         prog = Progress.from_outputs(cfg, out)
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        write_config(out, cfg)
     else:
-        write_atomic(os.path.join(out, CONFIG), lambda f: f.write(dump_toml(cfg)))
+        write_config(out, cfg)
         prog = Progress(cfg)
     if not quiet:
         print(
@@ -477,4 +470,5 @@ def run_training(cfg: TrainConfig, out: str, executor: Any, resume: bool = False
         f"{s['successful_runs']}/{s['runs']} source runs succeeded: |I| = {s['size_I']}, |S| = {s['size_S']}; "
         f"learned {', '.join(s['learners'])} in {s['wall_time_s']:.0f} s -> {out}"
     )
+    finish(out)
     return 0

@@ -26,7 +26,11 @@ from torchbc.learners.store import load_learner, save_learner
 register_learner("torchbc.learners.weights:I2S", name="i2s", method="ns_spirit_i2s", settings=("lam",), default=True)
 register_learner("torchbc.learners.weights:XS", name="xs", method="ns_spirit_xs", settings=("lam",), default=True)
 register_learner(
-    "torchbc.learners.autoencoder:SpiritAutoencoder", name="autoencoder", method="ns_autoencoder", default=True
+    "torchbc.learners.autoencoder:SpiritAutoencoder",
+    name="autoencoder",
+    method="ns_autoencoder",
+    default=True,
+    fit_unused=("replay_size", "partial_epochs"),  # a stream's partial_fit reads them, fit never (design 7.5)
 )
 # A control, not fitted unless named (`--learners ... seen_goals`): SPIRIT with zero weight on the goal slices
 # the source never showed (torchbc.learners.goal_mask; the settling experiment's artefact control).

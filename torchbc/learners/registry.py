@@ -45,6 +45,7 @@ class LearnerEntry:
     method: str
     declared: "tuple[str, ...] | None" = None  # the settings; None: every non-runtime constructor parameter
     default: bool = True
+    fit_unused: tuple[str, ...] = ()  # settings that `fit` never reads (only `partial_fit` does): never a result of it
 
     @cached_property
     def cls(self) -> type:
@@ -113,13 +114,16 @@ def register_learner(
     settings: "tuple[str, ...] | None" = None,
     default: bool = False,
     replace: bool = False,
+    fit_unused: tuple[str, ...] = (),
 ) -> LearnerEntry:
     """Add a learner class, or a "module:QualName" reference to one, to the registry; `settings` defaults
     to every non-runtime constructor parameter."""
     if isinstance(cls, str) and (cls.count(":") != 1 or not all(cls.split(":"))):
         raise UsageError(f"learner {name!r}: reference {cls!r} is not of the form 'package.module:ClassName'")
     declared = None if settings is None else tuple(settings)
-    entry = LearnerEntry(name=name, source=cls, method=method, declared=declared, default=default)
+    entry = LearnerEntry(
+        name=name, source=cls, method=method, declared=declared, default=default, fit_unused=tuple(fit_unused)
+    )
     LEARNERS.register(name, entry, replace=replace)
     return entry
 
