@@ -142,8 +142,9 @@ def _settings(cls: type, folder: str, overrides: dict, not_results: tuple, confi
     return load_config(cls, config, {**fresh, **overrides}), False
 
 
-def _run(folder: str, args: Any, device: str, need: Any, body: Any) -> None:
-    """body(executor) for one step, on the executor its settings name; an error names the step."""
+def _run(folder: str, args: Any, ray: Any, device: str, need: Any, body: Any) -> None:
+    """body(executor) for one step, on the executor its settings (`ray`, `device`, the memory estimate
+    `need`) name, closed afterwards; an error names the step."""
     import torch
 
     from torchbc.experiment.executors import make_executor
@@ -152,7 +153,7 @@ def _run(folder: str, args: Any, device: str, need: Any, body: Any) -> None:
         check_int_range("--threads", args.threads, 1, 4096)
         torch.set_num_threads(args.threads)
     try:
-        executor = make_executor(need[0], device, need[1])
+        executor = make_executor(ray, device, need)
         try:
             body(executor)
         finally:
@@ -258,7 +259,7 @@ def _train_step(folder: str, cell: Cell, src: str, runs: int, args: Any) -> None
     cfg, resume = _settings(TrainConfig, folder, overrides, train.NOT_RESULTS, args.config, fresh)
     need = estimate([cfg.source], cfg.search, cfg.batch_runs * train.SHARD_BATCHES, cfg.runs)
     device = "cpu" if resume else args.device
-    _run(folder, args, device, (cfg.ray, need), lambda ex: train.run_training(cfg, folder, ex, resume, args.quiet))
+    _run(folder, args, cfg.ray, device, need, lambda ex: train.run_training(cfg, folder, ex, resume, args.quiet))
 
 
 def evaluate_cells(args: Any) -> None:
@@ -302,8 +303,9 @@ def _evaluate_step(folder: str, cell: Cell, target: str, bcs: str, tasks: int, a
     _run(
         folder,
         args,
+        cfg.ray,
         device,
-        (cfg.ray, need),
+        need,
         lambda ex: evaluate.run_evaluation(cfg, plans, folder, ex, resume, args.quiet),
     )
 
