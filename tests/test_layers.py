@@ -68,7 +68,8 @@ def within(module: str, package: str) -> bool:
 
 
 def edges(contract: dict) -> list[tuple[str, str]]:
-    ignored = {tuple(x.strip() for x in line.split("->")) for line in contract.get("ignore_imports", [])}
+    lines = contract.get("ignored_imports", contract.get("ignore_imports", []))
+    ignored = {tuple(x.strip() for x in line.split("->")) for line in lines}
     return [(a, b) for a, bs in import_graph().items() for b in sorted(bs) if (a, b) not in ignored]
 
 
