@@ -1,23 +1,22 @@
-"""benchmarks/i2s_vs_spirit.py: the instrumented search is the search it measures."""
+"""torchbc.analysis.i2s_vs_spirit (`torchbc analyze i2s-vs-spirit`): the instrumented search is the search it
+measures, with the committed BCs and the DNN they were trained with."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
 
+from torchbc.analysis import i2s_vs_spirit as bench
+from torchbc.cli.analyze import dnn_of
 from torchbc.core.run import run_search
 from torchbc.core.search import SearchConfig
 from torchbc.learners import load_learner
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("i2s_vs_spirit", ROOT / "benchmarks" / "i2s_vs_spirit.py")
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
-
-I2S_FILE = ROOT / "results" / "train_complex" / "bcs" / "i2s.safetensors"
+BCS = ROOT / "results" / "paper" / "train_complex"
+I2S_FILE = BCS / "bcs" / "i2s.safetensors"
 
 
 @pytest.mark.skipif(not I2S_FILE.exists(), reason="needs the committed Complex I2S weights")
@@ -25,16 +24,25 @@ I2S_FILE = ROOT / "results" / "train_complex" / "bcs" / "i2s.safetensors"
 def test_probe_search_matches_run_search(driver):
     torch.set_num_threads(1)
     learners = {"i2s": load_learner(I2S_FILE)}
-    # 1_000_034 and 1_000_018 are solved in generations 1 and 3: runs leave the batch part-way
-    seeds, gens, dnn = [1_000_000, 1_000_034, 1_000_018], 6, bench.DNNS["pre0.2"]
+    # with the committed BCs' DNN (0.2's), SPIRIT solves 1_000_034 in generation 2, I2S 1_000_018 and 1_000_034
+    # in generations 3 and 4: runs leave the batch part-way
+    seeds, gens, dnn = [1_000_000, 1_000_034, 1_000_018], 6, dnn_of("source", str(BCS))[0]
     rows, results = bench.drive("simple", seeds, learners, driver, gens, dnn, seed=0, max_evals=gens * 100)
     bc = "spirit" if driver == "spirit" else learners["i2s"].to_bc()
     ref = run_search("simple", seeds, bc=bc, config=SearchConfig(max_evals=gens * 100), dnn=dnn, seed=0)
     for r in ref:
         got = results[r.task_seed]
         assert (got.solved, got.evaluations, got.best_fitness) == (r.solved, r.evaluations, r.best_fitness)
-    if driver == "spirit":
-        assert sum(r.solved for r in ref) >= 2
+    assert sum(r.solved for r in ref) == (1 if driver == "spirit" else 2)
     probe = [row for row in rows if row["probe"] != "variance"]
     assert probe and all(0.0 <= row["overlap"] <= 1.0 for row in probe)
     assert {row["probe"] for row in probe} == ({"i2s", "xy"} if driver == "spirit" else {"spirit", "xy"})
+
+
+def test_the_dnn_is_the_one_the_bcs_were_trained_with():
+    dnn, name = dnn_of("source", str(BCS))
+    assert name == "source (0.2)" and (dnn.init_weight, dnn.mutation_order, dnn.hidden_bias) == (
+        5.0,
+        "weights_first",
+        False,
+    )

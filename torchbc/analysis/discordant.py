@@ -6,14 +6,11 @@ third it reports SPIRIT's and I2S's solved % and McNemar's exact test on the dis
 then a Mann-Whitney test of whether the tasks only I2S solves are more complex than those only
 SPIRIT solves. Exploratory: the thirds were not planned before the results were seen, so their
 p-values are uncorrected. Reads per_task.csv and regenerates the mazes (same (domain, seed), same
-maze); writes nothing but stdout.
-
-    python benchmarks/discordant_by_complexity.py [--results results/paper] [--targets complex complex_open ...]
+maze). `torchbc analyze discordant` (torchbc.cli.analyze) prints `report`'s lines.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 from pathlib import Path
@@ -22,18 +19,31 @@ import numpy as np
 from scipy.stats import mannwhitneyu
 
 from torchbc.analysis.curves import mcnemar
+from torchbc.errors import UsageError
 from torchbc.maze import get_domain
 
 TARGETS = ("simple", "complex", "simple_open", "complex_open")
 
 
 def report(folder: Path, target: str, a_name: str = "ns_spirit_i2s", b_name: str = "ns_spirit") -> list[str]:
+    """The Markdown lines of target `target` of evaluation folder `folder` (its `target`/per_task.csv)."""
+    path = folder / target / "per_task.csv"
     by: dict[str, dict[int, int]] = collections.defaultdict(dict)
-    with open(folder / target / "per_task.csv") as f:
-        for r in csv.DictReader(f):
-            by[r["method"]][int(r["task_seed"])] = int(r["solved"])
+    try:
+        with open(path, encoding="utf-8") as f:
+            for r in csv.DictReader(f):
+                by[r["method"]][int(r["task_seed"])] = int(r["solved"])
+    except FileNotFoundError:
+        raise UsageError(f"{str(path)!r} does not exist; allowed: an evaluation folder holding {target}/") from None
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise UsageError(f"{str(path)!r} is not an evaluation's per_task.csv ({type(e).__name__}: {e})") from None
+    for m in (a_name, b_name):
+        if m not in by:
+            raise UsageError(f"{str(path)!r} has no {m!r} rows; it has: {', '.join(sorted(by)) or 'none'}")
     a, b = by[a_name], by[b_name]
     seeds = sorted(set(a) & set(b))
+    if len(seeds) < 3:
+        raise UsageError(f"{str(path)!r}: {a_name} and {b_name} share {len(seeds)} tasks; allowed: 3 or more")
     comp = {m.seed: m.complexity for m in get_domain(target).tasks(seeds)}
     c = np.array([comp[s] for s in seeds])
     cuts = np.quantile(c, [1 / 3, 2 / 3])
@@ -42,6 +52,9 @@ def report(folder: Path, target: str, a_name: str = "ns_spirit_i2s", b_name: str
     lines += ["|---|---|---|---|---|---|---|"]
     for name, lo, hi in (("low", -1, cuts[0]), ("middle", cuts[0], cuts[1]), ("high", cuts[1], np.inf)):
         ss = [s for s in seeds if lo < comp[s] <= hi]
+        if not ss:  # ties at a cut can leave a third empty
+            lines.append(f"| {name} | 0 | – | – | – | – | – |")
+            continue
         t = mcnemar(np.array([a[s] for s in ss]), np.array([b[s] for s in ss]))
         lines.append(
             f"| {name} | {len(ss)} | {min(comp[s] for s in ss)}–{max(comp[s] for s in ss)} | "
@@ -58,17 +71,3 @@ def report(folder: Path, target: str, a_name: str = "ns_spirit_i2s", b_name: str
         "",
     ]
     return lines
-
-
-def main(argv: "list[str] | None" = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--results", default="results/paper", help="a combined evaluation folder (default results/paper)")
-    ap.add_argument("--targets", nargs="+", default=list(TARGETS), choices=list(TARGETS), help="closed-maze targets")
-    args = ap.parse_args(argv)
-    for t in args.targets:
-        print("\n".join(report(Path(args.results), t)))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,7 @@
 """Why does novelty search with the I2S-weighted SPIRIT BC perform like plain SPIRIT?
 
-Three measurements (results/analysis/i2s_vs_spirit.{json,md}):
+`torchbc analyze i2s-vs-spirit` (torchbc.cli.analyze) runs `study` and writes its
+report (JSON, and Markdown beside it). Three measurements:
 
 1. Selection overlap on the same populations. A novelty search is driven with one
    BC (SPIRIT, or I2S λ = 8) on test tasks of the target; at every generation the
@@ -22,18 +23,12 @@ Three measurements (results/analysis/i2s_vs_spirit.{json,md}):
    unvisited state) -- i.e. whether the weights are S's alone.
 3. λ: the same overlaps for I2S refitted with λ = 1 and λ = 10 on the same data.
 
-The learned BCs were made with the pre-0.2 DNN (init_weight 1, structure_first, no hidden
-biases), so the searches use it by default (`--dnn pre0.2`); `--dnn 0.2` uses torchbc 0.2's
-(init_weight 5, weights first, no hidden biases), `--dnn current` today's defaults.
-
-    python benchmarks/i2s_vs_spirit.py [--tasks 16] [--generations 30] [--seed 0]
-        [--domains complex,complex_open] [--dnn pre0.2|0.2|current] [--out results/analysis/i2s_vs_spirit.json]
+The searches use the DNN the learned BCs were trained with (read from the source
+folder's config.toml by the command line), unless told otherwise.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import time
 from dataclasses import asdict, replace
@@ -44,7 +39,7 @@ from scipy.stats import rankdata
 
 from torchbc.analysis.features import decode_feature
 from torchbc.core.bcs import SpiritBC
-from torchbc.core.controllers import DNN_0_2, LEGACY_DNN, DNNConfig
+from torchbc.core.controllers import DNNConfig
 from torchbc.core.distance import pairwise_euclidean
 from torchbc.core.novelty import knn_novelty
 from torchbc.core.policy import DNNPolicy
@@ -52,7 +47,6 @@ from torchbc.core.rollout import rollout
 from torchbc.core.scorers import Scorer
 from torchbc.core.search import Search, SearchConfig, select_parents
 from torchbc.core.sim import World
-from torchbc.experiment.tasks import TEST
 from torchbc.learners import load_learner, make_learner
 from torchbc.learners.dataset import BehaviourSet
 from torchbc.learners.weights import mean_abs_pow_deviation
@@ -60,11 +54,6 @@ from torchbc.maze import get_domain
 from torchbc.rng import run_seed
 from torchbc.sensors import ACTION_NAMES, LOCAL_NAMES, N_ACTIONS
 
-DNNS = {
-    "pre0.2": DNNConfig(**LEGACY_DNN),
-    "0.2": DNNConfig(**DNN_0_2),
-    "current": DNNConfig(),
-}
 EARLY = range(0, 6)  # generations 0-5; "later" is everything after
 
 
@@ -430,22 +419,22 @@ def part2_tables(feat: dict) -> list[str]:
     return lines
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tasks", type=int, default=16, help="test tasks (seeds 1,000,000 + i)")
-    ap.add_argument("--generations", type=int, default=30, help="generations per run (fewer if it succeeds)")
-    ap.add_argument("--seed", type=int, default=0, help="experiment seed of the runs' random streams")
-    ap.add_argument("--domains", default="complex,complex_open", help="target domains, comma-separated")
-    ap.add_argument("--drivers", default="spirit,i2s", help="BCs that drive the search, comma-separated")
-    ap.add_argument("--dnn", choices=sorted(DNNS), default="pre0.2", help="DNN settings of the search")
-    ap.add_argument("--source", default="results/train_complex", help="train.py output with dataset.npz, bcs/")
-    ap.add_argument("--out", default="results/analysis/i2s_vs_spirit.json", help="JSON path (.md beside it)")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+def study(
+    source: str,
+    seeds: list[int],
+    domains: list[str],
+    drivers: list[str],
+    generations: int,
+    dnn: DNNConfig,
+    dnn_name: str,
+    seed: int,
+) -> tuple[dict, str]:
+    """The three measurements with the learned BCs of train folder `source` on test task `seeds` of each of
+    `domains`, every search driven by each of `drivers` for `generations` generations with `dnn` (called
+    `dnn_name` in the report) and experiment seed `seed`. Returns (the JSON report, its Markdown text)."""
     t0 = time.perf_counter()
-
-    data = BehaviourSet.load(os.path.join(args.source, "dataset.npz"))
-    i2s = load_learner(os.path.join(args.source, "bcs", "i2s.safetensors"))
+    data = BehaviourSet.load(os.path.join(source, "dataset.npz"))
+    i2s = load_learner(os.path.join(source, "bcs", "i2s.safetensors"))
     x, y = data.spirit(), data.success.astype(int)
     learners = {"i2s": i2s}
     for lam in (1.0, 10.0):
@@ -454,32 +443,30 @@ def main() -> None:
     perm = make_learner("i2s", lam=float(i2s.lam)).fit(x, y)
     nz = np.flatnonzero(perm.weights_ > 0)
     perm.weights_ = perm.weights_.copy()
-    perm.weights_[nz] = perm.weights_[np.random.default_rng(args.seed).permutation(nz)]
+    perm.weights_[nz] = perm.weights_[np.random.default_rng(seed).permutation(nz)]
     learners["i2s_shuffled"] = perm
     refit8 = make_learner("i2s", lam=float(i2s.lam)).fit(x, y)
     refit_err = float(np.abs(refit8.weights_ - i2s.weights_).max() / i2s.weights_.max())
 
-    seeds = list(TEST.seeds(0, args.tasks))
-    domains, drivers = args.domains.split(","), args.drivers.split(",")
     summary, solved = {}, {}
     for domain in domains:
         mazes = get_domain(domain).tasks(seeds, max_steps=SearchConfig().max_steps)
         summary[domain], solved[domain] = {}, {}
         for driver in drivers:
-            rows, results = drive(domain, seeds, learners, driver, args.generations, DNNS[args.dnn], args.seed, mazes)
-            summary[domain][driver] = summarise(rows, args.generations)
+            rows, results = drive(domain, seeds, learners, driver, generations, dnn, seed, mazes)
+            summary[domain][driver] = summarise(rows, generations)
             solved[domain][driver] = sorted(int(k) for k, r in results.items() if r.solved)
     feat = feature_study(data, {k: v for k, v in learners.items() if k != "i2s_shuffled"})
 
     settings = {
         "domains": domains,
-        "tasks": args.tasks,
+        "tasks": len(seeds),
         "test_seeds": [seeds[0], seeds[-1]],
-        "generations": args.generations,
-        "seed": args.seed,
-        "dnn": args.dnn,
-        "dnn_config": asdict(DNNS[args.dnn]),
-        "source": args.source,
+        "generations": generations,
+        "seed": seed,
+        "dnn": dnn_name,
+        "dnn_config": asdict(dnn),
+        "source": source,
         "i2s_file_lam": float(i2s.lam),
         "i2s_refit_max_rel_diff": refit_err,
         "chance_overlap": 0.25,
@@ -493,30 +480,19 @@ def main() -> None:
         "features": feat,
     }
     lines = [
-        f"# I2S vs SPIRIT: selection overlap ({', '.join(domains)}; {args.tasks} test tasks, "
-        f"{args.generations} generations, dnn={args.dnn}, seed {args.seed})",
+        f"# I2S vs SPIRIT: selection overlap ({', '.join(domains)}; {len(seeds)} test tasks, "
+        f"{generations} generations, dnn={dnn_name}, seed {seed})",
         "",
         "Mean over tasks of per-task means ± SE over tasks; top-25 overlap by chance = 0.25.",
         "",
         *part1_table(summary),
         "",
         "Runs solved within the generations (they leave the sample when solved): "
-        + "; ".join(f"{dom} {d}: {len(v)}/{args.tasks}" for dom, per in solved.items() for d, v in per.items())
+        + "; ".join(f"{dom} {d}: {len(v)}/{len(seeds)}" for dom, per in solved.items() for d, v in per.items())
         + ".",
         "",
-        "## What I2S weights (dataset " + os.path.join(args.source, "dataset.npz") + ")",
+        "## What I2S weights (dataset " + os.path.join(source, "dataset.npz") + ")",
         "",
         *part2_tables(feat),
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
-    with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
-        f.write(text)
-    print(f"wrote {args.out} ({settings['seconds']} s)")
-
-
-if __name__ == "__main__":
-    main()
+    return report, "\n".join(lines) + "\n"
