@@ -1,4 +1,4 @@
-"""Evaluate every method on held-out test tasks: `python evaluate.py --target simple_open` (see `--help`)."""
+"""`python evaluate.py ...` is `torchbc evaluate ...`: every method on held-out test tasks (see `--help`)."""
 
 from torchbc.cli.common import script_exit
 from torchbc.cli.evaluate import main

@@ -1,4 +1,4 @@
-"""Learn BCs on a source domain: `python train.py --source complex` (see `--help`)."""
+"""`python train.py ...` is `torchbc train ...`: learn BCs on a source domain (see `--help`)."""
 
 from torchbc.cli.common import script_exit
 from torchbc.cli.train import main

@@ -19,6 +19,16 @@ def run_script(name: str, *args: str, cwd: Path, env: "dict | None" = None) -> s
     )
 
 
+def run_torchbc(*args: str, cwd: Path, env: "dict | None" = None, timeout: int = 600) -> subprocess.CompletedProcess:
+    """`python -m torchbc args...` (the `torchbc` command) in a fresh interpreter, importing this checkout's
+    package whatever is installed."""
+    env = dict(os.environ if env is None else env)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    return subprocess.run(
+        [sys.executable, "-m", "torchbc", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
+    )
+
+
 def run_here(main: Callable[[list[str]], int], *args: str, cwd: Path, capsys) -> subprocess.CompletedProcess:
     """The script's entry point in this process (much faster than a new interpreter per case)."""
     old = os.getcwd()

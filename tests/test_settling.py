@@ -1,4 +1,4 @@
-"""The settling experiment (torchbc.experiment.settling, `python -m torchbc.cli.sensitivity settle`): the
+"""The settling experiment (torchbc.experiment.settling, `torchbc sensitivity settle`): the
 artefact control's BC, and the runner end to end on tiny budgets (2 cells, a few runs and tasks): in chunks
 it writes the same files as in one go, every summary records the cell's whole DNN, and bad input is one
 error line."""

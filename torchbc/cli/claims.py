@@ -1,4 +1,4 @@
-"""`python -m torchbc.cli.claims --eval DIR [--train DIR] [--out FILE]`: the claims table.
+"""`torchbc claims --eval DIR [--train DIR] [--out FILE]`: the claims table.
 
 Sets each claim of the paper (design §10) beside the measured results of a
 combined evaluation, with paired tests; see `torchbc.analysis.claims`.
@@ -7,7 +7,6 @@ combined evaluation, with paired tests; see `torchbc.analysis.claims`.
 from __future__ import annotations
 
 import os
-import sys
 
 from torchbc.analysis.claims import SUMMARY, _load, claims, markdown
 from torchbc.cli.common import Parser, run_main
@@ -15,9 +14,9 @@ from torchbc.fileio import write_atomic
 
 
 def main(argv: "list[str] | None" = None) -> int:
-    p = Parser(prog="python -m torchbc.cli.claims", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="torchbc claims", description=__doc__.split("\n\n")[0])
     p.add_argument("--eval", required=True, help="a combined evaluation folder")
-    p.add_argument("--train", help="the train.py folder of the Complex source (for Figures 4 and 5)")
+    p.add_argument("--train", help="the `torchbc train` folder of the Complex source (for Figures 4 and 5)")
     p.add_argument("--out", help="write the table here (default: print it)")
 
     def body() -> int:
@@ -31,7 +30,3 @@ def main(argv: "list[str] | None" = None) -> int:
         return 0
 
     return run_main(body)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -351,14 +351,14 @@ def add_threads_flag(p: argparse.ArgumentParser, workers: bool = False) -> None:
             default=1,
             help="CPU threads for torch in this process: the learners' fit and, with --workers 1, the search "
             "(default 1; each worker process searches with one). The results do not depend on it for the "
-            "search; a second thread added ~1.07x to a search here, against ~2x for a second worker",
+            "search; a second thread speeds a search far less than a second worker (docs/benchmarks.md)",
         )
         return
     p.add_argument(
         "--threads",
         type=int,
         help="CPU threads for torch (default: torch's choice, all cores). With several jobs on one machine "
-        "use 1 per job: oversubscribed threads made searches ~5x slower here",
+        "use 1 per job: oversubscribed threads make searches several times slower",
     )
 
 

@@ -1,8 +1,8 @@
-"""A small tour of what torchbc does today: `python -m torchbc.cli.demo [--out DIR]`.
+"""`torchbc demo`: a small tour of what torchbc does today.
 
 Generates tasks of every domain, steps 16,384 random agents through 64 Complex
 mazes with the batched simulator, runs novelty search (SPIRIT BC) on 8 Simple
-tasks, and writes a maze picture with a trajectory to DIR.
+tasks, and writes a maze picture with a trajectory to --out.
 """
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import torch
 
+from torchbc.cli.common import Parser, run_main
 from torchbc.core.rollout import rollout
 from torchbc.core.run import run_search
 from torchbc.core.sim import TablePolicy, World
@@ -26,17 +26,24 @@ from torchbc.maze.render import render_maze, save_figure
 
 
 def main(argv: "list[str] | None" = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m torchbc.cli.demo", description=__doc__)
+    return run_main(lambda: _main(argv))
+
+
+def _main(argv: "list[str] | None") -> int:
+    ap = Parser(
+        prog="torchbc demo",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--out", default="runs/demo", help="folder for the picture and trace (created)")
-    ap.add_argument("--tasks", type=int, default=8, help="Simple tasks for the novelty-search demo")
+    ap.add_argument("--tasks", type=int, default=8, help="Simple tasks (seeds 0 .. N-1) for the novelty-search demo")
     args = ap.parse_args(argv)
+    if args.tasks < 1:
+        raise UsageError(f"--tasks={args.tasks} is out of range; allowed: 1 or more")
     try:
-        if args.tasks < 1:
-            raise UsageError(f"--tasks={args.tasks} is out of range; allowed: 1 or more")
         os.makedirs(args.out, exist_ok=True)
-    except (UsageError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except OSError as e:
+        raise UsageError(f"cannot create --out {args.out!r}: {e.strerror}") from None
 
     print("1. Maze domains (10 tasks each):")
     for name in DOMAINS:
@@ -75,7 +82,3 @@ def main(argv: "list[str] | None" = None) -> int:
     write_atomic(png, lambda f: save_figure(render_maze(maze, trace), f, "png"), binary=True)
     print(f"4. Wrote {png} and {trace_path}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,14 +1,14 @@
 """The paper's whole experiment in one command (design §8, Figure 6):
 
-    python -m torchbc.cli.paper run --tasks 200 --out runs/paper
+    torchbc paper run --tasks 200 --out runs/paper
 
 trains BCs on the three sources (Complex; Simple Forest and Simple Open Forest),
 evaluates every method on the six targets with the right sources for each, and
 writes one combined figure (a panel per target) and one table. Every step is a
-`train.py` / `evaluate.py` run in its own folder under --out, so an interrupted
+`torchbc train` / `torchbc evaluate` run in its own folder under --out, so an interrupted
 experiment continues where it stopped when the same command is run again.
 
-    python -m torchbc.cli.paper combine --out DIR EVAL_DIR [EVAL_DIR ...]
+    torchbc paper combine --out DIR EVAL_DIR [EVAL_DIR ...]
 
 makes the combined figure, table and summary from finished single-target
 evaluations (e.g. targets run on different machines).
@@ -25,8 +25,8 @@ from torchbc.errors import UsageError, check_int_range
 from torchbc.experiment.methods import PAPER_SOURCES
 from torchbc.sensors import GOAL_FRAMES
 
-# The paper's source-run counts: ~10,300 successes on Complex (20,649 behaviours);
-# for the forest sources the paper gives only the behaviours gathered (see configs/).
+# Source runs per source: on Complex enough for the paper's 20,649 behaviours (I and S, i.e. about
+# 10,300 successful runs) if most succeed; the paper gives only the behaviours gathered (see configs/).
 PAPER_TRAIN_RUNS = {"complex": 11_000, "simple_forest": 2_000, "simple_open_forest": 2_000}
 TARGETS = tuple(PAPER_SOURCES)
 
@@ -122,7 +122,7 @@ def run(args) -> int:
 
 
 def build_parser() -> Parser:
-    p = Parser(prog="python -m torchbc.cli.paper", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="torchbc paper", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train on the sources and evaluate the six targets")
     r.add_argument(
@@ -132,29 +132,31 @@ def build_parser() -> Parser:
         help="test tasks per target (the paper used 5,000; default 200); run again with more to extend",
     )
     r.add_argument(
-        "--train-runs", type=int, help="source runs per source (default the paper's: 11,000 complex, 2,000 forests)"
+        "--train-runs",
+        type=int,
+        help="source runs per source (default: " + ", ".join(f"{n:,} {s}" for s, n in PAPER_TRAIN_RUNS.items()) + ")",
     )
     r.add_argument("--targets", help="comma-separated subset of the six targets (default all)")
     r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
     r.add_argument("--out", default="runs/paper", help="experiment folder (default runs/paper); rerun to continue")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
-    r.add_argument("--init-weight", type=float, help="DNN initial weight range [-W, W] (see train.py --help)")
-    r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see train.py --help")
+    r.add_argument("--init-weight", type=float, help="DNN initial weight range [-W, W] (see torchbc train --help)")
+    r.add_argument("--mutation-order", choices=("weights_first", "structure_first"), help="see torchbc train --help")
     r.add_argument(
-        "--hidden-bias", action=argparse.BooleanOptionalAction, help="bias on new neurons (see train.py --help)"
+        "--hidden-bias", action=argparse.BooleanOptionalAction, help="bias on new neurons (see torchbc train --help)"
     )
-    r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see train.py --help)")
-    r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument("--goal-frame", choices=GOAL_FRAMES, help="egocentric or compass goal sensors (see torchbc train)")
+    r.add_argument("--threads", type=int, help="CPU threads for torch (see torchbc train --help)")
     r.add_argument(
-        "--workers", type=int, help="worker processes of every step (default: every core; see train.py --help)"
+        "--workers", type=int, help="worker processes of every step (default: every core; see torchbc train --help)"
     )
     r.add_argument(
-        "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see train.py --help)"
+        "--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray (see torchbc train --help)"
     )
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     c = sub.add_parser("combine", help="combine finished single-target evaluations into one figure and table")
     c.add_argument("--out", required=True, help="folder for figure6.png, table.md, table.csv, curves.csv, summary.json")
-    c.add_argument("folders", nargs="+", help="evaluate.py output folders, one per target")
+    c.add_argument("folders", nargs="+", help="`torchbc evaluate` output folders, one per target")
     return p
 
 
@@ -173,9 +175,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())

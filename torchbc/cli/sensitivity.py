@@ -1,15 +1,15 @@
 """The DNN-and-sensor sensitivity study of docs/replication.md, in one resumable command:
 
-    python -m torchbc.cli.sensitivity run --out runs/sensitivity [--cells w1_egocentric w5_compass ...]
+    torchbc sensitivity run --out runs/sensitivity [--cells w1_egocentric w5_compass ...]
 
 For every cell (initial weight range W × goal frame F, named `wW_F`) it learns BCs on
-Complex (`train.py --init-weight W --goal-frame F`) and evaluates fitness, SPIRIT and
+Complex (`torchbc train --init-weight W --goal-frame F`) and evaluates fitness, SPIRIT and
 SPIRIT+I2S on Complex and Complex Open with those BCs and the same setting, on the
 same test tasks in every cell. Every step is a train/evaluate folder under --out
 (`wW_F/train_complex`, `wW_F/<target>`), so running the command again continues.
 Cells can run in separate processes (`--cells`), which is how two cores are used.
 
-    python -m torchbc.cli.sensitivity report --out runs/sensitivity [--legacy results/paper_v1]
+    torchbc sensitivity report --out runs/sensitivity [--legacy results/paper_v1]
 
 writes `sensitivity.md` and `sensitivity.json`: per cell, target and method the solved
 fraction with its standard error, and McNemar's exact paired test (same tasks) for
@@ -17,7 +17,7 @@ each factor with the other held fixed, and for I2S against SPIRIT within each ce
 `--legacy DIR` adds a reference cell from an evaluation made with the pre-0.2 DNN
 (`init_weight` 1, structure first), so the mutation order is compared too.
 
-    python -m torchbc.cli.sensitivity settle train|evaluate|run|report --out results/settling ...
+    torchbc sensitivity settle train|evaluate|run|report --out results/settling ...
 
 is the settling experiment (issue 30; `torchbc.experiment.settling`, docs/replication.md "Settling
 the reading"): four cells (0.3's defaults; without hidden biases; 0.2's DNN; compass slices), each
@@ -106,7 +106,7 @@ def report(out: str, legacy: "str | None") -> int:
             if os.path.isfile(os.path.join(folder, t, "summary.json")):
                 data.setdefault(c, {})[t] = _solved(os.path.join(folder, t))
     if not data:
-        raise UsageError(f"no finished cell under {out!r}; run: python -m torchbc.cli.sensitivity run --out {out}")
+        raise UsageError(f"no finished cell under {out!r}; run: torchbc sensitivity run --out {out}")
     rows, tests = [], []
     for t in TARGETS:
         for m in METHODS:
@@ -167,7 +167,7 @@ def report(out: str, legacy: "str | None") -> int:
 
 
 def build_parser() -> Parser:
-    p = Parser(prog="python -m torchbc.cli.sensitivity", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="torchbc sensitivity", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train and evaluate the cells (resumable: run again to continue)")
     r.add_argument("--cells", nargs="+", help=f"cells wW_F to run (default all: {' '.join(CELLS)})")
@@ -175,11 +175,11 @@ def build_parser() -> Parser:
     r.add_argument("--tasks", type=int, default=200, help="test tasks per target (default 200)")
     r.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
-    r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument("--threads", type=int, help="CPU threads for torch (see torchbc train --help)")
     r.add_argument(
-        "--workers", type=int, help="worker processes of every step (default: every core; see train.py --help)"
+        "--workers", type=int, help="worker processes of every step (default: every core; see torchbc train --help)"
     )
-    r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see train.py --help)")
+    r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see torchbc train --help)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     c = sub.add_parser("report", help="tables and paired tests from the finished cells")
     c.add_argument("--out", default="runs/sensitivity", help="study folder (default runs/sensitivity)")
@@ -241,10 +241,10 @@ def _settle_parser(sub) -> None:
                 help=f"test tasks of the forest targets (default {st.DEFAULT_TASKS['forest']})",
             )
             q.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
-        q.add_argument("--config", help="a TOML file of settings train.py and evaluate.py both take ([search] ...)")
+        q.add_argument("--config", help="a TOML file of settings that train and evaluate both take ([search] ...)")
         q.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
         q.add_argument("--threads", type=int, help="CPU threads for torch (1 per process when several run)")
-        q.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see train.py --help)")
+        q.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run the shards on Ray (see torchbc train)")
         q.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -279,9 +279,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())

@@ -1,4 +1,4 @@
-"""`python train.py`: learn BCs from novelty-search runs on a source domain (design §7-8).
+"""`torchbc train`: learn BCs from novelty-search runs on a source domain (design §7-8).
 
 Runs novelty search with SPIRIT on source tasks (the training seed range, never
 used for testing), keeps the first and the successful behaviour of every run
@@ -20,7 +20,7 @@ from torchbc.maze import DOMAINS
 
 def build_parser() -> common.Parser:
     p = common.Parser(
-        prog="train.py",
+        prog="torchbc train",
         description=__doc__.split("\n\n")[0],
         epilog="Outputs in --out: dataset.npz (I and S), bcs/<learner>.safetensors, runs.csv, summary.json, "
         "figure4.png, figure5.png, tb/ (TensorBoard), config.toml (the settings used). "
@@ -28,7 +28,12 @@ def build_parser() -> common.Parser:
     )
     common.add_setting(p, "--source", TrainConfig, "source", "source domain (default: the config's, else complex)")
     common.add_setting(
-        p, "--runs", TrainConfig, "runs", "number of source runs (default 200; the paper used about 10,400 on complex)"
+        p,
+        "--runs",
+        TrainConfig,
+        "runs",
+        f"number of source runs (default {TrainConfig.__dataclass_fields__['runs'].default}; the paper gathered "
+        "20,649 behaviours on complex, I and S together: configs/train_complex.toml)",
     )
     common.add_setting(
         p,
@@ -43,6 +48,7 @@ def build_parser() -> common.Parser:
         TrainConfig,
         "first_task",
         "offset of the first source task in the training seed range (default 0)",
+        metavar="K",
     )
     common.add_setting(
         p,
@@ -50,6 +56,7 @@ def build_parser() -> common.Parser:
         TrainConfig,
         "learners.names",
         f"learners to fit, space- or comma-separated (default: {' '.join(default_learners())})",
+        metavar="NAME",
     )
     common.add_setting(
         p,
@@ -59,7 +66,7 @@ def build_parser() -> common.Parser:
         "source runs searched together; a checkpoint follows each batch (default 64)",
     )
     common.add_run_flags(
-        p, TrainConfig, out="runs/train_<source>, where evaluate.py looks for learned BCs", what="training"
+        p, TrainConfig, out="runs/train_<source>, where torchbc evaluate looks for learned BCs", what="training"
     )
     return p
 
@@ -85,9 +92,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return common.run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())

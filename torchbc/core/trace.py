@@ -1,4 +1,4 @@
-"""One episode of a seeded policy in one task, as a trace object (what `python -m torchbc.maze trace` writes).
+"""One episode of a seeded policy in one task, as a trace object (what `torchbc maze trace` writes).
 
 A trace is `{maze, policy, policy_seed, max_steps, steps, final, success}`;
 each step is `{x, y, heading, state, action}`, the pose at which the sensor
@@ -24,7 +24,7 @@ from torchbc.sensors import (
     front_blocked,
 )
 
-PROG = "python -m torchbc.maze"  # the command that writes trace files
+PROG = "torchbc maze"  # the command that writes trace files
 
 
 class RandomPolicy:

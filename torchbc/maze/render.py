@@ -78,7 +78,7 @@ def window_cells(maze: Maze, window: tuple[int, int, int, int]) -> np.ndarray:
 def render_maze(maze: Maze, trace: "dict | None" = None, margin: int = MARGIN, size_in: float = 6.0, dpi: int = 150):
     """A matplotlib `Figure` (on an Agg canvas) of `maze`, with `trace`'s trajectory if given.
 
-    `trace` is a trace object as written by `python -m torchbc.maze trace`
+    `trace` is a trace object as written by `torchbc maze trace`
     (its maze is assumed to be `maze`).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
