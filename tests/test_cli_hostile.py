@@ -42,7 +42,14 @@ EVAL_BAD = [
         "--methods",
         text.filter(lambda t: t.strip(", ") and not set(x.strip() for x in t.split(",") if x.strip()) <= set(METHODS)),
     ),
-    ("--test-seeds", text.filter(lambda t: ":" not in t or t.count(":") > 1)),
+    (
+        "--first-task",
+        st.one_of(
+            st.integers(max_value=-1).map(str),
+            st.integers(min_value=999_901).map(str),  # with the default 100 tasks: past the test range
+            text.filter(lambda t: not t.strip().lstrip("-+").isdigit()),
+        ),
+    ),
     ("--bcs", text.map(lambda t: "no-" + t)),
     ("--device", text.filter(lambda t: t not in ("cpu", "", "cpu:0"))),
     ("--ray", bad_ray),

@@ -1,4 +1,4 @@
-"""BC diagnostics, `python -m torchbc.diagnose` (issue 15 §2, docs/diagnostics.md).
+"""BC diagnostics, `torchbc diagnose` (issue 15 §2, docs/diagnostics.md).
 
 The measures against brute-force reference implementations (hypothesis); the
 observer against the search it watches (it changes no result; its shadow of the
@@ -197,7 +197,7 @@ def reference(work: Path, trained: Path) -> Path:
     from torchbc.cli.evaluate import main
 
     args = ("--config", "search.toml", "--max-evals", "300", "--bcs", "trained", "--threads", "1", "--quiet")
-    r = cli(main, *args, "--target", *TARGETS, "--test-seeds", "500000:500003", "--out", "ev", cwd=work)
+    r = cli(main, *args, "--target", *TARGETS, "--first-task", "500000", "--tasks", "3", "--out", "ev", cwd=work)
     assert r.returncode == 0, r.stderr
     return work / "ev"
 
@@ -307,7 +307,7 @@ def test_drift_replays_a_stream_exactly(work: Path, trained: Path) -> None:
     from torchbc.cli.stream import main as stream_main
 
     (work / "stream.toml").write_text(SEARCH + LEARN)
-    args = ("--domain", "simple_open", "--tasks", "8", "--wave", "4", "--learner", "i2s", "--threads", "1")
+    args = ("--domain", "simple_open", "--tasks", "8", "--wave", "4", "--learners", "i2s", "--threads", "1")
     r = cli(stream_main, *args, "--bcs", "trained", "--config", "stream.toml", "--out", "st", "--quiet", cwd=work)
     assert r.returncode == 0, r.stderr
     r = diagnose("--stream", "st", "--out", "drift", cwd=work)

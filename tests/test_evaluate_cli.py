@@ -451,9 +451,9 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
         (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs", "python train.py --source complex"]),
         (["--tasks", "0"], ["tasks=0 is out of range"]),
         (["--max-evals", "0"], ["max_evals=0 is out of range"]),
-        (["--tasks", "3", "--test-seeds", "0:3"], ["not both"]),
-        (["--test-seeds", "5:2"], ["--test-seeds '5:2' is empty"]),
-        (["--test-seeds", "0:2000000"], ["goes past the test range"]),
+        (["--first-task", "-1"], ["first_test=-1 is out of range", "allowed: 0 to 999999"]),
+        (["--first-task", "999999", "--tasks", "3"], ["test tasks 999999 to 1000001 go past the test range"]),
+        (["--test-seeds", "0:3"], ["unrecognized arguments: --test-seeds"]),  # gone: --first-task K --tasks N
         (["--bcs", "nowhere"], ["--bcs 'nowhere' is not a folder"]),
         pytest.param(
             ["--device", "cuda", "--methods", "fitness"],
@@ -465,6 +465,29 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
 def test_bad_arguments(tmp_path: Path, capsys, args, needles) -> None:
     one_line_error(_evaluate_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys), *needles)
     assert not (tmp_path / "out").exists()
+
+
+def test_bc_folders_that_serve_no_method_are_refused(tmp_path: Path, capsys, bcs) -> None:
+    """An explicit --bcs whose BCs fit none of the targets is an error, not a run of the baselines alone;
+    a folder that no requested method needs is simply not used."""
+    args = ("--target", "simple_forest", "--bcs", str(bcs["simple"]), "--tasks", "1", "--max-evals", "100")
+    r = _evaluate_here(*args, "--out", "out", cwd=tmp_path, capsys=capsys)
+    one_line_error(r, f"--bcs {str(bcs['simple'])!r} serves none of the methods on target simple_forest")
+    assert "learned on simple (10 sensors) and serve ns_spirit_i2s" in r.stderr and "complex_open" in r.stderr
+    assert not (tmp_path / "out").exists()
+    r = _evaluate_here(*args, "--methods", "fitness", "--out", "out", "--quiet", cwd=tmp_path, capsys=capsys)
+    assert r.returncode == 0, r.stderr
+    r = _evaluate_here(*args[:2], "simple", *args[2:], "--out", "both", "--quiet", cwd=tmp_path, capsys=capsys)
+    assert r.returncode == 0 and "| ns_spirit_i2s |" in r.stdout, r.stderr  # it serves simple: no error
+
+
+def test_first_task_picks_the_test_tasks(tmp_path: Path, capsys) -> None:
+    r = _evaluate_here(
+        "--target", "simple", "--methods", "fitness", "--first-task", "7", "--tasks", "2", "--max-evals", "100",
+        "--out", "out", "--quiet", cwd=tmp_path, capsys=capsys,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert [int(x["task_seed"]) for x in rows(tmp_path / "out" / "per_task.csv")] == [TEST.start + 7, TEST.start + 8]
 
 
 def test_untrustworthy_bc_folders_are_refused_without_running_code(tmp_path: Path, capsys, bcs) -> None:
@@ -529,7 +552,7 @@ def test_help_explains_every_flag(tmp_path: Path) -> None:
         "--bcs",
         "--methods",
         "--tasks",
-        "--test-seeds",
+        "--first-task",
         "--max-evals",
         "--out",
         "--config",

@@ -1,14 +1,16 @@
-"""End-to-end tests of `python -m torchbc.maze` (export, trace, render), run through subprocess."""
+"""End-to-end tests of `torchbc maze` (export, trace, render), run through subprocess and in-process.
+
+The tasks are chosen in the train split (`--split train --task K` is maze seed K), the mazes these tests
+were written for."""
 
 from __future__ import annotations
 
 import json
 import os
 import subprocess
-import sys
 
 import pytest
-from cli_helpers import run_here
+from cli_helpers import run_here, run_torchbc
 
 from torchbc.cli.maze import main as maze_main
 from torchbc.maze import get_domain
@@ -19,9 +21,7 @@ EXPORT_KEYS = {"domain", "seed", "walls", "trees", "extent", "start", "heading",
 
 
 def cli(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "torchbc.maze", *args], cwd=cwd, capture_output=True, text=True, timeout=120
-    )
+    return run_torchbc("maze", *args, cwd=cwd, timeout=120)
 
 
 def ok(*args: str, cwd, capsys=None) -> subprocess.CompletedProcess:
@@ -42,8 +42,12 @@ def test_export_round_trip(tmp_path, domain, seeds, capsys):
         "export",
         "--domain",
         domain,
-        "--seeds",
-        f"{seeds[0]}:{seeds[1]}",
+        "--split",
+        "train",
+        "--first-task",
+        str(seeds[0]),
+        "--tasks",
+        str(seeds[1] - seeds[0]),
         "--out",
         "tasks.jsonl",
         cwd=tmp_path,
@@ -66,7 +70,7 @@ def test_export_round_trip(tmp_path, domain, seeds, capsys):
 
 
 def test_export_is_deterministic(tmp_path):
-    args = ("export", "--domain", "complex_open", "--seeds", "3:6")
+    args = ("export", "--domain", "complex_open", "--split", "train", "--first-task", "3", "--tasks", "3")
     ok(*args, "--out", "a.jsonl", cwd=tmp_path)
     ok(*args, "--out", "b.jsonl", cwd=tmp_path)
     a, b = (tmp_path / "a.jsonl").read_bytes(), (tmp_path / "b.jsonl").read_bytes()
@@ -107,7 +111,8 @@ def replay_check(trace: dict, max_steps: int) -> None:
 
 @pytest.mark.parametrize("domain,seed,max_steps", [("simple", 3, 200), ("simple_open_forest", 5, 150)])
 def test_trace_follows_the_rules(tmp_path, domain, seed, max_steps, capsys):
-    args = ("trace", "--domain", domain, "--seed", str(seed), "--policy", "random", "--policy-seed", "11")
+    args = ("trace", "--domain", domain, "--split", "train", "--task", str(seed), "--policy", "random")
+    args += ("--policy-seed", "11")
     ok(*args, "--max-steps", str(max_steps), "--out", "t.json", cwd=tmp_path, capsys=capsys)
     trace = json.loads((tmp_path / "t.json").read_text())
     assert {"maze", "steps", "final", "success"} <= set(trace)
@@ -123,7 +128,7 @@ def test_trace_success_and_determinism(tmp_path):
 
     The same policy seed gives the same bytes; another policy seed another walk.
     """
-    args = ("trace", "--domain", "simple", "--seed", "3", "--max-steps", "3000")
+    args = ("trace", "--domain", "simple", "--split", "train", "--task", "3", "--max-steps", "3000")
     ok(*args, "--policy-seed", "0", "--out", "a.json", cwd=tmp_path)
     ok(*args, "--policy-seed", "0", "--out", "b.json", cwd=tmp_path)
     ok(*args, "--policy-seed", "1", "--out", "c.json", cwd=tmp_path)
@@ -140,14 +145,14 @@ def test_trace_success_and_determinism(tmp_path):
 
 @pytest.mark.parametrize("domain", ["simple", "complex_open", "simple_open_forest"])
 def test_render_png(tmp_path, domain, capsys):
-    ok("trace", "--domain", domain, "--seed", "1", "--policy-seed", "3", "--out", "t.json", cwd=tmp_path, capsys=capsys)
-    ok("render", "--domain", domain, "--seed", "1", "--trace", "t.json", "--out", "m.png", cwd=tmp_path, capsys=capsys)
+    ok("trace", "--domain", domain, "--task", "1", "--policy-seed", "3", "--out", "t.json", cwd=tmp_path, capsys=capsys)
+    ok("render", "--domain", domain, "--task", "1", "--trace", "t.json", "--out", "m.png", cwd=tmp_path, capsys=capsys)
     data = (tmp_path / "m.png").read_bytes()
     assert data[:8] == PNG_MAGIC and len(data) > 5000
 
 
 def test_render_without_trace(tmp_path):
-    ok("render", "--domain", "complex", "--seed", "2", "--out", "m.png", cwd=tmp_path)
+    ok("render", "--domain", "complex", "--task", "2", "--out", "m.png", cwd=tmp_path)
     assert (tmp_path / "m.png").read_bytes()[:8] == PNG_MAGIC
 
 
@@ -157,49 +162,48 @@ def test_render_without_trace(tmp_path):
 @pytest.fixture(scope="module")
 def trace_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("trace")
-    ok("trace", "--domain", "simple", "--seed", "4", "--out", "t.json", cwd=d)
+    ok("trace", "--domain", "simple", "--split", "train", "--task", "4", "--out", "t.json", cwd=d)
     (d / "bad.json").write_text("{not json")
     (d / "notrace.json").write_text('{"maze": {"domain": "simple", "seed": 4}}')
     (d / "binary.json").write_bytes(bytes(range(256)))
     return d
 
 
+T4 = ["--split", "train", "--task", "4"]  # the task of trace_file's trace
 BAD = {
-    "unknown domain": (["export", "--domain", "mazy", "--seeds", "0:2"], "mazy"),
-    "reversed range": (["export", "--domain", "simple", "--seeds", "5:2"], "5:2"),
-    "malformed range": (["export", "--domain", "simple", "--seeds", "x:y"], "x:y"),
-    "empty range": (["export", "--domain", "simple", "--seeds", "3:3"], "3:3"),
-    "negative range": (["export", "--domain", "simple", "--seeds", "-3:5"], "-3:5"),
-    "negative range =": (["export", "--domain", "simple", "--seeds=-1:5"], "-1:5"),
-    "zero max steps": (["export", "--domain", "simple", "--seeds", "0:1", "--max-steps", "0"], "max-steps"),
-    "negative seed": (["trace", "--domain", "simple", "--seed", "-3"], "-3"),
-    "non-integer seed": (["trace", "--domain", "simple", "--seed", "1.5"], "1.5"),
-    "negative policy seed": (["trace", "--domain", "simple", "--seed", "1", "--policy-seed", "-2"], "-2"),
-    "unknown policy": (["trace", "--domain", "simple", "--seed", "1", "--policy", "greedy"], "greedy"),
-    "trace domain unknown": (["trace", "--domain", "bogus", "--seed", "1"], "bogus"),
-    "render negative seed": (["render", "--domain", "simple", "--seed", "-1"], "-1"),
-    "render missing trace": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/nope.json"], "nope.json"),
-    "render invalid json": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/bad.json"], "bad.json"),
-    "render not a trace": (
-        ["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/notrace.json"],
-        "notrace.json",
+    "unknown domain": (["export", "--domain", "mazy", "--tasks", "2"], "mazy"),
+    "zero tasks": (["export", "--domain", "simple", "--tasks", "0"], "count 0"),
+    "past the split": (["export", "--domain", "simple", "--first-task", "999999", "--tasks", "2"], "go past"),
+    "negative first task": (["export", "--domain", "simple", "--first-task", "-3", "--tasks", "5"], "-3"),
+    "negative first task =": (["export", "--domain", "simple", "--first-task=-1", "--tasks", "5"], "-1"),
+    "non-integer tasks": (["export", "--domain", "simple", "--tasks", "x"], "'x'"),
+    "unknown split": (["export", "--domain", "simple", "--split", "val", "--tasks", "1"], "val"),
+    "old seed range": (["export", "--domain", "simple", "--tasks", "1", "--seeds", "0:2"], "--seeds"),
+    "zero max steps": (["export", "--domain", "simple", "--tasks", "1", "--max-steps", "0"], "max-steps"),
+    "negative task": (["trace", "--domain", "simple", "--task", "-3"], "-3"),
+    "non-integer task": (["trace", "--domain", "simple", "--task", "1.5"], "1.5"),
+    "old maze seed": (["trace", "--domain", "simple", "--task", "1", "--seed", "1"], "--seed"),
+    "negative policy seed": (["trace", "--domain", "simple", "--task", "1", "--policy-seed", "-2"], "-2"),
+    "unknown policy": (["trace", "--domain", "simple", "--task", "1", "--policy", "greedy"], "greedy"),
+    "trace domain unknown": (["trace", "--domain", "bogus", "--task", "1"], "bogus"),
+    "render negative task": (["render", "--domain", "simple", "--task", "-1"], "-1"),
+    "render missing trace": (["render", "--domain", "simple", *T4, "--trace", "{d}/nope.json"], "nope.json"),
+    "render invalid json": (["render", "--domain", "simple", *T4, "--trace", "{d}/bad.json"], "bad.json"),
+    "render not a trace": (["render", "--domain", "simple", *T4, "--trace", "{d}/notrace.json"], "notrace.json"),
+    "render binary trace": (["render", "--domain", "simple", *T4, "--trace", "{d}/binary.json"], "binary.json"),
+    "render trace is a folder": (["render", "--domain", "simple", *T4, "--trace", "{d}"], "cannot be read"),
+    "render wrong task": (
+        ["render", "--domain", "simple", "--split", "train", "--task", "5", "--trace", "{d}/t.json"],
+        "seed 4",
     ),
-    "render binary trace": (
-        ["render", "--domain", "simple", "--seed", "4", "--trace", "{d}/binary.json"],
-        "binary.json",
-    ),
-    "render trace is a folder": (["render", "--domain", "simple", "--seed", "4", "--trace", "{d}"], "cannot be read"),
-    "render wrong seed": (["render", "--domain", "simple", "--seed", "5", "--trace", "{d}/t.json"], "seed 4"),
-    "render wrong domain": (["render", "--domain", "complex", "--seed", "4", "--trace", "{d}/t.json"], "complex"),
-    "render unknown format": (["render", "--domain", "simple", "--seed", "4", "--out", "m.gif"], ".gif"),
-    "missing folder": (
-        ["export", "--domain", "simple", "--seeds", "0:2", "--out", "no/such/dir/x.jsonl"],
-        "no/such/dir",
-    ),
-    "out is a folder": (["export", "--domain", "simple", "--seeds", "0:2", "--out", "."], "folder"),
+    "render other split": (["render", "--domain", "simple", "--task", "4", "--trace", "{d}/t.json"], "seed 4"),
+    "render wrong domain": (["render", "--domain", "complex", *T4, "--trace", "{d}/t.json"], "complex"),
+    "render unknown format": (["render", "--domain", "simple", *T4, "--out", "m.gif"], ".gif"),
+    "missing folder": (["export", "--domain", "simple", "--tasks", "2", "--out", "no/such/dir/x.jsonl"], "no/such/dir"),
+    "out is a folder": (["export", "--domain", "simple", "--tasks", "2", "--out", "."], "folder"),
     "missing subcommand": ([], "COMMAND"),
     "unknown subcommand": (["explode"], "explode"),
-    "missing required flag": (["export", "--domain", "simple"], "--seeds"),
+    "missing required flag": (["export", "--domain", "simple"], "--tasks"),
 }
 
 

@@ -1,4 +1,4 @@
-"""The task stream, `python -m torchbc.stream` (issue 15 §1, docs/incremental.md).
+"""The task stream, `torchbc stream` (issue 15 §1, docs/incremental.md).
 
 Tiny streams (Simple Open, 1,000 evaluations of 100 steps, waves of 4 tasks,
 the pre-0.2 DNN so that some tasks are solved at that budget): every output
@@ -150,7 +150,7 @@ def trained(work: Path) -> Path:
 @pytest.fixture(scope="module")
 def streamed(work: Path, trained: Path) -> Path:
     r = stream(
-        *STREAM_ARGS, "--learner", "i2s", "--bcs", str(trained), "--config", "stream.toml", "--out", "s", cwd=work
+        *STREAM_ARGS, "--learners", "i2s", "--bcs", str(trained), "--config", "stream.toml", "--out", "s", cwd=work
     )
     assert r.returncode == 0, r.stderr
     assert "12 tasks: stream" in r.stdout
@@ -284,7 +284,7 @@ def test_from_scratch_the_stream_starts_as_spirit_and_is_deterministic(work: Pat
     from torchbc.learners.dataset import BehaviourSet
 
     for out in ("x1", "x2"):
-        r = stream(*STREAM_ARGS, "--learner", "xs", "--config", "stream.toml", "--out", out, cwd=work)
+        r = stream(*STREAM_ARGS, "--learners", "xs", "--config", "stream.toml", "--out", out, cwd=work)
         assert r.returncode == 0, r.stderr
     same_outputs(work / "x1", work / "x2")
     out = work / "x1"
@@ -303,9 +303,9 @@ def test_from_scratch_the_stream_starts_as_spirit_and_is_deterministic(work: Pat
 
 def test_a_killed_stream_resumes_to_the_same_outputs(work: Path, streamed: Path, trained: Path) -> None:
     out = work / "killed"
-    args = [*STREAM_ARGS, "--learner", "i2s", "--bcs", str(trained), "--config", "stream.toml", "--out", str(out)]
+    args = [*STREAM_ARGS, "--learners", "i2s", "--bcs", str(trained), "--config", "stream.toml", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = signal_at_checkpoint(["-m", "torchbc.stream", *args], work, out / "checkpoint.npz", signal.SIGKILL, env)
+    proc = signal_at_checkpoint(["-m", "torchbc", "stream", *args], work, out / "checkpoint.npz", signal.SIGKILL, env)
     proc.communicate(timeout=600)
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "summary.json").exists()
@@ -318,7 +318,7 @@ def test_a_killed_stream_resumes_to_the_same_outputs(work: Path, streamed: Path,
 
 def test_a_short_stream_extended_equals_a_long_one(work: Path) -> None:
     """6 tasks (a partial second wave), then --resume --tasks 12, with an update every 2 waves."""
-    common = ("--domain", "simple_open", "--wave", "4", "--update-every", "8", "--learner", "i2s")
+    common = ("--domain", "simple_open", "--wave", "4", "--update-every", "8", "--learners", "i2s")
     common += ("--config", "stream.toml", "--threads", "1", "--quiet")
     r = stream(*common, "--tasks", "12", "--out", "long", cwd=work)
     assert r.returncode == 0, r.stderr
@@ -348,7 +348,18 @@ def test_an_autoencoder_stream_continues_the_bcs_autoencoder(work: Path, trained
     from torchbc.learners import load_learner, make_learner
     from torchbc.learners.dataset import BehaviourSet
 
-    args = ("--domain", "simple_open", "--tasks", "8", "--wave", "4", "--learner", "autoencoder", "--bcs", str(trained))
+    args = (
+        "--domain",
+        "simple_open",
+        "--tasks",
+        "8",
+        "--wave",
+        "4",
+        "--learners",
+        "autoencoder",
+        "--bcs",
+        str(trained),
+    )
     r = stream(*args, "--config", "stream.toml", "--out", "ae", "--threads", "1", "--quiet", cwd=work)
     assert r.returncode == 0, r.stderr
     out = work / "ae"
@@ -404,7 +415,9 @@ def test_bad_input_is_one_line_naming_the_value_and_what_is_allowed(work: Path, 
     (work / "bad.toml").write_text("wave = 4\nwaves = 3\n")
     base = ("--domain", "simple_open", "--tasks", "4", "--wave", "4", "--config", "stream.toml", "--quiet")
     cases = [
-        (("--learner", "nope"), ("unknown learner 'nope'", "i2s, xs, autoencoder")),
+        (("--learners", "nope"), ("unknown learner 'nope'", "i2s, xs, autoencoder")),
+        (("--learners", "i2s", "xs"), ("a stream learns one learner", "allowed: one of i2s, xs")),
+        (("--first-test", "3"), ("unrecognized arguments: --first-test",)),
         (("--domain", "nowhere"), ("unknown domain 'nowhere'", "simple_open")),
         (("--update-every", "6"), ("update_every=6 is not a multiple of wave=4", "0 (after every wave)", "8")),
         (("--wave", "0"), ("wave=0 is out of range", "allowed: 1")),
@@ -435,7 +448,7 @@ def test_the_number_of_worker_processes_changes_no_output(work: Path, streamed: 
     """Each wave's tasks are cut into blocks for the workers and the learner updates after the whole wave,
     so one worker (this process) and three write what the default (every core) wrote."""
     for n in ("1", "3"):
-        args = (*STREAM_ARGS, "--learner", "i2s", "--bcs", str(trained), "--config", "stream.toml")
+        args = (*STREAM_ARGS, "--learners", "i2s", "--bcs", str(trained), "--config", "stream.toml")
         r = stream(*args, "--out", f"workers{n}", "--workers", n, cwd=work)
         assert r.returncode == 0, r.stderr
         same_outputs(streamed, work / f"workers{n}")

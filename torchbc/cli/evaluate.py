@@ -1,4 +1,4 @@
-"""`python evaluate.py`: every method on held-out test tasks, and the Figure 6 curves (design §8).
+"""`torchbc evaluate`: every method on held-out test tasks, and the Figure 6 curves (design §8).
 
 Each method (objective search, novelty search with a hand-made, generic or
 learned BC) runs once on each of the same N test tasks, drawn from the test seed
@@ -13,7 +13,6 @@ from __future__ import annotations
 from typing import Any
 
 from torchbc.cli import common
-from torchbc.cli.maze import parse_seed_range
 from torchbc.errors import UsageError
 from torchbc.experiment import evaluate
 from torchbc.experiment.methods import method_names
@@ -25,7 +24,7 @@ from torchbc.maze import DOMAINS
 
 def build_parser() -> common.Parser:
     p = common.Parser(
-        prog="evaluate.py",
+        prog="torchbc evaluate",
         description=__doc__.split("\n\n")[0],
         epilog="Outputs in --out (one target): curves.csv, per_task.csv, summary.json, figure6_<target>.png, tb/, "
         "config.toml. Several targets: one such folder per target, plus figure6.png, table.md, table.csv, curves.csv "
@@ -39,8 +38,8 @@ def build_parser() -> common.Parser:
         "--bcs",
         EvalConfig,
         "bcs",
-        "train.py output folder(s) holding learned BCs (default: the finished ones among runs/train_<source> "
-        "for the paper's sources of each target, the folders train.py --source writes by default)",
+        "`torchbc train` output folder(s) holding learned BCs (default: the finished ones among runs/train_<source> "
+        "for the paper's sources of each target, the folders torchbc train --source writes by default)",
         metavar="DIR",
     )
     common.add_setting(
@@ -50,12 +49,22 @@ def build_parser() -> common.Parser:
         "methods",
         "methods, space- or comma-separated (default: all that the given BCs allow)",
     )
-    p.add_argument("--tasks", type=int, help="run on the first N test tasks (default 100; the paper used 5,000)")
-    p.add_argument(
-        "--test-seeds",
-        metavar="A:B",
-        help="run on test tasks A to B-1 of the test range (which holds "
-        f"{len(TEST):,} tasks), so separate experiments can use separate tasks",
+    common.add_setting(
+        p,
+        "--first-task",
+        EvalConfig,
+        "first_test",
+        f"offset of the first test task in the test seed range, which holds {len(TEST):,} tasks (default 0), so "
+        "separate experiments can use separate tasks; the config key is first_test",
+        metavar="K",
+    )
+    common.add_setting(
+        p,
+        "--tasks",
+        EvalConfig,
+        "tasks",
+        "test tasks: K .. K+N-1 (default 100; the paper used 5,000); a --resume with more extends the evaluation",
+        metavar="N",
     )
     common.add_setting(
         p,
@@ -85,18 +94,35 @@ def build_parser() -> common.Parser:
     return p
 
 
-def task_overrides(args: Any) -> dict:
-    """`--tasks N` or `--test-seeds A:B` as the settings `tasks` and `first_test`."""
-    if args.test_seeds is None:
-        return {"tasks": args.tasks}
-    if args.tasks is not None:
-        raise UsageError("give --tasks N or --test-seeds A:B, not both")
-    r = parse_seed_range(args.test_seeds, "--test-seeds")
-    if r.stop > len(TEST):
+def check_bcs_serve(cfg: Any, folders: list, plans: dict) -> None:
+    """An explicit --bcs folder that serves none of the requested methods on any target is a UsageError
+    naming the folder, the targets and the targets its BCs serve (rather than a run of the baselines alone).
+
+    Only when a requested method (every method, without --methods) uses a learned BC: a folder that
+    no requested method needs is simply not used.
+    """
+    from torchbc.experiment.methods import PAPER_SOURCES, get_method, method_names
+    from torchbc.maze import get_domain
+
+    wanted = cfg.methods or method_names()
+    if not any(get_method(m).learner for m in wanted):
+        return
+    for f in folders:
+        if any(m.folder is f for ms in plans.values() for m in ms):
+            continue
+        fits = [d for d in DOMAINS if get_domain(d).n_states == f.n_states]
+        if cfg.pairing == "paper":
+            fits = [d for d in fits if f.source in PAPER_SOURCES.get(d, (f.source,))]
+        learned = [m for m in wanted if get_method(m).learner in f.learners]
+        serves = f"{', '.join(learned)} on {', '.join(fits)}" if learned and fits else "no requested method"
+        n = get_domain(f.source).n_sensors
         raise UsageError(
-            f"--test-seeds {args.test_seeds!r} goes past the test range; allowed: A:B with B <= {len(TEST)}"
+            f"--bcs {f.path!r} serves none of the methods on target{'s' * (len(cfg.targets) > 1)} "
+            f"{', '.join(cfg.targets)}: its BCs were learned "
+            f"on {f.source} ({n} sensors) and serve {serves}"
+            + (" with --pairing paper" if cfg.pairing == "paper" else "")
+            + "; allowed: a BC folder learned on a source that fits the target (or drop it)"
         )
-    return {"tasks": len(r), "first_test": r.start}
 
 
 def _main(argv: "list[str] | None") -> int:
@@ -106,7 +132,7 @@ def _main(argv: "list[str] | None") -> int:
     from torchbc.experiment.methods import get_method
 
     args = build_parser().parse_args(argv)
-    overrides = {**common.setting_overrides(args), **task_overrides(args)}
+    overrides = common.setting_overrides(args)
     if args.out is None:  # runs/evaluate_<target> of the targets the flags and config give
         args.out = evaluate.default_out(load_config(EvalConfig, args.config, overrides).targets)
     cfg = common.resolve_settings(EvalConfig, args, overrides, evaluate.NOT_RESULTS, evaluate.CONFIG)
@@ -117,9 +143,13 @@ def _main(argv: "list[str] | None") -> int:
         # config, so a resume keeps them)
         folders, notice = evaluate.find_trained_bcs(cfg)
         cfg = replace(cfg, bcs=tuple(f.path for f in folders))
+        named = False
     else:
         folders = [evaluate.load_bc_folder(p) for p in cfg.bcs]
+        named = not args.resume  # BC folders the user named (a resume keeps its own)
     plans = {t: evaluate.plan_methods(cfg, t, folders) for t in cfg.targets}
+    if named:
+        check_bcs_serve(cfg, folders, plans)
     need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
     return common.run_with_executor(
         cfg.ray,
@@ -134,9 +164,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return common.run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())

@@ -1,15 +1,19 @@
-"""The maze command line, `python -m torchbc.maze` (design §1–2).
+"""The maze command line, `torchbc maze` (design §1–2).
 
 Subcommands:
 
-- `export`: the tasks of a domain for a half-open seed range, one JSON object a
+- `export`: tasks `--first-task K --tasks N` of a domain, one JSON object a
   line (the keys of `Maze.to_json`).
-- `trace`: one episode of a seeded policy in one task, run through
+- `trace`: one episode of a seeded policy in one task (`--task K`), run through
   `torchbc.core.rollout.rollout`, with the pose before every action.
 - `render`: a picture of one task (walls, trees, start, goal), optionally with
   a trace's trajectory drawn on it.
 
-Bad input (an unknown name, a malformed range, a missing folder, an unreadable
+A task is chosen as everywhere in torchbc: by its index K within a split of the task
+seeds (`--split test`, the default, as evaluate's tasks; `--split train`, as train's),
+so `maze render --domain complex --task 0` draws evaluate's first complex test task.
+
+Bad input (an unknown name, an index out of range, a missing folder, an unreadable
 trace) prints one line `error: ...` to stderr and exits with status 2; outputs
 are written to a temporary file in the target folder and moved into place, so a
 failed run never leaves a partial file.
@@ -48,19 +52,23 @@ def parse_seed(text: str, flag: str = "--seed") -> int:
     return value
 
 
-def parse_seed_range(text: str, flag: str = "--seeds") -> range:
-    """`A:B`, the half-open seed range A, A+1, ..., B-1 (needs 0 <= A < B)."""
-    m = re.fullmatch(r"\s*([+-]?\d+)\s*:\s*([+-]?\d+)\s*", text)
-    if m is None:
-        raise UsageError(f"{flag} {text!r} is not a seed range; allowed: A:B with integers 0 <= A < B (seeds A..B-1)")
-    a, b = int(m.group(1)), int(m.group(2))
-    if a < 0 or b < 0:
-        raise UsageError(f"{flag} {text!r} has a negative seed; allowed: A:B with integers 0 <= A < B")
-    if b > MAX_SEED + 1:
-        raise UsageError(f"{flag} {text!r} goes past the largest seed; allowed: B <= {MAX_SEED + 1}")
-    if a >= b:
-        raise UsageError(f"{flag} {text!r} is empty; allowed: A:B with A < B (half-open: seeds A..B-1)")
-    return range(a, b)
+SPLITS = ("test", "train")
+
+
+def split_range(name: str):
+    """The task seed range of split `name` (torchbc.experiment.tasks: TEST or TRAIN)."""
+    from torchbc.experiment.tasks import TEST, TRAIN
+
+    return {"test": TEST, "train": TRAIN}[check_choice("split", name, SPLITS)]
+
+
+def task_seeds(split: str, first: int, count: int, flag: str) -> range:
+    """The maze seeds of tasks `first` .. `first + count - 1` of `split` (a UsageError naming `flag` out of range)."""
+    seeds = split_range(split)
+    try:
+        return seeds.seeds(first, count)
+    except UsageError as e:
+        raise UsageError(f"{flag}: {e}") from None
 
 
 def check_max_steps(value: int) -> int:
@@ -101,7 +109,7 @@ def export_tasks(domain: str, seeds: Iterable[int], max_steps: int = 200) -> Ite
 
 def cmd_export(args: argparse.Namespace) -> None:
     get_domain(args.domain)
-    seeds = parse_seed_range(args.seeds)
+    seeds = task_seeds(args.split, args.first_task, args.tasks, "--first-task/--tasks")
     max_steps = check_max_steps(args.max_steps)
     out = check_out(args.out)
 
@@ -114,7 +122,7 @@ def cmd_export(args: argparse.Namespace) -> None:
 
 def cmd_trace(args: argparse.Namespace) -> None:
     domain = get_domain(args.domain)
-    seed = parse_seed(args.seed, "--seed")
+    seed = task_seeds(args.split, args.task, 1, "--task")[0]
     check_choice("policy", args.policy, list(POLICIES))
     policy_seed = parse_seed(args.policy_seed, "--policy-seed")
     max_steps = check_max_steps(args.max_steps)
@@ -127,7 +135,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     from torchbc.maze.render import check_format, render_maze, save_figure
 
     domain = get_domain(args.domain)
-    seed = parse_seed(args.seed, "--seed")
+    seed = task_seeds(args.split, args.task, 1, "--task")[0]
     max_steps = check_max_steps(args.max_steps)
     out = check_out(args.out)
     fmt = check_format(out)
@@ -146,13 +154,12 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 
 class _Parser(Parser):
-    """The shared one-line-error parser that also takes `-3:5` as a value rather than an
-    option, so that a negative seed range reaches `parse_seed_range` and gets a message about seeds.
-    """
+    """The shared one-line-error parser that takes `-3` as a value rather than an option, so that a negative
+    task index or seed reaches its check and gets a message about it."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self._negative_number_matcher = re.compile(r"^-\d+(:[+-]?\d+)?$|^-\d*\.\d+$")
+        self._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$")
 
 
 def _domain_help() -> str:
@@ -169,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Export, trace and render the generative maze tasks of torchbc (design §1-2).\n"
-        "A task is fixed by (domain, seed): the same pair gives the same maze everywhere.",
+        "A task is fixed by (domain, seed): the same pair gives the same maze everywhere. Tasks are chosen by\n"
+        "their index within a split of the seeds (--split test, the default, or train), as in train and evaluate.",
         epilog=_domain_help() + "\n\nBad input prints one 'error: ...' line and exits with status 2.",
         formatter_class=fmt,
     )
@@ -186,6 +194,12 @@ def build_parser() -> argparse.ArgumentParser:
             help="episode length the task is built for; open mazes materialise cells within N+1 of the "
             "start (default: 200)",
         )
+        sp.add_argument(
+            "--split",
+            default="test",
+            metavar="test|train",
+            help="which task seeds the task indices count in: test (evaluate's, the default) or train (train's)",
+        )
         sp.add_argument("--out", required=True, metavar="FILE", help=out_help)
 
     e = sub.add_parser(
@@ -193,15 +207,14 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=fmt,
         epilog=_domain_help(),
         help="write tasks as JSON lines",
-        description="Write one JSON object per line for each task of --domain with a seed in --seeds.\n"
+        description="Write one JSON object a line for tasks K .. K+N-1 (--first-task K, --tasks N) of --domain.\n"
         "Keys: domain, seed, walls ([x, y] wall cells: internal walls and what is left of the ring),\n"
         "trees ([x, y] within extent), extent ([xmin, ymin, xmax, ymax], inclusive), start, heading\n"
         "(N/E/S/W), goal, complexity (moves on a shortest start-goal path).",
     )
     common(e, "output file (JSON lines); written atomically")
-    e.add_argument(
-        "--seeds", required=True, metavar="A:B", help="half-open seed range: seeds A, A+1, ..., B-1 (0 <= A < B)"
-    )
+    e.add_argument("--first-task", type=int, default=0, metavar="K", help="index of the first task (default: 0)")
+    e.add_argument("--tasks", type=int, required=True, metavar="N", help="how many tasks (1 or more)")
     e.set_defaults(func=cmd_export)
 
     t = sub.add_parser(
@@ -209,14 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=fmt,
         epilog=_domain_help() + f"\n\npolicies: {', '.join(POLICIES)}",
         help="record one episode of a seeded policy",
-        description="Run one episode of a policy in the task (--domain, --seed) through torchbc.core.rollout.rollout\n"
+        description="Run one episode of a policy in the task (--domain, --task) through torchbc.core.rollout.rollout\n"
         "and write {maze, policy, policy_seed, max_steps, steps, final, success} as JSON. Each step is\n"
         "{x, y, heading, state, action}: the pose at which the sensor state was read, before the\n"
         "action (0 left, 1 right, 2 forward). 'random' draws each action uniformly from {0, 1, 2}\n"
         "with a torch.Generator seeded by --policy-seed.",
     )
     common(t, "output file (JSON); written atomically")
-    t.add_argument("--seed", required=True, metavar="S", help="task seed (integer >= 0)")
+    t.add_argument("--task", type=int, required=True, metavar="K", help="index of the task in --split")
     t.add_argument(
         "--policy", default="random", metavar="NAME", help=f"policy to run: {', '.join(POLICIES)} (default: random)"
     )
@@ -230,15 +243,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=fmt,
         epilog=_domain_help(),
         help="draw a task (and a trajectory) as an image",
-        description="Draw the task (--domain, --seed) like the paper's Figure 3: walls dark, trees green,\n"
+        description="Draw the task (--domain, --task) like the paper's Figure 3: walls dark, trees green,\n"
         "start as a triangle pointing along the heading, goal as a star. Open mazes show the box plus a\n"
         "margin, grown to hold the trajectory of --trace (a file written by 'trace' for the same task).\n"
         "The format follows the --out suffix (.png, .svg or .pdf).",
     )
     common(r, "output image (.png, .svg or .pdf); written atomically")
-    r.add_argument("--seed", required=True, metavar="S", help="task seed (integer >= 0)")
+    r.add_argument("--task", type=int, required=True, metavar="K", help="index of the task in --split")
     r.add_argument(
-        "--trace", metavar="FILE", help="trace file whose trajectory to draw (from 'trace', same domain and seed)"
+        "--trace", metavar="FILE", help="trace file whose trajectory to draw (from 'trace', same domain and task)"
     )
     r.set_defaults(func=cmd_render)
     return p
@@ -253,7 +266,3 @@ def main(argv: "list[str] | None" = None) -> int:
         return 0
 
     return run_main(body, interrupted="error: interrupted")
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,7 +1,7 @@
-"""`python -m torchbc.stream`: a stream of test tasks whose learned BC keeps learning (issue 15, design §7.5).
+"""`torchbc stream`: a stream of test tasks whose learned BC keeps learning (issue 15, design §7.5).
 
 Test tasks are solved in waves; on each wave novelty search with the BC learned
-so far (`stream`), plain SPIRIT (`spirit`) and, with --bcs, the train.py learner
+so far (`stream`), plain SPIRIT (`spirit`) and, with --bcs, the `torchbc train` learner
 never updated (`frozen`) run on the same tasks, and then the stream's learner is
 updated with `partial_fit` on the wave's I and S (first and successful
 behaviour of every solved `stream` run). A checkpoint follows every wave;
@@ -12,6 +12,7 @@ larger --tasks, with the same results as an uninterrupted run.
 from __future__ import annotations
 
 from torchbc.cli import common
+from torchbc.errors import UsageError
 from torchbc.experiment import stream
 from torchbc.experiment.resources import estimate
 from torchbc.experiment.stream import StreamConfig
@@ -21,7 +22,7 @@ from torchbc.maze import DOMAINS
 
 def build_parser() -> common.Parser:
     p = common.Parser(
-        prog="python -m torchbc.stream",
+        prog="torchbc stream",
         description=__doc__.split("\n\n")[0],
         epilog="Outputs in --out: per_task.csv, stream.csv, curves.csv, stream.png, summary.json, "
         "bcs/<learner>.safetensors (the stream learner, with its running statistics), stream_dataset.npz (the "
@@ -32,19 +33,20 @@ def build_parser() -> common.Parser:
         p, "--domain", StreamConfig, "target", "domain of the test tasks (default complex_open)", metavar="DOMAIN"
     )
     common.add_setting(p, "--tasks", StreamConfig, "tasks", "test tasks in the stream (default 2000)")
-    common.add_setting(
-        p,
-        "--learner",
-        StreamConfig,
-        "learner",
-        "the learner the stream learns: " + ", ".join(LEARNERS) + " (default i2s; settings in [learners.<name>])",
+    p.add_argument(
+        "--learners",
+        nargs="+",
+        metavar="NAME",
+        help="the learner the stream learns (one name, as train's --learners takes): "
+        + ", ".join(LEARNERS)
+        + " (default i2s; settings in [learners.<name>]; the config key is learner)",
     )
     common.add_setting(
         p,
         "--bcs",
         StreamConfig,
         "bcs",
-        "a train.py output folder: the stream starts from its learner (statistics from its dataset.npz) and the "
+        "a `torchbc train` output folder: the stream starts from its learner (statistics from its dataset.npz) and the "
         "'frozen' method searches with that learner unchanged (default: start from scratch, no 'frozen')",
         metavar="DIR",
     )
@@ -58,7 +60,12 @@ def build_parser() -> common.Parser:
         metavar="N",
     )
     common.add_setting(
-        p, "--first-test", StreamConfig, "first_test", "offset of the first task in the test seed range (default 0)"
+        p,
+        "--first-task",
+        StreamConfig,
+        "first_test",
+        "offset of the first task in the test seed range (default 0; the config key is first_test)",
+        metavar="K",
     )
     common.add_setting(
         p, "--window", StreamConfig, "window", "tasks in the moving window of the solved-vs-task curve (default 200)"
@@ -79,11 +86,24 @@ def build_parser() -> common.Parser:
     return p
 
 
+def learner_override(names: "list[str] | None") -> dict:
+    """--learners NAME as the setting `learner` (a stream learns one BC; names may be comma-separated)."""
+    if names is None:
+        return {}
+    names = [x.strip() for item in names for x in item.split(",") if x.strip()]
+    if len(names) != 1:
+        raise UsageError(
+            f"--learners {' '.join(names) or repr('')}: a stream learns one learner; allowed: one of "
+            + ", ".join(LEARNERS)
+        )
+    return {"learner": names[0]}
+
+
 def _main(argv: "list[str] | None") -> int:
     from torchbc.experiment.config import load_config
 
     args = build_parser().parse_args(argv)
-    overrides = common.setting_overrides(args)
+    overrides = {**common.setting_overrides(args), **learner_override(args.learners)}
     if args.out is None:
         args.out = stream.default_out(load_config(StreamConfig, args.config, overrides))
     cfg = common.resolve_settings(StreamConfig, args, overrides, stream.NOT_RESULTS, stream.CONFIG)
@@ -101,9 +121,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return common.run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())
