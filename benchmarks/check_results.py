@@ -7,7 +7,7 @@ i-th seed of the test range) with every method of the committed evaluation, the 
 BC folders and the committed settings (its config.toml, cross-checked with summary.json's
 "settings"); every (method, task_seed) row of the new per_task.csv must equal the committed
 row character for character (solved and evaluations). Then `train.py` runs the first M source
-runs of results/train_complex with its settings: the new runs.csv rows must equal the first
+runs of results/paper/train_complex (the committed BC set) with its settings: the new runs.csv rows must equal the first
 M committed rows exactly, and dataset.npz's states / actions / success / task_seed must equal
 the committed arrays restricted to those runs (same dtype, shape and values).
 
@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_TARGETS = ("simple", "complex", "simple_open", "complex_open", "simple_open_forest", "complex_open_forest")
 # target name -> committed evaluate.py folder, relative to the results folder
 EVAL_FOLDERS = {t: f"arithmetic/{t}" for t in PAPER_TARGETS}  # made by torchbc's own arithmetic
-TRAIN_FOLDER = "train_complex"
+TRAIN_FOLDER = "paper/train_complex"  # the committed BC set (the replication's)
 DATASET_ARRAYS = ("states", "actions", "success", "task_seed")
 # settings that only size or schedule the sample (not what each run computes)
 SAMPLE_KEYS = {"tasks", "methods", "runs", "batch_runs"}
@@ -267,7 +267,7 @@ def check_target(
         seeds = task_sample(committed, tasks)
         bases = list(dict.fromkeys(label.split("@")[0] for label in labels))
         first = int(cfg.get("first_test", 0))
-        sample = ["--tasks", str(tasks)] if first == 0 else ["--test-seeds", f"{first}:{first + tasks}"]
+        sample = ["--first-task", str(first), "--tasks", str(tasks)]
         bcs = ["--bcs", *cfg["bcs"]] if cfg.get("bcs") else []  # as committed: relative to results/..
         args = [
             "--config",
@@ -304,7 +304,7 @@ def check_target(
 
 
 def check_train(results: Path, runs: int, threads: int, out: Path, log=print) -> list[Part]:
-    """Regenerate the first `runs` source runs of results/train_complex and compare them."""
+    """Regenerate the first `runs` source runs of results/paper/train_complex and compare them."""
     name = TRAIN_FOLDER
     rparts = [Part(f"{name} runs.csv"), Part(f"{name} dataset.npz")]
     t0 = time.perf_counter()

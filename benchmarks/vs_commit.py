@@ -19,8 +19,9 @@ per_task.csv is byte-identical to the first old run's. Exits 1 when they differ
     python benchmarks/vs_commit.py 23fb3ae --target complex --tasks 48 --max-evals 10000 --threads 1
 
 --bcs DIR: the train.py folder for learned-BC methods (ns_spirit_i2s, ...), given
-to both trees; by default each tree's committed results/train_simple_forest for
-forest targets and results/train_complex for the others.
+to both trees; by default each tree's committed BC set, results/paper/train_simple_forest
+for forest targets and results/paper/train_complex for the others (a tree without it
+needs --bcs).
 """
 
 from __future__ import annotations
@@ -121,7 +122,7 @@ def learned_methods(method: str) -> list[str]:
 
 
 def default_bcs(target: str) -> str:
-    return "results/train_simple_forest" if "forest" in target else "results/train_complex"
+    return "results/paper/train_simple_forest" if "forest" in target else "results/paper/train_complex"
 
 
 # The DNN of every commit before torchbc 0.2 (whose evaluate.py has no --init-weight): what a newer
@@ -276,7 +277,7 @@ def _main(args: argparse.Namespace) -> int:
         if args.bcs is not None:
             bcs = f"; --bcs {Path(args.bcs).resolve()} for both"
         elif learned_methods(args.method):
-            bcs = "; --bcs: each tree's results/train_simple_forest (forest targets) or results/train_complex"
+            bcs = f"; --bcs: each tree's {default_bcs('forest')} (forest targets) or {default_bcs('complex')}"
         else:
             bcs = ""
         print(

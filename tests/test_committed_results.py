@@ -187,38 +187,46 @@ def test_default_sample_equals_committed():
 
 
 def test_resuming_a_pre_dnn_folder_keeps_its_dnn(tmp_path):
-    """A folder made before the paper's DNN defaults (config.toml without [dnn]) is resumed with the DNN it
-    was made with: drop the last task's rows of a committed evaluation and resume it; the recomputed rows
-    equal a fresh run of that task with the old DNN's flags, not one with today's defaults (design §4.5)."""
+    """A folder made before the paper's DNN defaults (config.toml without [dnn], as torchbc 0.1 wrote it) is
+    resumed with the DNN it was made with: drop the last task's rows of such an evaluation and resume it; the
+    recomputed rows equal a fresh run of that task with the old DNN's flags, not one with today's defaults
+    (design §4.5). The folder is made here with 0.1's DNN, its [dnn] table removed (the committed 0.1
+    evaluation, results/paper_v1, needs 0.1's BCs, which are no longer committed)."""
     import csv
     import os
-
-    folder = tmp_path / "simple"
-    shutil.copytree(RESULTS / "paper_v1" / "simple", folder)  # the first replication, made before 0.2
-    assert "[dnn]" not in (folder / "config.toml").read_text()
-    committed = (folder / "per_task.csv").read_text().splitlines()
-    last = max(int(line.split(",")[1]) for line in committed[1:])
-    kept = [line for line in committed if f",{last}," not in line]
-    (folder / "per_task.csv").write_text("\n".join(kept) + "\n")
+    import re
 
     def evaluate(*args: str) -> None:
         cmd = [sys.executable, str(ROOT / "evaluate.py"), *args, "--quiet", "--threads", "1"]
-        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=dict(os.environ))
+        r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900, env=dict(os.environ))
         assert r.returncode == 0, r.stderr
 
     def rows(path: Path) -> dict:
         with open(path / "per_task.csv", newline="") as f:
             return {(r["method"], r["task_seed"]): (r["solved"], r["evaluations"]) for r in csv.DictReader(f)}
 
+    sample = ["--target", "simple", "--methods", "fitness", "ns_spirit", "--workers", "1"]
+    folder = tmp_path / "simple"
+    evaluate(*sample, "--first-task", "3", "--tasks", "3", "--out", str(folder), *cr.LEGACY_DNN)
+    config = (folder / "config.toml").read_text()
+    (folder / "config.toml").write_text(re.sub(r"\n\[dnn\]\n(.+\n)*", "\n", config))  # as 0.1 wrote it
+    assert (
+        "[dnn]" not in (folder / "config.toml").read_text()
+        and "init_weight" not in (folder / "config.toml").read_text()
+    )
+    committed = (folder / "per_task.csv").read_text().splitlines()
+    last = max(int(line.split(",")[1]) for line in committed[1:])
+    kept = [line for line in committed if f",{last}," not in line]
+    (folder / "per_task.csv").write_text("\n".join(kept) + "\n")
+
     evaluate("--out", str(folder), "--resume")
     resumed = {k: v for k, v in rows(folder).items() if k[1] == str(last)}
-    assert len(resumed) == 7  # every method's run on that task was recomputed
+    assert len(resumed) == 2  # every method's run on that task was recomputed
     index = last - 1_000_000
-    config = str(RESULTS / "paper_v1" / "simple" / "config.toml")
     fresh = {}
     for name, flags in (("legacy", cr.LEGACY_DNN), ("today", [])):
         out = tmp_path / name
-        evaluate("--config", config, "--test-seeds", f"{index}:{index + 1}", "--out", str(out), *flags)
+        evaluate(*sample, "--first-task", str(index), "--tasks", "1", "--out", str(out), *flags)
         fresh[name] = rows(out)
     assert resumed == fresh["legacy"]
     assert resumed != fresh["today"]

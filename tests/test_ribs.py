@@ -42,7 +42,7 @@ def one_thread():
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BCS = os.path.join(ROOT, "results", "train_complex", "bcs")
+BCS = os.path.join(ROOT, "results", "paper", "train_complex", "bcs")  # the committed BC set
 TEST_TASK = 1_000_000  # the first test task of simple: not solved in the first few hundred evaluations
 
 
@@ -228,12 +228,42 @@ def test_learned_bc_beats_random_measures(learned: dict) -> None:
     assert scores["learned"] > scores["random"], scores
 
 
-def test_example_runs_tiny() -> None:
+def _example():
     spec = importlib.util.spec_from_file_location("ribs_novelty", os.path.join(ROOT, "examples", "ribs_novelty.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_example_runs_tiny() -> None:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        mod.main(["--tasks", "1", "--max-evals", "72", "--bcs", os.path.dirname(BCS)])
+        assert _example().main(["--tasks", "1", "--max-evals", "72", "--bcs", os.path.dirname(BCS)]) == 0
     lines = out.getvalue().splitlines()
     assert len(lines) == 6 and all("archive" in line and "simple#1000000" in line for line in lines)
+    names = [line.split()[1] for line in lines]
+    assert names == ["ns_spirit", "ns_spirit_i2s", "ns_autoencoder", "ribs:autoencoder_online", "ribs:random",
+                     "ribs:map_elites"]  # fmt: skip
+    from torchbc.experiment.methods import method_names
+
+    assert set(names[:3]) <= set(method_names())  # the names torchbc evaluate --methods takes
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--tasks", "0"], "--tasks=0 is out of range"),
+        (["--max-evals", "-5"], "--max-evals=-5 is out of range"),
+        (["--methods", "ns_i2s"], "unknown method 'ns_i2s'; known: fitness"),
+        (["--methods", "fitness"], "not a novelty-search method here"),
+        (["--methods", "ns_spirit_seen_goals"], "has no learned seen_goals"),
+        (["--domain", "simple_forest"], "16 sensors"),
+        (["--bcs", "nowhere"], "--bcs 'nowhere' is not a folder"),
+        (["--first-task", "999999", "--tasks", "2"], "go past the test range"),
+    ],
+)
+def test_example_bad_input_is_one_line(capsys, argv, needle) -> None:
+    bcs = [] if "--bcs" in argv else ["--bcs", os.path.dirname(BCS)]
+    assert _example().main([*argv, *bcs]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.splitlines()) == 1 and err.startswith("error: ") and needle in err, err
