@@ -46,3 +46,25 @@ def test_the_dnn_is_the_one_the_bcs_were_trained_with():
         "weights_first",
         False,
     )
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--tasks", "0"], "--tasks=0 is out of range"),
+        (["--domains", "simple_forest"], "has 16 sensors, but --bcs"),
+        (["--domains", "moon"], "invalid choice: 'moon'"),
+        (["--drivers", "xs"], "invalid choice: 'xs'"),
+        (["--bcs", "nowhere"], "--bcs 'nowhere' is not a folder"),
+        (["--first-task", "999999", "--tasks", "2"], "go past the test range"),
+        (["--source", str(BCS)], "unrecognized arguments: --source"),  # it is --bcs, as everywhere
+    ],
+)
+def test_bad_input_is_one_line_before_any_search(tmp_path, capsys, argv, needle):
+    from torchbc.cli.main import main
+
+    bcs = [] if "--bcs" in argv else ["--bcs", str(BCS)]
+    assert main(["analyze", "i2s-vs-spirit", *bcs, *argv, "--out", str(tmp_path / "r.json")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.splitlines()) == 1 and err.startswith("error: ") and needle in err, err
+    assert list(tmp_path.iterdir()) == []

@@ -62,13 +62,13 @@ def main(argv: "list[str] | None" = None) -> int:
     returned, so the interpreter's last garbage collections skip them (see `common.script_exit`).
     """
     args = sys.argv[1:] if argv is None else list(argv)
-    if not args or args[0] in ("-h", "--help", "help") and len(args) == 1:
-        if not args:
-            print(f"error: no command given; allowed: {', '.join(COMMANDS)} (see '{PROG} --help')", file=sys.stderr)
-            return 2
+    if not args:
+        print(f"error: no command given; allowed: {', '.join(COMMANDS)} (see '{PROG} --help')", file=sys.stderr)
+        return 2
+    if args in (["-h"], ["--help"], ["help"]):
         print(usage())
         return 0
-    if args[0] == "--version":
+    if args == ["--version"]:
         from torchbc import __version__
 
         print(f"torchbc {__version__}")

@@ -234,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy", default="random", metavar="NAME", help=f"policy to run: {', '.join(POLICIES)} (default: random)"
     )
     t.add_argument(
-        "--policy-seed", default="0", metavar="K", help="seed of the policy's random draws (integer >= 0, default: 0)"
+        "--policy-seed", default="0", metavar="S", help="seed of the policy's random draws (integer >= 0, default: 0)"
     )
     t.set_defaults(func=cmd_trace)
 
