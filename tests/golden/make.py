@@ -20,9 +20,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 FILES = Path(__file__).resolve().parent / "files"
 TRAIN = ["--config", str(Path(__file__).resolve().parent / "train.toml")]
+BASELINES = ["--methods", "fitness", "ns_xy", "ns_action_history", "ns_spirit"]
+# (flags, folder, whether the Complex training's BCs are given): the forest target's 16 sensors take no BC
+# learned on Complex, so it runs the baselines (an explicit --bcs that serves no method would be an error)
 EVALUATE = [
-    (["--target", "complex", "complex_open", "--tasks", "3", "--max-evals", "2000"], "evaluate"),
-    (["--target", "complex_open_forest", "--tasks", "2", "--max-evals", "1500"], "evaluate_forest"),
+    (["--target", "complex", "complex_open", "--tasks", "3", "--max-evals", "2000"], "evaluate", True),
+    (["--target", "complex_open_forest", *BASELINES, "--tasks", "2", "--max-evals", "1500"], "evaluate_forest", False),
 ]
 # The files that hold results (summary.json also records timings and memory, config.toml paths).
 KEPT = ("per_task.csv", "runs.csv", "curves.csv", "dataset.npz")
@@ -35,8 +38,9 @@ def make(out: Path, threads: int) -> list[Path]:
         common = ["--threads", str(threads), "--quiet"]
         train = work / "train_complex"
         subprocess.run([sys.executable, str(ROOT / "train.py"), *TRAIN, "--out", str(train), *common], check=True)
-        for args, name in EVALUATE:
-            cmd = [sys.executable, str(ROOT / "evaluate.py"), *args, "--bcs", str(train), "--out", str(work / name)]
+        for args, name, bcs in EVALUATE:
+            cmd = [sys.executable, str(ROOT / "evaluate.py"), *args, *(["--bcs", str(train)] if bcs else [])]
+            cmd += ["--out", str(work / name)]
             subprocess.run([*cmd, *common], check=True)
         kept = []
         for f in sorted(work.rglob("*")):
