@@ -291,8 +291,8 @@ def test_cited_kernel_names_exist():
     """`kernels.name` (design §3.3's shorthand) is a kernel submodule or something one of them defines."""
     import pkgutil
 
-    kernels = importlib.import_module("torchbc.core.kernels")
-    subs = [importlib.import_module(f"torchbc.core.kernels.{m.name}") for m in pkgutil.iter_modules(kernels.__path__)]
+    kernels = importlib.import_module("torchbc.kernels")
+    subs = [importlib.import_module(f"torchbc.kernels.{m.name}") for m in pkgutil.iter_modules(kernels.__path__)]
     names = {m.__name__.rsplit(".", 1)[1] for m in subs}
     missing = [
         (doc, name)

@@ -1,8 +1,8 @@
 """Each claim of the paper (design §10) set beside what torchbc measured.
 
-    python -m torchbc.cli.claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
+    torchbc claims --eval runs/paper --train runs/paper/train_complex [--out claims.md]
 
-reads a combined evaluation (`python -m torchbc.cli.paper run` or `evaluate.py` over
+reads a combined evaluation (`torchbc paper run` or `evaluate.py` over
 several targets) and the `train.py` summary of the Complex source, and writes a
 Markdown table: for every claim (its id R1-R8 of design §10.2), the measured numbers
 with standard errors, the paired test behind the verdict (McNemar's exact test on the

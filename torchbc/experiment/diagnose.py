@@ -1,4 +1,4 @@
-"""The pipeline behind `python -m torchbc.diagnose` (design §12): short searches that say whether a BC is any good.
+"""The pipeline behind `torchbc diagnose` (design §12): short searches that say whether a BC is any good.
 
 Every method evaluate.py would run on a target (the same BC folders, the same
 pairing, the same labels) runs on held-out test tasks with a short budget, and a
@@ -60,7 +60,7 @@ COVERAGE_HEADER = ("method", "evaluations", "runs", "cells", "cells_stderr", "po
 
 @dataclass(frozen=True)
 class DiagnoseConfig(EvalConfig):
-    """`python -m torchbc.diagnose`: EvalConfig's settings with short-run defaults.
+    """`torchbc diagnose`: EvalConfig's settings with short-run defaults.
 
     The test tasks start half-way into the test seed range (first_test 500,000),
     so a diagnosis never shares tasks with an evaluation's first 500,000; the

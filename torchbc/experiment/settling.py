@@ -275,7 +275,7 @@ def evaluate_cells(args: Any) -> None:
             if done is None or done < need[src]:
                 raise UsageError(
                     f"cell {cell.name}: {t} needs the BCs of {bcs!r} trained to {need[src]} runs, which "
-                    f"{'is not finished' if done is None else f'has {done}'}; run: python -m torchbc.cli.sensitivity "
+                    f"{'is not finished' if done is None else f'has {done}'}; run: torchbc sensitivity "
                     f"settle train --cells {cell.name} --sources {src} --runs {need[src]} --out {args.out}"
                 )
             tasks = args.forest_tasks if t in FOREST_TARGETS else args.tasks

@@ -131,7 +131,7 @@ def report(out: str) -> dict:
                 solved.setdefault(cell.name, {})[t] = _solved_by_seed(f)
     if not solved:
         raise UsageError(
-            f"no finished evaluation under {out!r}; run: python -m torchbc.cli.sensitivity settle run --out {out}"
+            f"no finished evaluation under {out!r}; run: torchbc sensitivity settle run --out {out}"
         )
     cells = [c for c in st.CELLS.values() if c.name in solved]
     facts = {c.name: _cell_facts(out, c) for c in cells}

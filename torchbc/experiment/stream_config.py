@@ -38,7 +38,7 @@ CURVES_HEADER = ("curve", "method", "segment", "x", "solved_fraction", "stderr",
 
 @dataclass(frozen=True)
 class StreamConfig(RunSettings):
-    """`python -m torchbc.stream`: a stream of test tasks whose learned BC is updated as it goes (and RunSettings).
+    """`torchbc stream`: a stream of test tasks whose learned BC is updated as it goes (and RunSettings).
 
     target: the domain of the test tasks (`--domain`). tasks / first_test: test tasks
     `first_test` .. `first_test + tasks − 1` of the test seed range, in order.

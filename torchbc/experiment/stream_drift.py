@@ -53,7 +53,7 @@ def check_stream_folder(folder: str) -> None:
     if not all(os.path.isfile(os.path.join(folder, f)) for f in ("config.toml", "checkpoint.npz")):
         raise UsageError(
             f"--stream {folder!r} is not a task stream's folder (no config.toml and checkpoint.npz); "
-            "allowed: an output folder of python -m torchbc.stream"
+            "allowed: an output folder of torchbc stream"
         )
 
 

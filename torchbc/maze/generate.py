@@ -126,7 +126,7 @@ class Maze:
         return sorted([int(x) + xmin, int(y) + ymin] for x, y in zip(xs, ys))
 
     def to_json(self) -> dict:
-        """The export object of `python -m torchbc.maze export`."""
+        """The export object of `torchbc maze export`."""
         return {
             "domain": self.domain,
             "seed": self.seed,
