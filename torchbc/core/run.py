@@ -146,6 +146,7 @@ def run_jobs(
     mazes: "Sequence[Maze] | None" = None,
     progress: "Callable[[Step], None] | None" = None,
     observe: "Callable[[Generation], None] | None" = None,
+    lineages: bool = False,
 ) -> dict[Hashable, RunResult]:
     """Every job's run, at most `slots` at once, refilling the batch from the queue in job order.
 
@@ -153,8 +154,10 @@ def run_jobs(
     start; mazes: the tasks of the jobs' distinct task seeds in order of first
     appearance, if already generated; progress: called once per generation with
     its `Step` (it sees counters only, so it never changes a result); observe: called
-    once per method and generation with its `Generation` (read-only). Returns
-    {job key: RunResult}.
+    once per method and generation with its `Generation` (read-only); lineages: record each
+    successful individual's ancestry (RunResult.lineage; changes no result). A BC with
+    `restage` (`torchbc.core.staged.StagedBC`) is told each run's evaluations spent before
+    every generation. Returns {job key: RunResult}.
     """
     cfg = config or SearchConfig()
     dom = get_domain(domain)
@@ -208,6 +211,7 @@ def run_jobs(
                     keys=[j.key for j in new],
                     distance=g.bc.distance if g.bc else None,
                     device=dev,
+                    lineages=lineages,
                 )
             else:
                 g.search.add_runs(streams, task_seeds, keys=[j.key for j in new])
@@ -228,6 +232,8 @@ def run_jobs(
         for name, g in named:
             n = g.n_runs
             ep = _rows(episodes, lo, lo + n * p)
+            if g.bc is not None and hasattr(g.bc, "restage"):  # a BC that changes with the evaluations spent
+                g.ctx = g.bc.restage(g.ctx, g.search.evaluations_now, p, g.search.archive)
             features = g.bc.features(ep, g.ctx, n) if g.bc is not None else None
             fit = fitness[lo : lo + n * p].view(n, p)
             ended = g.search.tell(ep, fit, features)

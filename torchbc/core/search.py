@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from torchbc.core.controllers import DNNConfig, Genomes, init_genomes, mutate
+from torchbc.core.lineage import Lineage, LineageTracker
 from torchbc.core.novelty import Archive
 from torchbc.core.scorers import Scorer, get_scorer
 from torchbc.core.sim import Episodes
@@ -110,7 +111,9 @@ class RunResult:
     evaluations: evaluations used (up to and including the first success);
     best_fitness: the best fitness seen (0 = solved); first: the behaviour of the
     first evaluated individual; success: that of the successful one (None if unsolved);
-    n_connections, n_hidden: topology of the final generation (int arrays).
+    n_connections, n_hidden: topology of the final generation (int arrays);
+    lineage: the successful individual's ancestors (searched with `lineages=True` and solved;
+    else None); ancestors_peak: the most lineage nodes the run kept (0 without lineages).
     """
 
     task_seed: int
@@ -121,6 +124,8 @@ class RunResult:
     success: "Behaviour | None"
     n_connections: np.ndarray = field(repr=False)
     n_hidden: np.ndarray = field(repr=False)
+    lineage: "Lineage | None" = field(default=None, repr=False)
+    ancestors_peak: int = 0
 
 
 def behaviour_of(episodes: Episodes, i: int) -> Behaviour:
@@ -131,6 +136,10 @@ def behaviour_of(episodes: Episodes, i: int) -> Behaviour:
         final=(int(episodes.final_xy[i, 0]), int(episodes.final_xy[i, 1])),
         success=bool(episodes.success[i]),
     )
+
+
+def _no_lineage() -> Lineage:
+    return Lineage(np.zeros(0, np.int64), np.zeros((0, 0), np.int32), np.zeros((0, 0), np.int8))
 
 
 def select_parents(scores: torch.Tensor, n_parents: int) -> torch.Tensor:
@@ -150,6 +159,8 @@ class _Run:
     first: "Behaviour | None" = None
     success: "Behaviour | None" = None
     done: bool = False
+    tracker: "LineageTracker | None" = None
+    lineage: "Lineage | None" = None
 
 
 @dataclass(eq=False)
@@ -165,6 +176,8 @@ class Search:
         keys: how `results` names each run (default: its task seed); unique.
         distance: the BC's pairwise distance, for scorers that need a BC.
         device: where the genomes and the archive live.
+        lineages: record each successful individual's ancestry (`torchbc.core.lineage`; it
+            draws nothing and changes no result).
 
     Attributes (run-major, R = n_runs, P = pop_size):
         genomes: the population last asked for, [R·P].
@@ -187,6 +200,7 @@ class Search:
     keys: "Sequence[Hashable] | None" = None
     distance: Any = None
     device: "str | torch.device" = "cpu"
+    lineages: bool = False
     genomes: Genomes = field(init=False)
     archive: "Archive | None" = field(init=False, default=None)
     parents: "torch.Tensor | None" = field(init=False, default=None)
@@ -205,12 +219,16 @@ class Search:
         if len(set(keys)) != len(keys):
             raise UsageError("every run needs its own key")
         self.device = torch.device(self.device)
-        self._runs = [_Run(k, int(s)) for k, s in zip(keys, self.task_seeds)]
+        self._runs = [self._new_run(k, s) for k, s in zip(keys, self.task_seeds)]
         self._rand = RunRandom(list(self.streams), self.device)
         self._u_scalar: "torch.Tensor | None" = None  # [R, P, dnn.n_scalar_draws] of the last tell
         self._pending: list[bool] = [False] * len(keys)  # told, children not yet made
         self._ended: list[int] = []
         self.genomes = self._fresh(self._rand)
+
+    def _new_run(self, key: Hashable, task_seed: int) -> _Run:
+        track = self.lineages and not self.scorer.fresh_population  # a fresh population has no parents
+        return _Run(key, int(task_seed), tracker=LineageTracker() if track else None)
 
     @property
     def n_runs(self) -> int:
@@ -284,7 +302,7 @@ class Search:
         n, p = len(keys), self.config.pop_size
         self.genomes = Genomes.cat([self.genomes, self._fresh(rand)])
         self._rand.extend(rand)
-        self._runs += [_Run(k, int(s)) for k, s in zip(keys, task_seeds)]
+        self._runs += [self._new_run(k, s) for k, s in zip(keys, task_seeds)]
         self._pending += [False] * n
         if self.parents is not None:
             self.parents = torch.cat([self.parents, self.parents.new_zeros(n, self.parents.shape[1])])
@@ -315,6 +333,7 @@ class Search:
         first_succ = succ.to(torch.int8).argmax(1).tolist()
         ended = []
         before = sum(run.evals for run in self._runs)
+        started = [run.evals for run in self._runs]  # each run's clock at this generation's start
         for j, run in enumerate(self._runs):
             if run.evals == 0:
                 run.first = behaviour_of(episodes, j * p)
@@ -323,6 +342,9 @@ class Search:
                 run.evals += first_succ[j] + 1
                 run.success = behaviour_of(episodes, j * p + first_succ[j])
                 run.done = True
+                if self.lineages:
+                    slot = first_succ[j] // cfg.children_per_parent
+                    run.lineage = run.tracker.ancestors(slot) if run.tracker is not None else _no_lineage()
             else:
                 run.evals += min(p, cfg.max_evals - run.evals)
             if run.done or run.evals >= cfg.max_evals:
@@ -336,11 +358,30 @@ class Search:
         if self.scorer.needs_bc:
             self.archive.add(features, u_add, u_slot, p_add=cfg.archive_p)
         self.parents = select_parents(scores, cfg.n_parents)
+        if self.lineages:
+            self._track(episodes, started, ended)
         self.scores, self.draws = scores, (u_add, u_slot)
         self._u_scalar = self._rand.rand(p, self.dnn.n_scalar_draws)
         self._pending = [True] * r
         self._ended = ended
         return ended
+
+    def _track(self, episodes: Episodes, started: list[int], ended: list[int]) -> None:
+        """Add the selected parents of the runs that go on to their lineage trackers (a copy; draws nothing)."""
+        go = [j for j, run in enumerate(self._runs) if run.tracker is not None and j not in set(ended)]
+        if not go:
+            return
+        cfg, p = self.config, self.config.pop_size
+        idx = torch.tensor(go, dtype=torch.int64, device=self.parents.device)
+        sel = self.parents[idx]  # [R', n_parents]
+        rows = (sel + idx[:, None] * p).reshape(-1).to(episodes.states.device)
+        steps = episodes.states.shape[1]
+        states = episodes.states[rows].reshape(len(go), cfg.n_parents, steps).cpu().numpy()
+        actions = episodes.actions[rows].reshape(len(go), cfg.n_parents, steps).cpu().numpy()
+        slots = (sel // cfg.children_per_parent).cpu().numpy()
+        for i, j in enumerate(go):
+            run = self._runs[j]
+            run.tracker.advance(started[j], slots[i] if started[j] > 0 else None, states[i], actions[i])
 
     def _result(self, run: _Run, j: int) -> RunResult:
         p = self.config.pop_size
@@ -353,6 +394,8 @@ class Search:
             success=run.success,
             n_connections=self.genomes.n_connections()[j * p : (j + 1) * p].cpu().numpy(),
             n_hidden=self.genomes.n_hidden()[j * p : (j + 1) * p].cpu().numpy(),
+            lineage=run.lineage,
+            ancestors_peak=run.tracker.peak if run.tracker is not None else 0,
         )
 
     def select(self, keep: Sequence[int]) -> None:

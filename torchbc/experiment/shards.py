@@ -51,7 +51,8 @@ class Shard:
     index: its place in the caller's list; jobs: (method label, task seed) of
     every run, in the order they start; methods: (label, scorer, BC) of each
     method, the BC a registered name, a BC object or None; slots: runs searched
-    at once (0: every run from the start); tag: the caller's label for it.
+    at once (0: every run from the start); tag: the caller's label for it; lineages: record the
+    successful individuals' ancestry (RunResult.lineage).
     """
 
     index: int
@@ -63,6 +64,7 @@ class Shard:
     dnn: DNNConfig = DNNConfig()
     slots: int = 0
     tag: Any = None
+    lineages: bool = False
 
     @property
     def n_runs(self) -> int:
@@ -96,6 +98,7 @@ def run_shard(
         shard.seed,
         device,
         progress=progress,
+        lineages=shard.lineages,
     )
     return [(j.group, out[j.key]) for j in jobs]
 

@@ -16,7 +16,6 @@ import os
 import shutil
 import sys
 import time
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -58,13 +57,27 @@ NOT_RESULTS = (
 )
 
 
-result_hash = partial(_result_hash, not_results=NOT_RESULTS)
-"""result_hash(cfg): the hash of the settings that determine the results (what a checkpoint must match)."""
+LATER_LEARNERS = ("schedule", "stepping")
+"""Learners registered after trainings were first checkpointed (docs/beyond.md): their settings count only
+where they are fitted, so every earlier training keeps its hash (and resumes)."""
+
+
+def result_hash(cfg: TrainConfig) -> str:
+    """The hash of the settings that determine the results (what a checkpoint must match)."""
+    later = tuple(f"learners.{n}" for n in LATER_LEARNERS if n not in cfg.learners.names)
+    return _result_hash(cfg, not_results=NOT_RESULTS + later)
 
 
 def default_out(source: str) -> str:
     """Where `train.py --source S` writes without --out, and where evaluate.py looks for S's learned BCs."""
     return os.path.join("runs", f"train_{source}")
+
+
+def records_lineages(cfg: TrainConfig) -> bool:
+    """Whether the source runs record lineages: when a configured learner is fitted on them (docs/beyond.md)."""
+    from torchbc.learners import get_learner
+
+    return any(getattr(get_learner(n).cls, "fits_lineages", False) for n in cfg.learners.names)
 
 
 def checkpoint(cfg: TrainConfig, out: str) -> Checkpoint:
@@ -116,22 +129,13 @@ class Progress:
         d = BehaviourSet.concat(self.cfg.source, self.parts)
         order = np.argsort(d.task_seed, kind="stable")
         if np.any(order != np.arange(len(order))):
-            d = BehaviourSet(d.domain, d.states[order], d.actions[order], d.success[order], d.task_seed[order])
+            d = d.take(order)
         return d
 
     def save(self, ckpt: Checkpoint) -> None:
         data = self.behaviours()
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 4)
-        ckpt.save(
-            {"runs_done": self.done, "elapsed_s": self.elapsed},
-            {
-                "runs": rows,
-                "states": data.states,
-                "actions": data.actions,
-                "success": data.success,
-                "task_seed": data.task_seed,
-            },
-        )
+        ckpt.save({"runs_done": self.done, "elapsed_s": self.elapsed}, {"runs": rows, **data.arrays()})
 
     @classmethod
     def from_outputs(cls, cfg: TrainConfig, out: str) -> "Progress":
@@ -157,7 +161,7 @@ class Progress:
             self.rows = [r for r in self.rows if r[0] in keep]
             d = self.behaviours()
             m = np.isin(d.task_seed, list(keep))
-            self.parts = [BehaviourSet(self.cfg.source, d.states[m], d.actions[m], d.success[m], d.task_seed[m])]
+            self.parts = [d.take(m)]
         return self
 
     @classmethod
@@ -209,6 +213,7 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
             cfg.seed,
             cfg.dnn,
             slots=cfg.batch_runs,
+            lineages=records_lineages(cfg),
         )
         for i, r in enumerate(blocks(len(seeds), SHARD_BATCHES * cfg.batch_runs, executor.parallel))
     ]
@@ -274,8 +279,15 @@ def fit_learners(
         if "log_dir" in runtime:
             shutil.rmtree(tb, ignore_errors=True)  # a refit after an interruption logs its loss afresh
         est = entry.make(**params, **runtime)
-        est.fit(x, y)
+        if getattr(entry.cls, "fits_lineages", False):  # fitted on the lineages (docs/beyond.md), not on (I, S)
+            est.fit(*entry.cls.training_data(data, cfg.search.pop_size))
+        else:
+            est.fit(x, y)
         save_learner(est, os.path.join(out, "bcs", f"{name}.safetensors"), extra=extra)
+        if hasattr(est, "stages"):  # a BC that changes during a run: what each stage emphasises
+            from torchbc.experiment.beyond import draw_stages
+
+            draw_stages(est, name, cfg.source, out)
         f: dict = {"settings": params, "file": f"bcs/{name}.safetensors", "fit_s": round(time.perf_counter() - t0, 3)}
         if hasattr(est, "fit_summary"):
             f.update(est.fit_summary())

@@ -33,6 +33,20 @@ register_learner(
 register_learner(
     "torchbc.learners.goal_mask:SeenGoalSlices", name="seen_goals", method="ns_spirit_seen_goals", settings=()
 )
+# BCs that change during a run (docs/beyond.md): I2S then XS, and stages learned from successful lineages
+# (the stepping learner needs a training that recorded lineages: train.py does when it is among the learners).
+register_learner(
+    "torchbc.learners.staged:ScheduleLearner",
+    name="schedule",
+    method="ns_spirit_schedule",
+    settings=("lam", "switch_evals", "n_stages"),
+)
+register_learner(
+    "torchbc.learners.stepping:SteppingStones",
+    name="stepping",
+    method="ns_spirit_stepping",
+    settings=("lam", "n_stages"),
+)
 
 _LAZY = {
     "SeenGoalSlices": "torchbc.learners.goal_mask",
@@ -40,6 +54,8 @@ _LAZY = {
     "XS": "torchbc.learners.weights",
     "SpiritAutoencoder": "torchbc.learners.autoencoder",
     "EncoderBC": "torchbc.learners.autoencoder",
+    "ScheduleLearner": "torchbc.learners.staged",
+    "SteppingStones": "torchbc.learners.stepping",
 }
 
 
@@ -57,8 +73,10 @@ __all__ = [
     "I2S",
     "LEARNERS",
     "LearnerEntry",
+    "ScheduleLearner",
     "SeenGoalSlices",
     "SpiritAutoencoder",
+    "SteppingStones",
     "XS",
     "get_learner",
     "learner_name",

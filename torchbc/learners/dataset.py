@@ -4,6 +4,11 @@ For every source run that succeeds, the behaviour of the first individual it
 evaluated joins I and that of the successful individual joins S. A behaviour is
 stored raw (its sensor-state and action sequences), so any BC, including ones
 not yet written, can be computed from the same file.
+
+A training that records lineages (docs/beyond.md) also stores, for every solved run,
+the ancestors of its successful individual (`torchbc.learners.lineage.LineageSet`):
+format version 2, with five more arrays. A set without lineages is written exactly as
+before (version 1), and both versions load.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -21,11 +26,13 @@ from torchbc.core.bcs import spirit_sparse
 from torchbc.core.search import RunResult
 from torchbc.errors import UsageError
 from torchbc.fileio import check_format, load_npz, meta_string, save_npz
+from torchbc.learners.lineage import LineageSet
 from torchbc.maze import get_domain
 from torchbc.sensors import PAD_ACTION, PAD_STATE, n_spirit_features
 
 FORMAT = "torchbc.behaviours"
 FORMAT_VERSION = 1
+LINEAGE_VERSION = 2  # version 1 plus the lineage arrays (torchbc.learners.lineage)
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,6 +45,7 @@ class BehaviourSet:
         actions: int8 [N, T] actions, 3 after the end.
         success: bool [N], True for rows of S, False for rows of I.
         task_seed: int64 [N], the source task each row came from.
+        lineages: the ancestors of each S row's individual (None: not recorded).
     """
 
     domain: str
@@ -45,6 +53,7 @@ class BehaviourSet:
     actions: np.ndarray
     success: np.ndarray
     task_seed: np.ndarray
+    lineages: "LineageSet | None" = None
 
     def __post_init__(self) -> None:
         n = self.states.shape[0]
@@ -57,6 +66,14 @@ class BehaviourSet:
             raise UsageError(f"sensor states must lie in -1 to {self.n_states - 1} for domain {self.domain!r}")
         if bool(((self.actions < 0) | (self.actions > PAD_ACTION)).any()):
             raise UsageError(f"actions must lie in 0 to {PAD_ACTION} ({PAD_ACTION} = after the end)")
+        if self.lineages is not None:
+            lin = self.lineages
+            if not np.array_equal(np.sort(lin.runs), np.sort(self.task_seed[self.success])):
+                raise UsageError("the lineages must cover exactly the runs of the S rows")
+            if bool(((lin.states < -1) | (lin.states >= self.n_states)).any()):
+                raise UsageError(f"lineage sensor states must lie in -1 to {self.n_states - 1}")
+            if bool(((lin.actions < 0) | (lin.actions > PAD_ACTION)).any()):
+                raise UsageError(f"lineage actions must lie in 0 to {PAD_ACTION}")
 
     @property
     def n_states(self) -> int:
@@ -87,7 +104,21 @@ class BehaviourSet:
             z["actions"].astype(np.int8),
             z["success"].astype(bool),
             z["task_seed"].astype(np.int64),
+            LineageSet.from_arrays(z) if "lineage_runs" in z else None,
         )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays a checkpoint stores (`from_arrays` reads them back), the lineages' too if recorded."""
+        out = {"states": self.states, "actions": self.actions, "success": self.success, "task_seed": self.task_seed}
+        return {**out, **(self.lineages.arrays() if self.lineages is not None else {})}
+
+    def take(self, rows: np.ndarray) -> "BehaviourSet":
+        """The set of `rows` (indices or a mask), in that order; the lineages of the runs whose S rows stay."""
+        success, seeds = self.success[rows], self.task_seed[rows]
+        lin = None
+        if self.lineages is not None:
+            lin = self.lineages.keep(seeds[success]).sorted()
+        return BehaviourSet(self.domain, self.states[rows], self.actions[rows], success, seeds, lin)
 
     @classmethod
     def from_runs(cls, domain: str, results: Sequence[RunResult]) -> "BehaviourSet":
@@ -97,7 +128,9 @@ class BehaviourSet:
             if r.solved:
                 rows.append((r.first, False, r.task_seed))
                 rows.append((r.success, True, r.task_seed))
-        return cls.concat(domain, [cls._of(domain, rows)])
+        tracked = any(r.lineage is not None or r.ancestors_peak > 0 for r in results)
+        lin = LineageSet.from_runs(results) if tracked else None
+        return replace(cls.concat(domain, [cls._of(domain, rows)]), lineages=lin)
 
     @classmethod
     def _of(cls, domain: str, rows: list) -> "BehaviourSet":
@@ -118,6 +151,7 @@ class BehaviourSet:
     @classmethod
     def concat(cls, domain: str, parts: Sequence["BehaviourSet"]) -> "BehaviourSet":
         """Rows of several sets of one domain, in order (episode lengths padded to the longest)."""
+        lin = LineageSet.concat([p.lineages for p in parts]) if parts else None
         parts = [p for p in parts if len(p)]
         steps = max([p.states.shape[1] for p in parts], default=0)
 
@@ -132,6 +166,7 @@ class BehaviourSet:
             actions=np.concatenate([pad(p.actions, PAD_ACTION) for p in parts]) if parts else np.zeros((0, 0), np.int8),
             success=np.concatenate([p.success for p in parts]) if parts else np.zeros(0, bool),
             task_seed=np.concatenate([p.task_seed for p in parts]) if parts else np.zeros(0, np.int64),
+            lineages=lin,
         )
 
     def spirit(self) -> sp.csr_matrix:
@@ -154,17 +189,19 @@ class BehaviourSet:
         return sp.vstack(out, format="csr")
 
     def save(self, path: "str | os.PathLike") -> None:
-        header = {"format": FORMAT, "version": FORMAT_VERSION, "domain": self.domain}
-        save_npz(
-            path,
-            {
-                "header": np.array(json.dumps(header)),
-                "states": self.states,
-                "actions": self.actions,
-                "success": self.success,
-                "task_seed": self.task_seed,
-            },
-        )
+        """Write the set (version 1 without lineages, byte for byte as before; version 2 with them)."""
+        version = FORMAT_VERSION if self.lineages is None else LINEAGE_VERSION
+        header = {"format": FORMAT, "version": version, "domain": self.domain}
+        if self.lineages is not None:
+            header["lineages"] = True
+        arrays = {
+            "header": np.array(json.dumps(header)),
+            "states": self.states,
+            "actions": self.actions,
+            "success": self.success,
+            "task_seed": self.task_seed,
+        }
+        save_npz(path, {**arrays, **(self.lineages.arrays() if self.lineages is not None else {})})
 
     @classmethod
     def load(cls, path: "str | os.PathLike", what: str = "dataset") -> "BehaviourSet":
@@ -175,7 +212,15 @@ class BehaviourSet:
             header = json.loads(meta_string(z, "header", path, what))
         except json.JSONDecodeError:
             raise UsageError(f"{what} {path!r} has a broken header") from None
-        check_format(header, FORMAT, FORMAT_VERSION, path, what, "a torchbc behaviour set")
+        version = header.get("version") if isinstance(header, dict) else None
+        check_format(
+            header,
+            FORMAT,
+            LINEAGE_VERSION if version == LINEAGE_VERSION else FORMAT_VERSION,
+            path,
+            what,
+            "a torchbc behaviour set",
+        )
         want = {"states": "i", "actions": "i", "success": "b", "task_seed": "i"}
         for k, kind in want.items():
             if k not in z or z[k].dtype.kind != kind:
@@ -187,6 +232,7 @@ class BehaviourSet:
                 actions=z["actions"].astype(np.int8),
                 success=z["success"],
                 task_seed=z["task_seed"].astype(np.int64),
+                lineages=LineageSet.from_arrays(z) if version == LINEAGE_VERSION else None,
             )
         except UsageError as e:
             raise UsageError(f"{what} {path!r}: {e}") from None
