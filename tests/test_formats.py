@@ -28,10 +28,13 @@ def test_dataset_of_another_version_is_refused(tmp_path) -> None:
     dataset().save(p)
     z = load_npz(p, "x")
     head = json.loads(str(z["header"]))
-    for v in (0, 2):
+    for v in (0, 3):
         save_npz(p, {**z, "header": np.array(json.dumps({**head, "version": v}))})
-        with pytest.raises(UsageError, match=f"format version {v}; this torchbc reads 1"):
+        with pytest.raises(UsageError, match=f"format version {v}; this torchbc reads 1 and 2"):
             BehaviourSet.load(p)
+    save_npz(p, {**z, "header": np.array(json.dumps({**head, "version": 2}))})  # 2 holds lineages (docs/beyond.md)
+    with pytest.raises(UsageError, match="lacks a valid 'lineage_"):
+        BehaviourSet.load(p)
 
 
 def test_learned_bc_of_another_version_is_refused(tmp_path) -> None:

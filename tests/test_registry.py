@@ -181,4 +181,7 @@ def test_a_cli_that_fits_no_learner_imports_neither_scikit_learn_nor_scipy_stats
         "print(L.I2S.__module__, v['scikit-learn'] != '')\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
-    assert out == ["[] ['autoencoder', 'i2s', 'seen_goals', 'xs']", "torchbc.learners.weights True"]
+    assert out == [
+        "[] ['autoencoder', 'i2s', 'schedule', 'seen_goals', 'stepping', 'xs']",
+        "torchbc.learners.weights True",
+    ]

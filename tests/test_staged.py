@@ -172,11 +172,21 @@ def test_anchor_rows_round_half_up_in_integers() -> None:
 @pytest.mark.parametrize("lam, w0, w1", [(1.0, [2, 0], [1, 1.5]), (2.0, [5, 0], [1, 2.5])])
 def test_stepping_stones_on_hand_made_lineages(lam, w0, w1) -> None:
     x, clock, groups = _lineages()
-    est = make_learner("stepping", lam=lam, n_stages=2).fit(x, clock, groups)
+    est = make_learner("stepping", lam=lam, n_stages=2, toward="next").fit(x, clock, groups)
     # stage 0: centre mean(a0) = (0, 0); next stones (1, 0), (3, 0). stage 1: centre (2, 0); next (1, 1), (3, 2)
     np.testing.assert_allclose(est.stage_weights_, np.array([w0, w1], float), rtol=1e-15)
     assert est.stage_starts_.tolist() == [0, 10]
     assert (est.n_lineages_, est.n_short_) == (2, 1)  # the 2-behaviour lineage is shorter than K
+
+
+def test_stepping_stones_toward_the_success() -> None:
+    x, clock, groups = _lineages()
+    est = make_learner("stepping", lam=1.0, n_stages=2, toward="success").fit(x, clock, groups)
+    # stage 0: centre (0, 0), successes (1, 1), (3, 2); stage 1 (the last) is the same as toward="next"
+    np.testing.assert_allclose(est.stage_weights_, np.array([[2, 1.5], [1, 1.5]]), rtol=1e-15)
+    assert est.stage_labels_ == ["stones 0→2 of 2", "stones 1→2 of 2"]
+    with pytest.raises(UsageError):
+        make_learner("stepping", toward="elsewhere")
 
 
 def test_one_stepping_stage_is_i2s_from_the_generation_0_ancestors() -> None:
@@ -293,3 +303,20 @@ def test_the_beyond_runner_is_one_resumable_command(trained) -> None:
     args[args.index("--tasks") + 1] = "3"
     run("torchbc.cli.beyond", *args, cwd=trained)  # more tasks extend the evaluation
     assert len((trained / "hh" / "complex" / "per_task.csv").read_text().splitlines()) == 1 + 3 * 4
+
+
+def test_train_through_ray_writes_the_same_lineages(trained) -> None:
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'torchbc[ray]')")
+    sys.path.insert(0, str(ROOT / "tests"))
+    from ray_cluster import LoopbackCluster
+
+    cluster = LoopbackCluster(cpus=2)
+    try:
+        cmd = [sys.executable, str(ROOT / "train.py"), *TRAIN, "--out", "t_ray", "--ray", cluster.address]
+        r = subprocess.run(cmd, cwd=trained, env=cluster.env, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+    finally:
+        cluster.stop()
+    assert "Ray cluster" in json.loads((trained / "t_ray" / "summary.json").read_text())["ran_on"]
+    for f in FILES:
+        assert (trained / "t1" / f).read_bytes() == (trained / "t_ray" / f).read_bytes(), f

@@ -45,7 +45,7 @@ register_learner(
     "torchbc.learners.stepping:SteppingStones",
     name="stepping",
     method="ns_spirit_stepping",
-    settings=("lam", "n_stages"),
+    settings=("lam", "n_stages", "toward"),
 )
 
 _LAZY = {

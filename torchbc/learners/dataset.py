@@ -213,14 +213,13 @@ class BehaviourSet:
         except json.JSONDecodeError:
             raise UsageError(f"{what} {path!r} has a broken header") from None
         version = header.get("version") if isinstance(header, dict) else None
-        check_format(
-            header,
-            FORMAT,
-            LINEAGE_VERSION if version == LINEAGE_VERSION else FORMAT_VERSION,
-            path,
-            what,
-            "a torchbc behaviour set",
-        )
+        known = (FORMAT_VERSION, LINEAGE_VERSION)
+        if isinstance(header, dict) and header.get("format") == FORMAT and version not in known:
+            raise UsageError(
+                f"{what} {path!r} has format version {version!r}; this torchbc reads {' and '.join(map(str, known))}"
+            )
+        version = version if version in known else FORMAT_VERSION
+        check_format(header, FORMAT, version, path, what, "a torchbc behaviour set")
         want = {"states": "i", "actions": "i", "success": "b", "task_seed": "i"}
         for k, kind in want.items():
             if k not in z or z[k].dtype.kind != kind:

@@ -8,14 +8,17 @@ of g + 1 behaviours x_0 … x_g (x_g the success) has K + 1 *anchors*: a_k = x_{
 k = 0 … K, the stepping stones at the fractions 0, 1/K, …, 1 of the way (a_0 = the generation-0
 ancestor, a_K = the success). Lineages shorter than K generations are left out.
 
-Stage k (k = 0 … K−1) weighs each SPIRIT feature by how far the next anchor lies from where
-the lineages stand at anchor k, I2S-style:
+Stage k (k = 0 … K−1) weighs each SPIRIT feature by how far the successes lie from where the
+lineages stand at anchor k, I2S-style (`toward="success"`, the default):
 
-    w_k[j] = mean over lineages l of |a_{k+1}^l[j] − mean_l(a_k^l)[j]|^λ
+    w_k[j] = mean over lineages l of |a_K^l[j] − mean_l(a_k^l)[j]|^λ
 
-and starts at the median, over the lineages, of anchor k's clock (stage 0 at 0; a start that
+or, with `toward="next"`, how far the next stepping stones lie: |a_{k+1}^l[j] − mean_l(a_k^l)[j]|^λ.
+Each stage starts at the median, over the lineages, of anchor k's clock (stage 0 at 0; a start that
 would not exceed the previous one is the previous one + 1). With K = 1 this is I2S with the
-initial set replaced by the generation-0 ancestors. The arithmetic is that of I2S
+initial set replaced by the generation-0 ancestors; the last stage is the same for both
+choices of `toward`. Why "success" is the default: docs/beyond.md (consecutive stones differ
+mostly by the lineages' spread, not by a common direction). The arithmetic is that of I2S
 (`torchbc.learners.moments`: float64, a fixed order), so the weights have the same bits on any CPU.
 
 `fit(X, y, groups)`: rows of `X` are SPIRIT vectors, `y` each row's clock (int evaluations),
@@ -30,7 +33,7 @@ from numbers import Integral, Real
 import numpy as np
 import scipy.sparse as sp
 from sklearn.base import _fit_context
-from sklearn.utils._param_validation import Interval
+from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import validate_data
 
 from torchbc.errors import UsageError
@@ -50,6 +53,9 @@ class SteppingStones(StagedLearner):
 
     lam: λ of the contrasts (default 8, as I2S; 0 < λ ≤ 32).
     n_stages: K, the stages (default 3; docs/beyond.md).
+    toward: what stage k contrasts the stones at anchor k with: "success", the successes a_K
+        (the default: I2S with the initial set replaced by the stones at anchor k), or "next",
+        the next anchor's stones a_{k+1}.
     log_dir: TensorBoard folder (optional).
     """
 
@@ -58,12 +64,16 @@ class SteppingStones(StagedLearner):
     _parameter_constraints: dict = {
         "lam": [Interval(Real, 0, MAX_LAMBDA, closed="right")],
         "n_stages": [Interval(Integral, 1, 64, closed="both")],
+        "toward": [StrOptions({"next", "success"})],
         "log_dir": [str, None],
     }
 
-    def __init__(self, lam: float = 8.0, n_stages: int = 3, log_dir: "str | None" = None) -> None:
+    def __init__(
+        self, lam: float = 8.0, n_stages: int = 3, toward: str = "success", log_dir: "str | None" = None
+    ) -> None:
         self.lam = lam
         self.n_stages = n_stages
+        self.toward = toward
         self.log_dir = log_dir
 
     @staticmethod
@@ -129,13 +139,15 @@ class SteppingStones(StagedLearner):
         weights = []
         for k in range(k_st):
             centre = column_mean(X[np.array(anchors[k])])
-            weights.append(mean_abs_pow_deviation(X[np.array(anchors[k + 1])], centre, float(self.lam)))
+            goal = anchors[k + 1] if self.toward == "next" else anchors[k_st]
+            weights.append(mean_abs_pow_deviation(X[np.array(goal)], centre, float(self.lam)))
         starts = [0]
         for k in range(1, k_st):
             starts.append(max(int(np.median(np.array(clocks[k], dtype=np.float64))), starts[-1] + 1))
         self.n_lineages_ = n_used
         self.n_short_ = int(len(first) - n_used)
-        labels = [f"stones {k}→{k + 1} of {k_st}" for k in range(k_st)]
+        end = (lambda k: k + 1) if self.toward == "next" else (lambda k: k_st)  # noqa: E731
+        labels = [f"stones {k}→{end(k)} of {k_st}" for k in range(k_st)]
         self._set_stages(np.stack(weights), np.array(starts), labels)
         return self
 
