@@ -320,3 +320,30 @@ def test_train_through_ray_writes_the_same_lineages(trained) -> None:
     assert "Ray cluster" in json.loads((trained / "t_ray" / "summary.json").read_text())["ran_on"]
     for f in FILES:
         assert (trained / "t1" / f).read_bytes() == (trained / "t_ray" / f).read_bytes(), f
+
+
+def test_the_head_to_head_tests_pair_the_tasks_and_holm_correct_across_targets(tmp_path) -> None:
+    from torchbc.analysis.beyond import head_to_head, markdown
+
+    def write(folder: Path, solved: dict) -> None:
+        folder.mkdir()
+        lines = ["method,task_seed,solved,evaluations"]
+        for m, v in solved.items():
+            lines += [f"{m},{1000 + i},{int(s)},{500 if s else 1000}" for i, s in enumerate(v)]
+        (folder / "per_task.csv").write_text("\n".join(lines) + "\n")
+
+    a = [1] * 10 + [0] * 10
+    write(tmp_path / "complex", {"ns_spirit": a, "ns_spirit_i2s": a, "ns_spirit_stepping": [1] * 20})
+    write(
+        tmp_path / "forest",
+        {"ns_spirit": a, "ns_spirit_i2s@s1": [0] * 20, "ns_spirit_stepping@s1": [1] * 20},
+    )
+    rows = head_to_head({"complex": str(tmp_path / "complex"), "forest": str(tmp_path / "forest")})
+    got = {(r.target, r.method, r.reference): r for r in rows}
+    r = got[("complex", "ns_spirit_stepping", "ns_spirit_i2s")]
+    assert (r.tasks, r.only_method, r.only_reference, r.solved) == (20, 10, 0, 1.0)
+    f = got[("forest", "ns_spirit_stepping@s1", "ns_spirit_i2s@s1")]  # the same source's I2S
+    assert (f.only_method, f.only_reference) == (20, 0)
+    assert f.p_value < r.p_value and f.p_holm == pytest.approx(2 * f.p_value) and r.p_holm == pytest.approx(r.p_value)
+    assert got[("forest", "ns_spirit_stepping@s1", "ns_spirit")].only_method == 10
+    assert "| complex | ns_spirit_stepping | ns_spirit_i2s | 20 |" in markdown(rows)

@@ -5,7 +5,8 @@
 trains on the paper's sources with lineages (I2S, XS, the schedule and the stepping-stone
 learner, `--train-runs` source runs each), then evaluates ns_spirit, ns_spirit_i2s,
 ns_spirit_schedule and ns_spirit_stepping on the same test tasks of every target (paired),
-into <out>/<target>/, and combines them (figure6.png, table.md). Every step is a train.py /
+into <out>/<target>/, and combines them (figure6.png, table.md, and head_to_head.md: McNemar
+against ns_spirit_i2s and ns_spirit, Holm-corrected across the targets). Every step is a train.py /
 evaluate.py run in its own folder: run the command again and it continues where it stopped;
 with a larger --tasks it extends the finished evaluations.
 """
@@ -20,10 +21,12 @@ from torchbc.errors import UsageError, check_int_range
 
 
 def run(args) -> int:
+    from torchbc.analysis.beyond import head_to_head, markdown
     from torchbc.cli.evaluate import main as evaluate_main
     from torchbc.cli.train import main as train_main
     from torchbc.experiment.beyond import plan
     from torchbc.experiment.report import combine
+    from torchbc.fileio import write_atomic
 
     targets = tuple(args.targets.split(",")) if args.targets else TARGETS
     for t in targets:
@@ -41,7 +44,11 @@ def run(args) -> int:
             _step(evaluate_main, step.folder, list(step.argv), args, extend=("--tasks", args.tasks))
             folders.append(step.folder)
     combine(folders, args.out)
+    rows = head_to_head({os.path.basename(f): f for f in folders})
+    text = markdown(rows)
+    write_atomic(os.path.join(args.out, "head_to_head.md"), lambda f: f.write(text))
     print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
+    print(text, end="")
     return 0
 
 
