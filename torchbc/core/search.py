@@ -368,7 +368,8 @@ class Search:
 
     def _track(self, episodes: Episodes, started: list[int], ended: list[int]) -> None:
         """Add the selected parents of the runs that go on to their lineage trackers (a copy; draws nothing)."""
-        go = [j for j, run in enumerate(self._runs) if run.tracker is not None and j not in set(ended)]
+        gone = set(ended)
+        go = [j for j, run in enumerate(self._runs) if run.tracker is not None and j not in gone]
         if not go:
             return
         cfg, p = self.config, self.config.pop_size
