@@ -130,9 +130,7 @@ def report(out: str) -> dict:
             if os.path.isfile(os.path.join(f, st.SUMMARY)):
                 solved.setdefault(cell.name, {})[t] = _solved_by_seed(f)
     if not solved:
-        raise UsageError(
-            f"no finished evaluation under {out!r}; run: torchbc sensitivity settle run --out {out}"
-        )
+        raise UsageError(f"no finished evaluation under {out!r}; run: torchbc sensitivity settle run --out {out}")
     cells = [c for c in st.CELLS.values() if c.name in solved]
     facts = {c.name: _cell_facts(out, c) for c in cells}
     lines = ["# The settling experiment: which reading of the paper's DNN and goal sensors", ""]
