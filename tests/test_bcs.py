@@ -326,7 +326,7 @@ def test_weighted_checks_its_weights_and_base() -> None:
 
 def test_get_bc_lists_known_names() -> None:
     assert isinstance(get_bc("spirit"), SpiritBC)
-    with pytest.raises(UsageError, match=r"unknown BC 'nope'; known: action_history, spirit, weighted, xy"):
+    with pytest.raises(UsageError, match=r"unknown BC 'nope'; known: xy, action_history, spirit, weighted"):
         get_bc("nope")
 
 

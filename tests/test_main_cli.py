@@ -14,7 +14,19 @@ from cli_helpers import ROOT, one_line_error, run_here, run_torchbc
 
 from torchbc.cli.main import COMMANDS, main
 
-EXPECTED = ("train", "evaluate", "paper", "claims", "sensitivity", "stream", "diagnose", "maze", "demo", "analyze")
+EXPECTED = (
+    "train",
+    "evaluate",
+    "paper",
+    "claims",
+    "sensitivity",
+    "stream",
+    "diagnose",
+    "maze",
+    "demo",
+    "beyond",
+    "analyze",
+)
 
 
 def test_the_console_script_is_the_dispatcher() -> None:
@@ -80,7 +92,10 @@ def test_the_old_entry_points_are_gone() -> None:
         assert importlib.util.find_spec(module) is None, module
     for f in sorted((ROOT / "torchbc" / "cli").glob("*.py")):
         assert '__name__ == "__main__"' not in f.read_text(), f  # commands run through torchbc.cli.main
-    launched = re.compile(r"python -m torchbc\.|-m\", \"torchbc\.|torchbc\.cli\.\w+ (run|report|settle|--)")
+    # (the one module run with -m: the README generator, a maintainer's tool rather than a command)
+    launched = re.compile(
+        r"python -m torchbc\.(?!analysis\.readme)|-m\", \"torchbc\.|torchbc\.cli\.\w+ (run|report|settle|--)"
+    )
     places = [ROOT / "train.py", ROOT / "evaluate.py", *ROOT.glob("configs/*"), *ROOT.glob("examples/*.py")]
     places += [*ROOT.glob("benchmarks/*"), *ROOT.glob("tests/*.py"), *(ROOT / "torchbc" / "cli").glob("*.py")]
     found = [f"{p.name}: {m.group(0)}" for p in places if p.is_file() for m in launched.finditer(p.read_text())]

@@ -295,13 +295,13 @@ def test_evaluate_runs_the_staged_methods(trained) -> None:
 def test_the_beyond_runner_is_one_resumable_command(trained) -> None:
     args = ["run", "--targets", "complex", "--tasks", "2", "--train-runs", "4", "--max-evals", "500"]
     args += ["--out", "hh", "--quiet", "--workers", "1"]
-    r = run("torchbc.cli.beyond", *args, cwd=trained)
+    r = run("torchbc", "beyond", *args, cwd=trained)
     assert "ns_spirit_stepping" in r.stdout and "ns_spirit_schedule" in r.stdout
     per_task = (trained / "hh" / "complex" / "per_task.csv").read_bytes()
-    r = run("torchbc.cli.beyond", *args, cwd=trained)  # finished: nothing is redone
+    r = run("torchbc", "beyond", *args, cwd=trained)  # finished: nothing is redone
     assert (trained / "hh" / "complex" / "per_task.csv").read_bytes() == per_task
     args[args.index("--tasks") + 1] = "3"
-    run("torchbc.cli.beyond", *args, cwd=trained)  # more tasks extend the evaluation
+    run("torchbc", "beyond", *args, cwd=trained)  # more tasks extend the evaluation
     assert len((trained / "hh" / "complex" / "per_task.csv").read_text().splitlines()) == 1 + 3 * 4
 
 

@@ -1,6 +1,6 @@
 """The head to head of issue 32 in one resumable command (docs/beyond.md):
 
-    python -m torchbc.cli.beyond run --tasks 1000 --out results/beyond
+    torchbc beyond run --tasks 1000 --out results/beyond
 
 trains on the paper's sources with lineages (I2S, XS, the schedule and the stepping-stone
 learner, `--train-runs` source runs each), then evaluates ns_spirit, ns_spirit_i2s,
@@ -55,7 +55,7 @@ def run(args) -> int:
 def build_parser() -> Parser:
     from torchbc.experiment.beyond import TRAIN_RUNS
 
-    p = Parser(prog="python -m torchbc.cli.beyond", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="torchbc beyond", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("run", help="train with lineages on the sources and evaluate the head to head on the targets")
     r.add_argument("--tasks", type=int, default=1000, help="test tasks per target (default 1,000); more extends")
@@ -77,9 +77,3 @@ def _main(argv: "list[str] | None") -> int:
 
 def main(argv: "list[str] | None" = None) -> int:
     return run_main(lambda: _main(argv))
-
-
-if __name__ == "__main__":
-    from torchbc.cli.common import script_exit
-
-    script_exit(main())

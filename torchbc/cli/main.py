@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("torchbc.cli.diagnose", "is a BC any good? short searches watched generation by generation"),
     "maze": ("torchbc.cli.maze", "export, trace and render maze tasks"),
     "demo": ("torchbc.cli.demo", "a small tour: mazes, the batched simulator, novelty search, a picture"),
+    "beyond": ("torchbc.cli.beyond", "the stepping-stone learners head to head with I2S and SPIRIT (docs/beyond.md)"),
     "analyze": ("torchbc.cli.analyze", "analyses of finished results (I2S vs SPIRIT, discordant tasks)"),
 }
 """Command name -> (module with `main(argv) -> int`, one line of help)."""

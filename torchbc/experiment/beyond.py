@@ -6,7 +6,7 @@ figure_<name>.png (one row per stage: what the stage's weights emphasise,
 
 `plan(...)` lists the steps of the head to head: one training per source that records
 lineages and fits I2S, XS and the staged learners, then one evaluation per target of
-`HEAD_TO_HEAD` on the same test tasks (paired). `python -m torchbc.cli.beyond run` carries
+`HEAD_TO_HEAD` on the same test tasks (paired). `torchbc beyond run` carries
 them out; every step is a train.py / evaluate.py run in its own folder, so the command
 continues where it stopped when it is run again.
 """
