@@ -260,9 +260,9 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(tmp_path: Path, trained: Pa
         signal.SIGINT,
     )
     _, err = proc.communicate(timeout=120)
-    assert ckpt.exists()
-    if proc.returncode == 0:
+    if proc.returncode == 0:  # first: a finished training removes its checkpoint (the flaky order, issue 31)
         pytest.skip("the training finished before the interrupt arrived")
+    assert ckpt.exists()
     assert proc.returncode == 130 and "Traceback" not in err and "--resume" in err.strip().splitlines()[-1]
     r = train("--out", "out", "--resume", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

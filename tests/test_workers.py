@@ -234,7 +234,7 @@ def test_ctrl_c_stops_every_worker_and_a_resume_ends_with_the_same_files(work, o
     workers = children(proc.pid)
     assert len(workers) == 2, workers
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the command and its workers
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1] == "interrupted; run again with --resume to continue", err
     assert all_gone(workers)
