@@ -30,6 +30,7 @@ import re
 import sys
 from collections.abc import Callable
 
+from torchbc.analysis.tables import table_markdown
 from torchbc.errors import UsageError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -45,25 +46,12 @@ def _load(root: str, rel: str) -> dict:
         return json.load(f)
 
 
-def _cell(m: dict) -> str:
-    return f"{100 * m['solved_fraction']:.1f} ± {100 * m['stderr']:.1f}"
-
-
 def results_table(root: str = ROOT, rel: str = "results/paper/summary.json") -> str:
     """The replication's table (markdown): a row per method, a column per target, % solved ± stderr.
 
     Methods in the order they first appear over the targets, as `evaluate` writes table.md.
     """
-    targets = _load(root, rel)["targets"]
-    methods: list[str] = []
-    for t in targets:
-        methods += [m for m in t["methods"] if m not in methods]
-    head = "| method | " + " | ".join(f"{t['target']} (n={t['tasks']})" for t in targets) + " |"
-    rows = [head, "|---|" + "---|" * len(targets)]
-    for m in methods:
-        cells = [_cell(t["methods"][m]) if m in t["methods"] else "" for t in targets]
-        rows.append(f"| {m} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"
+    return table_markdown(_load(root, rel)["targets"])
 
 
 def results_block(root: str = ROOT) -> str:

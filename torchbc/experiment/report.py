@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from torchbc.analysis.curves import eval_grid, mcnemar, solved_curve, summary_stats
+from torchbc.analysis.tables import table_markdown
 from torchbc.errors import UsageError
 from torchbc.experiment.config import to_dict
 from torchbc.experiment.runfolder import (
@@ -106,22 +107,6 @@ def curve_rows(target: str, curves: dict) -> list[tuple]:
         for label, (g, fr, se) in curves.items()
         for e, p, s in zip(g, fr, se)
     ]
-
-
-def table_markdown(summaries: list[dict]) -> str:
-    """Solved fraction ± standard error per (target, method): the README / report table."""
-    labels: list[str] = []
-    for s in summaries:
-        labels += [m for m in s["methods"] if m not in labels]
-    head = "| method | " + " | ".join(f"{s['target']} (n={s['tasks']})" for s in summaries) + " |"
-    lines = [head, "|---|" + "---|" * len(summaries)]
-    for label in labels:
-        cells = []
-        for s in summaries:
-            m = s["methods"].get(label)
-            cells.append("" if m is None else f"{100 * m['solved_fraction']:.1f} ± {100 * m['stderr']:.1f}")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
 
 
 def write_outputs(
