@@ -91,6 +91,16 @@ def figure4(curves: Mapping[str, np.ndarray], top: int = 500, dpi: int = 150) ->
     return fig
 
 
+def _feature_panel(ax, k: int, n_sensors: int) -> bool:
+    """Feature k drawn in `ax`, framed in the against-greedy colour when it is one; whether it is."""
+    _draw_feature(ax, k, n_sensors)
+    against = is_against_greedy(k, n_sensors)
+    for spine in ax.spines.values():
+        spine.set_edgecolor(_AGAINST if against else "0.6")
+        spine.set_linewidth(2.0 if against else 0.8)
+    return against
+
+
 def _draw_feature(ax: "Axes", index: int, n_sensors: int) -> None:
     """One Figure 5 pictogram of feature `index` in the agent's frame (agent at (0, 0) facing +y)."""
     from matplotlib.patches import FancyArrowPatch, Polygon, Rectangle
@@ -179,11 +189,7 @@ def figure5(w: np.ndarray, n_sensors: int, n: int = 10, title: str = "", dpi: in
                 ax.axis("off")
                 continue
             k = int(idx[col])
-            _draw_feature(ax, k, n_sensors)
-            against = is_against_greedy(k, n_sensors)
-            for spine in ax.spines.values():
-                spine.set_edgecolor(_AGAINST if against else "0.6")
-                spine.set_linewidth(2.0 if against else 0.8)
+            against = _feature_panel(ax, k, n_sensors)
             label = f"{a[k]:.2e}" + ("\n↺ against greedy" if against else "\n")
             ax.set_xlabel(label, fontsize=7, color=_AGAINST if against else "black", labelpad=2)
             ax.set_title(f"#{col + 1}  s={k // N_ACTIONS} {'LRF'[k % N_ACTIONS]}", fontsize=6.5, pad=2)

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from torchbc.analysis.features import cumulative_weight, is_against_greedy, strongest_weakest
-from torchbc.analysis.figures import _AGAINST, _draw_feature, _new_figure
+from torchbc.analysis.features import cumulative_weight, strongest_weakest
+from torchbc.analysis.figures import _feature_panel, _new_figure
 from torchbc.errors import UsageError
 from torchbc.sensors import N_ACTIONS
 
@@ -55,11 +55,7 @@ def stage_figure(
                 ax.axis("off")
                 continue
             k = int(strongest[col])
-            _draw_feature(ax, k, n_sensors)
-            against = is_against_greedy(k, n_sensors)
-            for spine in ax.spines.values():
-                spine.set_edgecolor(_AGAINST if against else "0.6")
-                spine.set_linewidth(2.0 if against else 0.8)
+            _feature_panel(ax, k, n_sensors)
             ax.set_title(
                 f"#{col + 1} s={k // N_ACTIONS} {'LRF'[k % N_ACTIONS]}",
                 fontsize=6,
