@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -80,6 +81,31 @@ def test_paper_runner_trains_evaluates_and_combines(tmp_path: Path, capsys) -> N
     capsys.readouterr()
     assert main(["run", "--tasks", "0", "--out", str(tmp_path / "q")]) == 2
     assert "--tasks=0 is out of range" in capsys.readouterr().err
+
+
+def test_paper_runner_trains_each_source_to_the_data_size(tmp_path: Path, capsys, monkeypatch) -> None:
+    """Without --train-runs a source is trained to |I| + |S| >= its size: the smallest multiple of
+    SIZE_STEP runs that gets there, by extending; one that evaluations used is never extended."""
+    import torchbc.cli.paper as paper
+
+    monkeypatch.setattr(paper, "SIZE_STEP", 2)
+    monkeypatch.setitem(paper.PAPER_DATA_SIZES, "complex", 15)
+    out = tmp_path / "p"
+    argv = ["run", "--tasks", "1", "--max-evals", "100", "--targets", "simple", "--out", str(out), "--quiet"]
+    assert paper.first_runs(7) == 4 and paper.first_runs(8) == 4 and paper.first_runs(15) == 8
+    assert paper.main(argv) == 0
+    s = json.loads((out / "train_complex" / "summary.json").read_text())
+    solved = [r["solved"] == "1" for r in csv.DictReader((out / "train_complex" / "runs.csv").open())]
+    runs = s["runs"]
+    assert len(solved) == runs and runs % 2 == 0 and runs >= 4 and s["size_I"] + s["size_S"] == 2 * sum(solved)
+    assert 2 * sum(solved) >= 15 and 2 * sum(solved[: runs - 2]) < 15  # the smallest multiple that gets there
+    assert runs > paper.first_runs(15)  # one of the first 8 tasks goes unsolved, so it was extended at least once
+    capsys.readouterr()
+    monkeypatch.setitem(paper.PAPER_DATA_SIZES, "complex", 10 * runs)  # out of reach, but "simple" used it
+    before = (out / "train_complex" / "summary.json").read_text()
+    assert paper.main(argv) == 0
+    assert "kept as it is" in capsys.readouterr().err
+    assert (out / "train_complex" / "summary.json").read_text() == before
 
 
 def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:

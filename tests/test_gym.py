@@ -164,8 +164,19 @@ def test_truncates_after_max_steps_and_reports_fitness() -> None:
     results = [env.step(0) for _ in range(7)]  # turning on the start cell
     assert [r[2:4] for r in results] == [(False, False)] * 6 + [(False, True)]
     info = results[-1][4]
-    assert (info["x"], info["y"], info["heading"]) == (0, 0, 1) and "fitness" not in results[-2][4]
+    assert (info["x"], info["y"], info["heading"]) == (0, 0, 1)
     assert info["fitness"] == -float(np.hypot(19, 19))  # torchbc's fitness: minus the distance to the goal
+    assert all(r[4]["fitness"] == info["fitness"] for r in results)  # on every step: the cell's, so far
+
+
+def test_fitness_is_there_when_gymnasiums_own_time_limit_truncates() -> None:
+    env = gym.make(ENV_ID, domain="simple", max_episode_steps=5)
+    _, start = env.reset(seed=3)
+    out = [env.step(2) for _ in range(5)]  # forward: the agent may move
+    assert out[-1][3] and not out[-1][2] and all(not r[3] for r in out[:-1])  # TimeLimit's truncation
+    maze = env.unwrapped.maze
+    x, y = out[-1][4]["x"], out[-1][4]["y"]
+    assert out[-1][4]["fitness"] == -float(np.hypot(x - maze.goal[0], y - maze.goal[1]))
 
 
 def test_task_seed_option_and_seeded_draws() -> None:
@@ -372,6 +383,8 @@ def test_task_cache_is_bounded() -> None:
     [
         (lambda: MazeEnv("nope"), r"unknown domain 'nope'; known: simple, complex"),
         (lambda: gym.make(ENV_ID, domain="nope"), r"unknown domain 'nope'"),
+        (lambda: gym.make(ENV_ID), r"domain= is required, e.g. .*; known: simple, complex"),
+        (lambda: MazeVectorEnv(2), r"domain= is required"),
         (lambda: MazeEnv(domain=3), r"domain must be a domain name or a Domain, got 3"),
         (lambda: MazeEnv("simple", render_mode="human"), r"unknown render_mode 'human'; known: rgb_array, ansi"),
         (lambda: MazeEnv("simple", max_steps=0), r"max_steps=0 is out of range; allowed: 1 to 1000"),

@@ -105,13 +105,13 @@ def test_the_old_entry_points_are_gone() -> None:
 def test_help_numbers_are_read_from_the_code_not_written_in(tmp_path: Path, capsys) -> None:
     """Numbers that go stale (measured success rates, counts of runs) are not written into help texts and
     config comments; defaults are read from the settings they describe."""
-    from torchbc.cli.paper import PAPER_TRAIN_RUNS
+    from torchbc.cli.paper import PAPER_DATA_SIZES
     from torchbc.experiment.settings import TrainConfig
 
     r = run_here(main, "train", "--help", cwd=tmp_path, capsys=capsys)
     assert f"(default {TrainConfig().runs};" in " ".join(r.stdout.split()) and "10,400" not in r.stdout
     r = run_here(main, "paper", "run", "--help", cwd=tmp_path, capsys=capsys)
-    assert f"{PAPER_TRAIN_RUNS['complex']:,} complex" in " ".join(r.stdout.split())
+    assert f"{PAPER_DATA_SIZES['complex']:,} (complex)" in " ".join(r.stdout.split())
     for f in sorted(ROOT.glob("configs/*")):
         text = f.read_text()
         assert not re.search(r"~ ?\d+ ?%|≈ ?[\d,]+ successes", text), f.name  # e.g. '~93 %' of tasks solved

@@ -1,5 +1,9 @@
 """Train each paper source until |I| + |S| reaches the paper's data size: the smallest multiple of
-500 runs that does, found by extending (train.py --resume --runs R) from 500 * ceil(size / 1000)."""
+500 runs that does, found by extending (train.py --resume --runs R) from 500 * ceil(size / 1000).
+
+Kept as the record of how results/paper_scale's trainings were made (train.py is now `torchbc train`);
+`torchbc paper run` applies the same rule itself (its default without --train-runs), and finds
+these trainings finished."""
 import json, math, os, subprocess, sys
 
 OUT = sys.argv[1]

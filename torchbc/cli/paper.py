@@ -25,10 +25,39 @@ from torchbc.errors import UsageError, check_int_range
 from torchbc.experiment.methods import PAPER_SOURCES
 from torchbc.sensors import GOAL_FRAMES
 
-# Source runs per source: on Complex enough for the paper's 20,649 behaviours (I and S, i.e. about
-# 10,300 successful runs) if most succeed; the paper gives only the behaviours gathered (see configs/).
-PAPER_TRAIN_RUNS = {"complex": 11_000, "simple_forest": 2_000, "simple_open_forest": 2_000}
+# The paper reports the data it learned from, not its source runs: |I| + |S| behaviours per source.
+PAPER_DATA_SIZES = {"complex": 20_649, "simple_forest": 3_836, "simple_open_forest": 2_211}
+SIZE_STEP = 500  # a training to a data size grows by this many source runs until it gets there
 TARGETS = tuple(PAPER_SOURCES)
+
+
+def first_runs(size: int) -> int:
+    """The fewest runs, in steps of SIZE_STEP, that could give `size` behaviours (a run adds at most 2: its I and S)."""
+    return SIZE_STEP * -(-size // (2 * SIZE_STEP))
+
+
+def _train_to_size(train_main, folder: str, fresh: list[str], size: int, args, used: bool) -> None:
+    """Train `folder` until |I| + |S| >= `size`: the smallest multiple of SIZE_STEP runs that gets there.
+
+    Each round extends the finished training by SIZE_STEP runs (`--resume --runs R`; the first runs
+    are unchanged), so the result is the same however often the command was stopped. A training
+    that evaluations already used (`used`) is never extended: that would change the BCs they ran with.
+    """
+    runs = first_runs(size)
+    while True:
+        have = _finished_size(folder, "runs")
+        if have is not None:
+            got = _finished_size(folder, "size_I") + _finished_size(folder, "size_S")
+            if got >= size:
+                return
+            if used:
+                print(f"{folder}: kept as it is at |I|+|S| = {got} < {size} (evaluations used it)", file=sys.stderr)
+                return
+            runs = max(runs, have + SIZE_STEP)
+        elif os.path.isfile(os.path.join(folder, "config.toml")):
+            _step(train_main, folder, fresh, args)  # finish the round that was stopped, at its own --runs
+            continue
+        _step(train_main, folder, [*fresh, "--runs", str(runs)], args, extend=("--runs", runs))
 
 
 def _finished_size(folder: str, key: str) -> "int | None":
@@ -80,7 +109,7 @@ def run(args) -> int:
     for t in targets:
         if t not in PAPER_SOURCES:
             raise UsageError(f"unknown target {t!r}; allowed: {', '.join(TARGETS)}")
-    sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_TRAIN_RUNS).index)
+    sources = sorted({s for t in targets for s in PAPER_SOURCES[t]}, key=list(PAPER_DATA_SIZES).index)
     dnn = []  # the DNN and sensor settings every step starts with (a resumed step keeps its own)
     for flag, value in (
         ("--init-weight", args.init_weight),
@@ -92,10 +121,16 @@ def run(args) -> int:
         dnn += ["--hidden-bias" if args.hidden_bias else "--no-hidden-bias"]
     bcs = {}
     for src in sources:
-        runs = args.train_runs or PAPER_TRAIN_RUNS[src]
-        check_int_range("--train-runs", runs, 1, None)
         bcs[src] = os.path.join(args.out, f"train_{src}")
-        _step(train_main, bcs[src], ["--source", src, "--runs", str(runs), "--device", args.device, *dnn], args)
+        fresh = ["--source", src, "--device", args.device, *dnn]
+        if args.train_runs:
+            check_int_range("--train-runs", args.train_runs, 1, None)
+            _step(train_main, bcs[src], [*fresh, "--runs", str(args.train_runs)], args)
+        else:
+            used = any(
+                os.path.isfile(os.path.join(args.out, t, "config.toml")) for t in TARGETS if src in PAPER_SOURCES[t]
+            )
+            _train_to_size(train_main, bcs[src], fresh, PAPER_DATA_SIZES[src], args, used)
     folders = []
     for t in targets:
         folder = os.path.join(args.out, t)
@@ -134,7 +169,9 @@ def build_parser() -> Parser:
     r.add_argument(
         "--train-runs",
         type=int,
-        help="source runs per source (default: " + ", ".join(f"{n:,} {s}" for s, n in PAPER_TRAIN_RUNS.items()) + ")",
+        help="source runs per source; default: train each until it holds the paper's data, |I| + |S| >= "
+        + ", ".join(f"{n:,} ({s})" for s, n in PAPER_DATA_SIZES.items())
+        + f", in steps of {SIZE_STEP} runs",
     )
     r.add_argument("--targets", help="comma-separated subset of the six targets (default all)")
     r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")

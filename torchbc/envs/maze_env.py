@@ -17,8 +17,9 @@ Choices an RL user should know:
   observation here.
 - **Reward**: 1.0 on the step that reaches the goal, else 0.0: the sparse,
   deceptive signal novelty search is about. torchbc's own objective, minus the
-  final cell's distance to the goal (design §2.5), is `info["fitness"]` at
-  the end of every episode.
+  current cell's distance to the goal (design §2.5), is `info["fitness"]` on
+  every step, so the last step's is the episode's, however it ends (on the goal,
+  at `max_steps`, or cut by a `TimeLimit` wrapper's `max_episode_steps`).
 - **Termination** on reaching the goal; **truncation** after `max_steps`
   steps (200 by default, the paper's), done by the env itself (the spec sets no
   `max_episode_steps`, so no `TimeLimit` is added).
@@ -27,8 +28,10 @@ Choices an RL user should know:
   `np_random` (so `reset(seed=k)` fixes it): by default torchbc's training range
   0-999,999, leaving the test range 1,000,000-1,999,999 for evaluation.
 - **info**: `state` (the sensor state as an int, = the observation's bits),
-  `x`, `y`, `heading` (0 N, 1 E, 2 S, 3 W), `task_seed`; at the end of an
-  episode also `fitness`.
+  `x`, `y`, `heading` (0 N, 1 E, 2 S, 3 W), `task_seed`; after a step also
+  `fitness`.
+- **domain** has no default: `gymnasium.make("torchbc/Maze-v0")` without
+  `domain=` is an error listing the domains, not a silent choice of one.
 """
 
 from __future__ import annotations
@@ -52,13 +55,25 @@ from torchbc.envs.tasks import (
     task_table,
 )
 from torchbc.errors import UsageError, check_choice
-from torchbc.maze.domains import Domain, get_domain
+from torchbc.maze.domains import DOMAINS, Domain, get_domain
 from torchbc.maze.generate import Maze
 from torchbc.sensors import ACTION_FORWARD, ACTION_LEFT, FRONT, HEADING_VECTORS, N_ACTIONS, TREE_BIT0, WALL_BIT0
 
 RENDER_MODES = ("rgb_array", "ansi")
 RESET_OPTIONS = ("task_seed",)
 _FRONT_MASK = (1 << (WALL_BIT0 + FRONT)) | (1 << (TREE_BIT0 + FRONT))  # wall or tree ahead: forward does not move
+
+
+def check_domain(domain: "str | Domain | None") -> Domain:
+    """The `Domain` that `domain` names; a `UsageError` listing the domains when it is missing or unknown."""
+    if domain is None:
+        raise UsageError(
+            "domain= is required, e.g. gymnasium.make('torchbc/Maze-v0', domain='complex'); "
+            f"known: {', '.join(DOMAINS.names())}"
+        )
+    if not isinstance(domain, (str, Domain)):
+        raise UsageError(f"domain must be a domain name or a Domain, got {domain!r}")
+    return get_domain(domain)
 
 
 def check_render_mode(render_mode: "str | None") -> "str | None":
@@ -102,7 +117,7 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
     """A torchbc maze task (design §1-2) behind the Gymnasium API; see the module doc for the choices.
 
     Args:
-        domain: a registered domain name (`torchbc.maze.DOMAINS`) or a `Domain`.
+        domain: a registered domain name (`torchbc.maze.DOMAINS`) or a `Domain`; required.
         render_mode: None, "rgb_array" (the Figure-3 picture with the path so
             far) or "ansi" (a text grid).
         max_steps: steps before truncation, 1 to 1000 (200 by default).
@@ -114,14 +129,12 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
 
     def __init__(
         self,
-        domain: "str | Domain" = "complex",
+        domain: "str | Domain | None" = None,
         render_mode: "str | None" = None,
         max_steps: int = 200,
         task_seeds: "Sequence[int] | range | None" = None,
     ) -> None:
-        if not isinstance(domain, (str, Domain)):
-            raise UsageError(f"domain must be a domain name or a Domain, got {domain!r}")
-        self.domain = get_domain(domain)
+        self.domain = check_domain(domain)
         self.render_mode = check_render_mode(render_mode)
         self.max_steps = check_max_steps(max_steps)
         self.task_seeds = seed_pool(task_seeds)
@@ -181,9 +194,8 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
         terminated = (self._x, self._y) == self._goal
         truncated = not terminated and self._steps >= self.max_steps
         info = self._info()
-        if terminated or truncated:
-            self._done = True
-            info["fitness"] = fitness(self._x, self._y, self._goal)
+        info["fitness"] = fitness(self._x, self._y, self._goal)
+        self._done = terminated or truncated
         return self._bits[self._state].copy(), float(terminated), terminated, truncated, info
 
     def render(self) -> "np.ndarray | str | None":

@@ -39,11 +39,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from torchbc.envs.maze_env import RENDER_MODES, check_options, check_render_mode
+from torchbc.envs.maze_env import RENDER_MODES, check_domain, check_options, check_render_mode
 from torchbc.envs.render import ansi_frame, frame_title, rgb_frame
 from torchbc.envs.tasks import as_seed, check_max_steps, draw_task_seed, seed_pool, state_bits, task_table
 from torchbc.errors import UsageError, check_choice, check_int_range
-from torchbc.maze.domains import Domain, get_domain
+from torchbc.maze.domains import Domain
 from torchbc.maze.generate import maze_extent
 from torchbc.sensors import (
     ACTION_FORWARD,
@@ -80,17 +80,15 @@ class MazeVectorEnv(gym.vector.VectorEnv):
     def __init__(
         self,
         num_envs: int,
-        domain: "str | Domain" = "complex",
+        domain: "str | Domain | None" = None,
         render_mode: "str | None" = None,
         max_steps: int = 200,
         task_seeds: "Sequence[int] | range | None" = None,
         device: "str | torch.device" = "cpu",
         output: str = "numpy",
     ) -> None:
-        if not isinstance(domain, (str, Domain)):
-            raise UsageError(f"domain must be a domain name or a Domain, got {domain!r}")
         self.num_envs = check_int_range("num_envs", num_envs, 1, 1_000_000)
-        self.domain = get_domain(domain)
+        self.domain = check_domain(domain)
         self.render_mode = check_render_mode(render_mode)
         self.max_steps = check_max_steps(max_steps)
         self.task_seeds = seed_pool(task_seeds)
@@ -185,6 +183,7 @@ class MazeVectorEnv(gym.vector.VectorEnv):
         k = self._agents[:, 1] + a2 + self._blocked[self._state]
         self._agents += self._move[k]
         self._state = self._sense_flat[self._agents[:, 4]]
+        stepped = ~self._autoreset  # the others reset instead: their infos are reset infos, without fitness
         rows = np.flatnonzero(self._autoreset)
         if rows.size:
             self._reset_rows(rows, [None] * rows.size)
@@ -193,7 +192,7 @@ class MazeVectorEnv(gym.vector.VectorEnv):
         term = (host[4] >> 2) == self._goal_cell
         trunc = (host[5] >= self.max_steps) & ~term
         self._autoreset = term | trunc
-        infos = self._infos(host, state, self._all, self._autoreset)
+        infos = self._infos(host, state, self._all, stepped)
         if self.output == "torch":
             t = torch.from_numpy(term).to(self.device)
             return self._obs(), t.to(torch.float32), t, torch.from_numpy(trunc).to(self.device), infos
@@ -265,11 +264,11 @@ class MazeVectorEnv(gym.vector.VectorEnv):
         obs = self._bits[self._state]
         return obs if self.output == "torch" else obs.cpu().numpy()
 
-    def _infos(self, host: np.ndarray, state: np.ndarray, mask: np.ndarray, ended: "np.ndarray | None") -> dict:
+    def _infos(self, host: np.ndarray, state: np.ndarray, mask: np.ndarray, stepped: "np.ndarray | None") -> dict:
         """Infos as `SyncVectorEnv` assembles them from `MazeEnv` infos: an array and a `_key` mask per key.
 
         `mask`: the sub-envs that report (all on a step, the reset ones on a
-        partial reset); `ended`: those whose episode ended (they add `fitness`).
+        partial reset); `stepped`: those that took a step rather than reset (they add `fitness`).
         """
         values = {"state": state, "x": host[2], "y": host[3], "heading": host[0], "task_seed": self._task_seed}
         full = mask is self._all
@@ -277,10 +276,10 @@ class MazeVectorEnv(gym.vector.VectorEnv):
         for key, v in values.items():
             infos[key] = v.copy() if full else np.where(mask, v, 0)
             infos[f"_{key}"] = mask.copy()
-        if ended is not None and ended.any():
+        if stepped is not None and stepped.any():
             d2 = (host[2] - self._goal_xy[:, 0]) ** 2 + (host[3] - self._goal_xy[:, 1]) ** 2
-            infos["fitness"] = np.where(ended, -np.sqrt(d2.astype(np.float64)), 0.0) + 0.0  # -0.0 on the goal -> 0.0
-            infos["_fitness"] = ended.copy()
+            infos["fitness"] = np.where(stepped, -np.sqrt(d2.astype(np.float64)), 0.0) + 0.0  # -0.0 on the goal -> 0.0
+            infos["_fitness"] = stepped.copy()
         if self.output == "torch":
             infos = {k: torch.from_numpy(v).to(self.device) for k, v in infos.items()}
         return infos
