@@ -257,7 +257,7 @@ def test_without_bcs_and_no_training_only_the_baselines_run_and_it_says_how_to_a
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
     assert lines[0] == (
-        "no learned BCs found, so only the baselines run; python train.py --source complex "
+        "no learned BCs found, so only the baselines run; torchbc train --source complex "
         "(the paper's source for simple) would add ns_spirit_i2s, ns_spirit_xs, ns_autoencoder; or give --bcs DIR"
     )
     assert "%|" not in r.stderr and any(x.startswith("evaluate simple: 4 runs searched, ") for x in lines)
@@ -276,7 +276,7 @@ def test_without_bcs_the_default_training_folders_are_used_and_a_resume_keeps_it
     assert r.returncode == 0, r.stderr
     assert r.stderr.splitlines()[0] == (
         "using learned BCs from runs/train_simple_forest (the paper's source for simple_open_forest); "
-        "python train.py --source simple_open_forest would add those from simple_open_forest; give --bcs to choose"
+        "torchbc train --source simple_open_forest would add those from simple_open_forest; give --bcs to choose"
     )
     out = tmp_path / "runs" / "evaluate_simple_open_forest"
     assert json.loads((out / "summary.json").read_text())["settings"]["bcs"] == ["runs/train_simple_forest"]
@@ -308,10 +308,10 @@ def test_an_unfinished_default_training_is_not_used_and_the_line_says_how_to_fin
     (tmp_path / "runs" / "train_complex").mkdir(parents=True)
     (tmp_path / "runs" / "train_complex" / "config.toml").write_text("")
     r = script("evaluate.py", "--target", "complex", "--methods", "fitness,ns_spirit_xs", cwd=tmp_path)
-    one_line_error(r, "'ns_spirit_xs' needs learned BCs", "python train.py --source complex")
+    one_line_error(r, "'ns_spirit_xs' needs learned BCs", "torchbc train --source complex")
     r = script("evaluate.py", "--target", "complex", "--tasks", "1", "--max-evals", "50", "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "python train.py --source complex --resume (the paper's source for complex)" in r.stderr.splitlines()[0]
+    assert "torchbc train --source complex --resume (the paper's source for complex)" in r.stderr.splitlines()[0]
 
 
 def test_the_bar_on_a_terminal_never_changes_a_result(tmp_path: Path, single: Path, bcs) -> None:
@@ -448,7 +448,7 @@ def test_a_finished_evaluation_extends_to_more_tasks_without_redoing_any(tmp_pat
     [
         (["--target", "moon"], ["unknown target domain 'moon'", "simple_open"]),
         (["--methods", "ns_xy,ns_magic"], ["unknown method 'ns_magic'", "ns_autoencoder"]),
-        (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs", "python train.py --source complex"]),
+        (["--methods", "ns_spirit_i2s"], ["needs learned BCs: give --bcs", "torchbc train --source complex"]),
         (["--tasks", "0"], ["tasks=0 is out of range"]),
         (["--max-evals", "0"], ["max_evals=0 is out of range"]),
         (["--first-task", "-1"], ["first_test=-1 is out of range", "allowed: 0 to 999999"]),
@@ -479,6 +479,23 @@ def test_bc_folders_that_serve_no_method_are_refused(tmp_path: Path, capsys, bcs
     assert r.returncode == 0, r.stderr
     r = _evaluate_here(*args[:2], "simple", *args[2:], "--out", "both", "--quiet", cwd=tmp_path, capsys=capsys)
     assert r.returncode == 0 and "| ns_spirit_i2s |" in r.stdout, r.stderr  # it serves simple: no error
+
+
+def test_bcs_trained_with_another_dnn_are_used_with_a_note_naming_the_difference(tmp_path: Path, capsys, bcs) -> None:
+    """A learned BC still applies under another DNN (it weights sensor states), but the table would then
+    compare more than the BCs: the run says which [dnn] settings differ, and a matching one says nothing."""
+    args = ("--target", "simple", "--bcs", str(bcs["simple"]), "--methods", "ns_spirit_i2s", "--tasks", "1")
+    args += ("--max-evals", "100", "--quiet")
+    r = _evaluate_here(*args, "--init-weight", "5", "--no-hidden-bias", "--out", "other", cwd=tmp_path, capsys=capsys)
+    assert r.returncode == 0, r.stderr
+    note = [line for line in r.stderr.splitlines() if line.startswith("note: --bcs")]
+    assert note == [
+        f"note: --bcs {bcs['simple']} was trained with init_weight=1.0, mutation_order=structure_first, "
+        "hidden_bias=True; this evaluation searches with init_weight=5.0, mutation_order=weights_first, "
+        "hidden_bias=False (give the same DNN flags as its training to compare the BCs alone)"
+    ]
+    r = _evaluate_here(*args, "--mutation-order", "structure_first", "--out", "same", cwd=tmp_path, capsys=capsys)
+    assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
 
 
 def test_first_task_picks_the_test_tasks(tmp_path: Path, capsys) -> None:

@@ -64,7 +64,7 @@ def build_parser() -> Parser:
     r.add_argument("--max-evals", type=int, help="evaluation budget per test run (default 10,000)")
     r.add_argument("--out", default="results/beyond", help="experiment folder (default results/beyond)")
     r.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N")
-    r.add_argument("--threads", type=int, help="CPU threads for torch (see train.py --help)")
+    r.add_argument("--threads", type=int, help="CPU threads for torch (see torchbc train --help)")
     r.add_argument("--workers", type=int, help="worker processes of every step (default: every core)")
     r.add_argument("--ray", metavar="auto|local|ADDRESS|none", help="run every step's shards on Ray")
     r.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -150,6 +150,8 @@ def _main(argv: "list[str] | None") -> int:
     plans = {t: evaluate.plan_methods(cfg, t, folders) for t in cfg.targets}
     if named:
         check_bcs_serve(cfg, folders, plans)
+    used = {id(m.folder): m.folder for ms in plans.values() for m in ms if m.folder is not None}
+    notice = "\n".join([notice, *evaluate.dnn_notes(cfg, list(used.values()))]).strip("\n")
     need = estimate(cfg.targets, cfg.search, cfg.batch_runs, cfg.tasks)
     return common.run_with_executor(
         cfg.ray,

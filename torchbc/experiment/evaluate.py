@@ -13,7 +13,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import partial
 from typing import Any
 
@@ -54,6 +54,7 @@ class BCFolder:
     n_states: int
     learners: dict[str, Any]  # learner name -> fitted learner
     goal_frame: str = "egocentric"  # the goal sensors the BCs were learned with
+    dnn: "dict[str, Any] | None" = None  # the [dnn] settings of its source runs, as its summary.json records them
 
 
 def load_bc_folder(path: str) -> BCFolder:
@@ -95,7 +96,29 @@ def load_bc_folder(path: str) -> BCFolder:
     frame = settings.get("goal_frame", "egocentric") if isinstance(settings, dict) else "egocentric"
     if frame not in GOAL_FRAMES:
         raise UsageError(f"--bcs {path!r}: summary.json names an unknown goal_frame {frame!r}")
-    return BCFolder(path=path, source=source, n_states=n_states, learners=learners, goal_frame=frame)
+    dnn = settings.get("dnn") if isinstance(settings, dict) and isinstance(settings.get("dnn"), dict) else None
+    return BCFolder(path=path, source=source, n_states=n_states, learners=learners, goal_frame=frame, dnn=dnn)
+
+
+def dnn_notes(cfg: EvalConfig, folders: list[BCFolder]) -> list[str]:
+    """A line per BC folder whose source runs used other [dnn] settings than this evaluation's searches.
+
+    Not an error: a learned BC weights sensor states, which mean the same under any DNN, so it still
+    applies; but its methods then search with a DNN its data did not come from, and a table that
+    puts them beside the baselines compares more than the BCs. The line says which settings differ.
+    """
+    ours = asdict(cfg.dnn)
+    notes = []
+    for f in folders:
+        diff = [k for k, v in (f.dnn or {}).items() if k in ours and ours[k] != v]
+        if diff:
+            theirs = ", ".join(f"{k}={f.dnn[k]}" for k in diff)
+            mine = ", ".join(f"{k}={ours[k]}" for k in diff)
+            notes.append(
+                f"note: --bcs {f.path} was trained with {theirs}; this evaluation searches with {mine} "
+                "(give the same DNN flags as its training to compare the BCs alone)"
+            )
+    return notes
 
 
 @dataclass(frozen=True)
@@ -139,7 +162,7 @@ def plan_methods(cfg: EvalConfig, target: str, folders: list[BCFolder]) -> list[
                 src = PAPER_SOURCES.get(target, ("complex",))[0]
                 raise UsageError(
                     f"method {m!r} needs learned BCs: give --bcs DIR (an output folder of train.py), "
-                    f"or train them first: python train.py --source {src}"
+                    f"or train them first: torchbc train --source {src}"
                 )
             why = ", ".join(
                 f"{f.path!r} (source {f.source}, {n_spirit_features(f.n_states)} features)" for f in folders
@@ -186,7 +209,7 @@ def find_trained_bcs(cfg: EvalConfig) -> tuple[list[BCFolder], str]:
         why = f"the paper's source for {', '.join(targets)}"
         if not os.path.isfile(os.path.join(path, "summary.json")):
             resume = " --resume" if os.path.isfile(os.path.join(path, CONFIG)) else ""  # started, not finished
-            commands.append((src, f"python train.py --source {src}{resume}", why))
+            commands.append((src, f"torchbc train --source {src}{resume}", why))
             continue
         try:
             folder = load_bc_folder(path)

@@ -220,7 +220,7 @@ class EvalConfig(RunSettings):
     bcs: tuple[str, ...] = setting(
         (),
         help="train.py output folder(s) holding learned BCs (default: the finished ones among "
-        "runs/train_<source> for the paper's sources of each target, the folders train.py --source writes by default)",
+        "runs/train_<source> for the paper's sources of each target, the folders torchbc train --source writes by default)",
     )
     pairing: Literal["compatible", "paper"] = setting(
         "compatible",
