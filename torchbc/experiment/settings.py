@@ -219,8 +219,8 @@ class EvalConfig(RunSettings):
     )
     bcs: tuple[str, ...] = setting(
         (),
-        help="train.py output folder(s) holding learned BCs (default: the finished ones among "
-        "runs/train_<source> for the paper's sources of each target, the folders torchbc train --source writes by default)",
+        help="torchbc train output folder(s) holding learned BCs (default: the finished ones among "
+        "runs/train_<source> for the paper's sources of each target, where torchbc train --source writes)",
     )
     pairing: Literal["compatible", "paper"] = setting(
         "compatible",
