@@ -13,10 +13,13 @@ import pytest
 GOLDEN = Path(__file__).resolve().parent / "golden"
 SWITCHES = {
     "one thread": ({}, 1),
+    "every switch at once": ({"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default"}, 2),
     "two threads": ({}, 2),
     "MKL_CBWR=COMPATIBLE": ({"MKL_CBWR": "COMPATIBLE"}, 1),
     "ATEN_CPU_CAPABILITY=default": ({"ATEN_CPU_CAPABILITY": "default"}, 2),
 }
+QUICK = ("one thread", "every switch at once")  # any switch that changed a result changes the second; the
+# switches one by one (slow) say which
 
 
 def committed() -> dict[str, bytes]:
@@ -24,7 +27,7 @@ def committed() -> dict[str, bytes]:
     return {str(f.relative_to(files)): f.read_bytes() for f in sorted(files.rglob("*")) if f.is_file()}
 
 
-@pytest.mark.parametrize("switch", list(SWITCHES))
+@pytest.mark.parametrize("switch", [s if s in QUICK else pytest.param(s, marks=pytest.mark.slow) for s in SWITCHES])
 def test_golden_sample_regenerates_byte_for_byte(switch: str, tmp_path: Path) -> None:
     env_add, threads = SWITCHES[switch]
     env = {**os.environ, **env_add}

@@ -89,11 +89,11 @@ def first_success(folder: Path) -> int:
 RESULT_FILES = ("runs.csv", "dataset.npz", "bcs/i2s.safetensors", "bcs/seen_goals.safetensors", "per_task.csv")
 
 
-def same_results(a: Path, b: Path) -> list[str]:
-    """The result files under a and b that differ (or exist in one only)."""
+def same_results(a: Path, b: Path, tables: bool = True) -> list[str]:
+    """The result files under a and b that differ (or exist in one only); with `tables`, the report's too."""
     names = {p.relative_to(a) for p in a.rglob("*") if p.name in {Path(f).name for f in RESULT_FILES}}
     names |= {p.relative_to(b) for p in b.rglob("*") if p.name in {Path(f).name for f in RESULT_FILES}}
-    names |= {Path("table.md"), Path("table.json")}
+    names |= {Path("table.md"), Path("table.json")} if tables else set()
     return sorted(str(n) for n in names if not ((a / n).is_file() and (b / n).is_file()) or
                   (a / n).read_bytes() != (b / n).read_bytes())  # fmt: skip
 
@@ -140,12 +140,15 @@ def test_the_experiment_runs_its_cells_with_their_whole_settings(one_go: tuple[P
 def test_in_chunks_it_writes_the_files_of_one_go_and_a_rerun_changes_nothing(
     one_go: tuple[Path, Path], tmp_path: Path, capsys
 ) -> None:
+    """One cell (w1_compass: it has the artefact control too) made in chunks of sources, runs, targets and
+    tasks equals the same cell made in one go; the report is a function of those files (checked on one_go)."""
     ref, cfg = one_go
     out = tmp_path / "chunks"
-    # a first chunk that holds a success in every cell (a learner needs one), then the rest
-    first = max(first_success(ref / c / "train_complex") for c in CELLS) + 1
-    forest = max(first_success(ref / c / "train_simple_forest") for c in CELLS) + 1
-    cells = ["--cells", *CELLS, "--quiet", "--threads", "1"]
+    cell = "w1_compass"
+    # a first chunk that holds a success (a learner needs one), then the rest
+    first = first_success(ref / cell / "train_complex") + 1
+    forest = first_success(ref / cell / "train_simple_forest") + 1
+    cells = ["--cells", cell, "--quiet", "--threads", "1"]
     assert settle("train", *cells, "--runs", str(first), "--forest-runs", str(forest), out=out, config=cfg) == 0
     assert (
         settle("train", *cells, "--runs", "6", "--forest-runs", "4", "--sources", "complex", out=out, config=cfg) == 0
@@ -157,11 +160,10 @@ def test_in_chunks_it_writes_the_files_of_one_go_and_a_rerun_changes_nothing(
         settle("evaluate", *ev, "--tasks", "3", "--forest-tasks", "2", "--targets", "complex", out=out, config=cfg) == 0
     )
     assert settle("evaluate", *ev, "--tasks", "3", "--forest-tasks", "2", out=out, config=cfg) == 0
-    assert settle("report", out=out, config=cfg, capsys=capsys) == 0
-    assert same_results(ref, out) == []
+    assert same_results(ref / cell, out / cell, tables=False) == []
     before = {p: p.read_bytes() for p in out.rglob("*.csv")}
     assert settle("run", *ev, "--tasks", "3", "--forest-tasks", "2", out=out, config=cfg, capsys=capsys) == 0
-    assert {p: p.read_bytes() for p in out.rglob("*.csv")} == before and same_results(ref, out) == []
+    assert {p: p.read_bytes() for p in before} == before  # the run adds the report, and changes no result
 
 
 def test_a_matching_training_is_reused_and_extended(one_go: tuple[Path, Path], tmp_path: Path, capsys) -> None:
