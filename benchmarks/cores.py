@@ -13,6 +13,12 @@ imports and outputs included); from its summary.json come the search time and, f
 the learners' fit, so the fixed costs that do not spread over the cores (start-up, outputs,
 fit) are reported beside, with the start-up alone (`<script> --help`, which imports the CLI).
 
+With --ceiling each repeat also runs N copies of the pinned command at once, copy i pinned to the
+i-th core (N = the cores): N independent processes are the most parallel work there is, so
+N x pinned / (their wall time) is what these cores give when nothing is shared but the machine
+(memory bandwidth, shared caches, the host's scheduling of the vCPUs): the ceiling to hold the
+unpinned speed-up against.
+
 Every run's outputs (evaluate: per_task.csv, curves.csv; train: runs.csv, dataset.npz, the learned
 BCs) must be byte-identical to the first run's; exit status 1 if they are not.
 Last line: `cores <command> pinned_s=<median> unpinned_s=<median> cores=<N> speedup=<x> identical=<yes|no>`.
@@ -66,12 +72,37 @@ def differences(a: dict[str, bytes], b: dict[str, bytes]) -> list[str]:
     return sorted(n for n in set(a) | set(b) if a.get(n) != b.get(n))
 
 
-def measure(script: str, args: list[str], repeats: int, pin: str, work: Path) -> dict:
-    """`repeats` ABBA pairs of the command pinned to `pin` and unpinned; times, fixed costs, identity."""
+def together(script: str, args: list[str], outs: list[Path], cpus: list[int], cwd: Path) -> float:
+    """Wall time of len(outs) copies of the command started at once, copy i pinned to cpus[i]."""
+    t0 = time.perf_counter()
+    procs = [
+        subprocess.Popen(command(script, args, o, str(c)), cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        for o, c in zip(outs, cpus)
+    ]
+    errs = [p.communicate()[1].decode() for p in procs]
+    dt = time.perf_counter() - t0
+    for p, e in zip(procs, errs):
+        if p.returncode != 0:
+            raise Failure(f"a copy failed (exit {p.returncode}): {(e.strip().splitlines() or ['no output'])[-1]}")
+    return dt
+
+
+def measure(script: str, args: list[str], repeats: int, pin: str, work: Path, ceiling: bool = False) -> dict:
+    """`repeats` ABBA pairs of the command pinned to `pin` and unpinned (and with `ceiling` N pinned copies
+    at once); times, fixed costs, identity."""
     runs: list[dict] = []
     first: dict[str, bytes] | None = None
     different: list[str] = []
+    cpus = sorted(os.sched_getaffinity(0))
+    copies: list[float] = []
     for i in range(repeats):
+        if ceiling:
+            outs = [work / f"copies{i}_{c}" for c in cpus]
+            copies.append(together(script, args, outs, cpus, work))
+            print(f"copies {i + 1}: {len(cpus)} pinned copies at once {copies[-1]:7.2f} s", flush=True)
+            if first is not None:
+                different += [f"{o.name}/{n}" for o in outs for n in differences(first, outputs(script, o))]
+            pending = outs
         for mode in ("pinned", "unpinned") if i % 2 == 0 else ("unpinned", "pinned"):
             out = work / f"run{len(runs)}_{mode}"
             wall = timed(command(script, args, out, pin if mode == "pinned" else None), work)
@@ -91,6 +122,10 @@ def measure(script: str, args: list[str], repeats: int, pin: str, work: Path) ->
                 flush=True,
             )
             shutil.rmtree(out, ignore_errors=True)
+        if ceiling:
+            different += [f"{o.name}/{n}" for o in pending for n in differences(first, outputs(script, o))]
+            for o in pending:
+                shutil.rmtree(o, ignore_errors=True)
     startup = {
         mode: timed(
             [
@@ -122,7 +157,8 @@ def measure(script: str, args: list[str], repeats: int, pin: str, work: Path) ->
         "fit_s": fit,
         "startup_s": startup,
         "identical": not different,
-        "different": different,
+        "different": sorted(set(different)),
+        **({"copies_s": copies, "ceiling": len(cpus) * med["pinned"] / statistics.median(copies)} if ceiling else {}),
     }
 
 
@@ -131,6 +167,9 @@ def main(argv: "list[str] | None" = None) -> int:
     p.add_argument("--repeats", type=int, default=2, help="pairs of runs, alternating which goes first (default 2)")
     p.add_argument("--pin", default="0", help="the CPUs of the pinned runs, as taskset -c takes them (default 0)")
     p.add_argument("--json", help="also write the figures to this file")
+    p.add_argument(
+        "--ceiling", action="store_true", help="also time one pinned copy per core at once (the machine's ceiling)"
+    )
     p.add_argument("script", choices=sorted(FILES), help="evaluate or train")
     a, rest = p.parse_known_args(argv)
     try:
@@ -145,7 +184,7 @@ def main(argv: "list[str] | None" = None) -> int:
             raise Failure("this process may run on one core only; nothing to compare")
         work = Path(tempfile.mkdtemp(prefix="cores_"))
         try:
-            res = measure(a.script, rest, a.repeats, a.pin, work)
+            res = measure(a.script, rest, a.repeats, a.pin, work, a.ceiling)
         finally:
             shutil.rmtree(work, ignore_errors=True)
     except Failure as e:
@@ -162,6 +201,11 @@ def main(argv: "list[str] | None" = None) -> int:
         f"{res['startup_s']['pinned']:.2f} / {res['startup_s']['unpinned']:.2f} s; learners' fit "
         f"{res['fit_s']['pinned']:.2f} / {res['fit_s']['unpinned']:.2f} s"
     )
+    if a.ceiling:
+        print(
+            f"ceiling: {res['cores']} pinned copies at once, median {statistics.median(res['copies_s']):.2f} s: "
+            f"{res['ceiling']:.2f}x the throughput of one; unpinned reaches {res['speedup'] / res['ceiling']:.0%} of it"
+        )
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     print(

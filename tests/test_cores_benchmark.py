@@ -36,7 +36,7 @@ def bench(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_a_tiny_evaluation_pinned_and_unpinned(tmp_path: Path) -> None:
     report = tmp_path / "cores.json"
     r = bench(
-        "--repeats", "1", "--json", str(report), "evaluate",
+        "--repeats", "1", "--ceiling", "--json", str(report), "evaluate",
         "--target", "simple", "--methods", "fitness", "--tasks", "4", "--max-evals", "300", "--batch-runs", "2",
         cwd=tmp_path,
     )  # fmt: skip
@@ -50,6 +50,7 @@ def test_a_tiny_evaluation_pinned_and_unpinned(tmp_path: Path) -> None:
     assert pinned["ran_on"] == "this process (cpu)"  # one core: the command's own process searches
     assert unpinned["ran_on"].startswith(f"{res['cores']} worker processes of this machine")
     assert r.stdout.strip().splitlines()[-1].startswith("cores evaluate pinned_s=")
+    assert len(res["copies_s"]) == 1 and res["ceiling"] > 0 and "pinned copies at once" in r.stdout  # --ceiling
     assert not list(tmp_path.glob("cores_*"))
 
 
