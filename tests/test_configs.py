@@ -106,6 +106,17 @@ def test_paper_runner_trains_each_source_to_the_data_size(tmp_path: Path, capsys
     assert paper.main(argv) == 0
     assert "kept as it is" in capsys.readouterr().err
     assert (out / "train_complex" / "summary.json").read_text() == before
+    # moved, its BC paths follow it (relocate), and it extends in the new place
+    moved = tmp_path / "moved"
+    out.rename(moved)
+    rows = (moved / "simple" / "per_task.csv").read_text().splitlines()
+    assert paper.main(["relocate", str(moved), "--from", str(out)]) == 0
+    assert "files name" in capsys.readouterr().out
+    texts = [p.read_text() for p in moved.rglob("*") if p.name in ("config.toml", "summary.json")]
+    assert texts and not any(str(out) in t for t in texts) and any(str(moved) in t for t in texts)
+    assert paper.main([*argv[:2], "2", *argv[3:-3], "--out", str(moved), "--quiet"]) == 0
+    assert set(rows) <= set((moved / "simple" / "per_task.csv").read_text().splitlines())
+    assert json.loads((moved / "simple" / "summary.json").read_text())["tasks"] == 2
 
 
 def test_dnn_section_is_strict_and_reaches_the_search(tmp_path: Path) -> None:

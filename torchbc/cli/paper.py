@@ -12,6 +12,12 @@ experiment continues where it stopped when the same command is run again.
 
 makes the combined figure, table and summary from finished single-target
 evaluations (e.g. targets run on different machines).
+
+    torchbc paper relocate DIR --from OLD
+
+after moving an experiment folder (e.g. `mv runs/paper results/paper`), rewrites the
+learned-BC paths its evaluations recorded from OLD to DIR, so that it resumes and extends
+in its new place (`torchbc.experiment.relocate`).
 """
 
 from __future__ import annotations
@@ -194,6 +200,9 @@ def build_parser() -> Parser:
     c = sub.add_parser("combine", help="combine finished single-target evaluations into one figure and table")
     c.add_argument("--out", required=True, help="folder for figure6.png, table.md, table.csv, curves.csv, summary.json")
     c.add_argument("folders", nargs="+", help="`torchbc evaluate` output folders, one per target")
+    m = sub.add_parser("relocate", help="after moving an experiment folder, rewrite the BC paths it recorded")
+    m.add_argument("folder", help="the experiment folder in its new place (written as its BC paths will read)")
+    m.add_argument("--from", dest="old", required=True, help="the folder's old path, as its files name it")
     return p
 
 
@@ -202,6 +211,12 @@ def _main(argv: "list[str] | None") -> int:
     if args.command == "run":
         check_int_range("--tasks", args.tasks, 1, None)
         return run(args)
+    if args.command == "relocate":
+        from torchbc.experiment.relocate import relocate
+
+        changed = relocate(args.folder, args.old, args.folder)
+        print(f"{args.folder}: {len(changed)} files name {os.path.normpath(args.folder)} instead of {args.old}")
+        return 0
     from torchbc.experiment.report import combine
 
     os.makedirs(args.out, exist_ok=True)
