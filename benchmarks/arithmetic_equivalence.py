@@ -5,7 +5,7 @@ with today's code and test it against the committed rows, pair by pair (docs/rep
     python benchmarks/arithmetic_equivalence.py report                               # the tables
 
 `run` evaluates the first --tasks test tasks of each target with the committed replication's own
-settings (`results/paper/<target>/config.toml`: its DNN, seed, BC folders and pairing) into
+settings (`results/paper_v2/<target>/config.toml`: its DNN, seed, BC folders and pairing) into
 `results/arithmetic/<target>` (`--resume` when the folder exists). `report` compares those rows with
 the committed ones on the same task seeds (torchbc.analysis.equivalence) and writes
 `results/arithmetic/equivalence.md` and `equivalence.json`. Margins: see MARGINS.
@@ -43,7 +43,7 @@ def run(tasks: int, targets: "list[str]", out: Path, threads: int) -> None:
         if (folder / "config.toml").exists():
             cmd += ["--resume"]
         else:
-            cmd += ["--config", str(ROOT / "results" / "paper" / t / "config.toml"), "--tasks", str(tasks)]
+            cmd += ["--config", str(ROOT / "results" / "paper_v2" / t / "config.toml"), "--tasks", str(tasks)]
         cmd += ["--threads", str(threads), "--quiet"]
         print(" ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, cwd=ROOT)
@@ -52,7 +52,7 @@ def run(tasks: int, targets: "list[str]", out: Path, threads: int) -> None:
 def report(out: Path, targets: "list[str]", write: bool = True) -> tuple[dict, str]:
     """(equivalence.json's content, equivalence.md's text) of the folders in `out`; written there unless
     `write` is false."""
-    old = {t: str(ROOT / "results" / "paper" / t) for t in targets}
+    old = {t: str(ROOT / "results" / "paper_v2" / t) for t in targets}
     new = {t: str(out / t) for t in targets if (out / t / "per_task.csv").exists()}
     rows = compare(old, new, BUDGET, *MARGINS["pair"])
     pool = pooled(old, new, BUDGET, *MARGINS["pooled"])

@@ -140,8 +140,8 @@ def test_script_exits_nonzero_and_shows_the_row_when_a_committed_row_differs(tmp
     )
     # the BCs the committed evaluation read (its config.toml's bcs, relative to the results' parent)
     shutil.copytree(
-        RESULTS / "paper" / "train_complex",
-        results / "paper" / "train_complex",
+        RESULTS / "paper_v2" / "train_complex",
+        results / "paper_v2" / "train_complex",
         ignore=shutil.ignore_patterns("*.png", "tb", "dataset.npz"),
     )
     per_task = results / "arithmetic" / "simple_open" / "per_task.csv"

@@ -329,7 +329,7 @@ def test_the_committed_evaluation_carries_the_hash_of_its_saved_settings():
 
     with pytest.raises(UsageError, match="unknown key 'search.distances'"):
         from_dict(EvalConfig, {"search": {"distances": "exact"}})
-    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "complex")
+    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper_v2", "complex")
     with open(os.path.join(folder, "config.toml"), encoding="utf-8") as f:
         assert "distances" not in f.read()
     with open(os.path.join(folder, "summary.json"), encoding="utf-8") as f:
@@ -352,7 +352,7 @@ def test_hidden_bias_came_later_and_saved_configs_without_it_mean_false(tmp_path
     assert "dnn.hidden_bias" not in result_settings(off, evaluate.NOT_RESULTS)
     assert result_settings(on, evaluate.NOT_RESULTS)["dnn.hidden_bias"] is True
     assert evaluate.result_hash(on) != evaluate.result_hash(off)
-    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper", "complex")  # made by 0.2
+    folder = os.path.join(os.path.dirname(__file__), "..", "results", "paper_v2", "complex")  # made by 0.2
     with open(os.path.join(folder, "config.toml"), encoding="utf-8") as f:
         assert "[dnn]" in f.read()
     cfg = load_config(EvalConfig, None, None, saved_settings(os.path.join(folder, "config.toml")))

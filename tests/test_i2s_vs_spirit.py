@@ -15,7 +15,7 @@ from torchbc.core.search import SearchConfig
 from torchbc.learners import load_learner
 
 ROOT = Path(__file__).resolve().parents[1]
-BCS = ROOT / "results" / "paper" / "train_complex"
+BCS = ROOT / "results" / "paper_v2" / "train_complex"  # 0.2's BCs and DNN (the seeds below are theirs)
 I2S_FILE = BCS / "bcs" / "i2s.safetensors"
 
 

@@ -182,7 +182,7 @@ def test_a_dataset_without_lineages_is_written_as_before(tmp_path) -> None:
     assert (tmp_path / "d.npz").read_bytes() == old.read_bytes()
 
 
-@pytest.mark.parametrize("path", ["results/train_complex/dataset.npz", "results/paper/train_complex/dataset.npz"])
+@pytest.mark.parametrize("path", ["results/train_complex/dataset.npz", "results/paper_v2/train_complex/dataset.npz"])
 def test_the_committed_datasets_still_load(path) -> None:
     if not os.path.isfile(ROOT / path):
         pytest.skip(f"{path} is not in this checkout")

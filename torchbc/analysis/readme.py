@@ -14,7 +14,8 @@ and is made from files only, never from a run:
 - `results` (README.md): the replication's table, from `results/paper/summary.json` (each target's
   methods: solved fraction ± standard error) and the summaries of the BC folders it names
   (`results/paper/train_<source>/summary.json`). The table is the one `results/paper/table.md` holds.
-- `results-table` (docs/replication.md): the same table alone.
+- `results-table` (docs/replication.md): the same table alone; `results-table-v2` the 0.2
+  replication's, from `results/paper_v2/summary.json`.
 - `benchmarks` (docs/benchmarks.md): one row per file of `results/benchmarks/*.json` (what, command,
   figure, date, machine, where the figure comes from), in file-name order.
 
@@ -86,9 +87,11 @@ def results_block(root: str = ROOT) -> str:
         f"hidden biases {'on' if hb else 'off'}, {frame} goal sensors"
         for w, order, hb, frame, v in dnn
     )
+    old_dnn = any(w == 5 and not hb for w, _, hb, _, _ in dnn)
     lines = [
-        f"Made with {made} (torchbc 0.2's DNN: `--init-weight 5 --no-hidden-bias` today). "
-        f"Percent of test tasks solved within {' / '.join(f'{b:,}' for b in budget)} evaluations "
+        f"Made with {made}"
+        + (" (torchbc 0.2's DNN: `--init-weight 5 --no-hidden-bias` today). " if old_dnn else " (the defaults). ")
+        + f"Percent of test tasks solved within {' / '.join(f'{b:,}' for b in budget)} evaluations "
         f"(± standard error), {' / '.join(f'{n:,}' for n in tasks)} test tasks per target, every method "
         "on the same tasks; learned BCs from " + "; ".join(sources) + ". "
         "From `results/paper/summary.json`.",
@@ -124,7 +127,10 @@ def benchmarks_block(root: str = ROOT) -> str:
 BLOCKS: dict[str, dict[str, Callable[[str], str]]] = {
     "README.md": {"results": results_block},
     "docs/benchmarks.md": {"benchmarks": benchmarks_block},
-    "docs/replication.md": {"results-table": lambda root: results_table(root)},
+    "docs/replication.md": {
+        "results-table": lambda root: results_table(root),
+        "results-table-v2": lambda root: results_table(root, "results/paper_v2/summary.json"),
+    },
 }
 
 

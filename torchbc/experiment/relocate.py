@@ -52,7 +52,8 @@ def relocate(root: str, old: str, new: str) -> list[str]:
     """Rewrite the paths under `old` to `new` in every config.toml and summary.json below `root`;
     the files changed, in walk order."""
     from torchbc.experiment import evaluate
-    from torchbc.experiment.config import from_dict, load_toml
+    from torchbc.experiment.config import from_dict
+    from torchbc.experiment.runfolder import saved_settings
     from torchbc.experiment.settings import EvalConfig
 
     if not os.path.isdir(root):
@@ -73,9 +74,9 @@ def relocate(root: str, old: str, new: str) -> list[str]:
             s = json.load(f)
         moved = _rewrite(s, old, new)
         config = os.path.join(os.path.dirname(path), CONFIG)
-        if isinstance(moved, dict) and "result_hash" in moved and os.path.isfile(config):
-            if "bcs" in load_toml(config):  # an evaluation's folder: its hash covers the BC paths
-                moved["result_hash"] = evaluate.result_hash(from_dict(EvalConfig, load_toml(config)))
+        if isinstance(moved, dict) and moved.get("format") == "torchbc.evaluate" and os.path.isfile(config):
+            cfg = from_dict(EvalConfig, saved_settings(config))  # as a resume reads it (an old folder's DNN)
+            moved["result_hash"] = evaluate.result_hash(cfg)  # it covers the BC paths
         if moved != s:
             write_json(path, moved)
             changed.append(path)
