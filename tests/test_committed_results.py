@@ -6,7 +6,8 @@ target). The default sample of benchmarks/check_results.py (16 tasks of all six 
 slow test. The comparison itself lives in benchmarks/check_results.py (used here through
 importlib), so there is one implementation; the tampering tests show it cannot pass vacuously
 (the training comparison on the golden sample's training, tests/golden). Training bytes are the
-golden sample's to check (test_golden.py); results/paper and the training folders predate the
+golden sample's and results/paper's to check (test_golden.py, and the first runs of
+results/paper/train_complex here); results/paper_v2 and its training folders predate the
 arithmetic and are compared statistically (results/arithmetic/equivalence.md, test_equivalence.py).
 """
 
@@ -54,6 +55,14 @@ def test_small_sample_equals_committed(small):
     # every requested row was compared, so equality is not vacuous
     assert parts["simple_open"].compared == 3 * TASKS  # fitness, ns_xy, ns_spirit_i2s
     assert parts["simple_open_forest"].compared == 4 * TASKS  # ... and ns_spirit_i2s@ each of two sources
+
+
+def test_the_first_runs_of_the_committed_paper_training_regenerate_exactly(tmp_path):
+    """results/paper's trainings were made with the own arithmetic: their first runs re-derive byte for byte
+    (runs.csv rows and the dataset's behaviours of those runs)."""
+    parts = cr.check_train(RESULTS, TRAIN_RUNS, 1, tmp_path / "train", log=lambda s: None)
+    for p in parts:
+        assert p.error is None and p.diffs == [] and p.compared > 0, (p.name, p.error, p.diffs[:3])
 
 
 def _tamper_csv(src: Path, dst: Path, edits: dict[tuple[str, str], tuple[int, str]], drop=()) -> None:

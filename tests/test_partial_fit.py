@@ -32,7 +32,7 @@ from torchbc.learners.dataset import BehaviourSet
 from torchbc.maze import get_domain
 
 ROOT = Path(__file__).resolve().parent.parent
-COMMITTED = ROOT / "results" / "paper_v2" / "train_complex"  # a committed BC set (the 0.2 replication, 10,542 behaviours)
+COMMITTED = ROOT / "results" / "paper_v2" / "train_complex"  # a committed BC set (0.2, 10,542 behaviours)
 GRID = 2.0**-26  # every SPIRIT value is a multiple of this (design §7.5)
 
 # --------------------------------------------------------------------------- data

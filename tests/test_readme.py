@@ -73,14 +73,14 @@ def test_a_changed_figure_makes_the_check_fail(tmp_path):
         src, dst = ROOT / rel, tmp_path / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
-    for rel in ["results/paper/summary.json", "results/paper/train_complex/summary.json",
-                "results/paper/train_simple_forest/summary.json",
+    for rel in ["results/paper/summary.json", "results/paper_v2/summary.json",
+                "results/paper/train_complex/summary.json", "results/paper/train_simple_forest/summary.json",
                 "results/paper/train_simple_open_forest/summary.json"]:  # fmt: skip
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / rel, tmp_path / rel)
     assert readme.stale(str(tmp_path)) == []
     text = (tmp_path / "README.md").read_text(encoding="utf-8")
-    (tmp_path / "README.md").write_text(text.replace("| 79.4 ± 1.3 |", "| 79.5 ± 1.3 |"), encoding="utf-8")
+    (tmp_path / "README.md").write_text(text.replace("| 96.4 ± 0.6 |", "| 96.5 ± 0.6 |"), encoding="utf-8")
     assert readme.stale(str(tmp_path)) == ["README.md"]
     assert readme.main(["--check", "--root", str(tmp_path)]) == 1
     assert readme.main(["--root", str(tmp_path)]) == 0 and readme.stale(str(tmp_path)) == []
