@@ -1,3 +1,3 @@
 """torchbc: novelty search with learned behaviour characterizations, in PyTorch."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
