@@ -423,3 +423,16 @@ def test_one_core_means_one_process(work, one_eval) -> None:
     assert r.returncode == 0, r.stderr
     assert json.loads((work / "eval_pinned/summary.json").read_text())["ran_on"] == "this process (cpu)"
     same_files(one_eval, work / "eval_pinned", EVAL_FILES)
+
+
+def test_tasks_per_shard_reads_the_extent_without_making_a_maze() -> None:
+    """The cap on open-maze shards comes from the domain's extent (the same as any of its tasks'), so the
+    command's own process makes no maze (and loads no maze kernel) before the workers do."""
+    from torchbc.experiment.shards import WORLD_BYTES, tasks_per_shard
+    from torchbc.maze import DOMAINS, get_domain
+
+    for name in DOMAINS.names():
+        xmin, ymin, xmax, ymax = get_domain(name).task(0).extent
+        want = max(1, min(64, WORLD_BYTES // ((xmax - xmin + 1) * (ymax - ymin + 1) * 4 * 16)))
+        assert tasks_per_shard(name, 64) == want, name
+    assert tasks_per_shard("complex", 64) == 64 and tasks_per_shard("complex_open_forest", 64) == 19

@@ -117,8 +117,10 @@ def tasks_per_shard(domain: str, most: int) -> int:
     `complex_open_forest` evaluation slower on one core than four shards of 16 (27.9 vs 21.4 s) and kept
     two workers at 1.08× (1.79× with 16)."""
     from torchbc.maze import get_domain
+    from torchbc.maze.generate import maze_extent
 
-    xmin, ymin, xmax, ymax = get_domain(domain).task(0).extent
+    d = get_domain(domain)  # the extent of every task of the domain (at 200 steps), without making one: a maze
+    xmin, ymin, xmax, ymax = maze_extent(d.size, d.open, 200)  # made here would load its kernel in this process
     per_task = (xmax - xmin + 1) * (ymax - ymin + 1) * 4 * 16
     return max(1, min(most, WORLD_BYTES // per_task))
 
