@@ -247,44 +247,6 @@ def collect(cfg: TrainConfig, out: str, executor: Any, quiet: bool, prog: Progre
     return prog
 
 
-def fit_learners(
-    cfg: TrainConfig, data: BehaviourSet, x: Any, y: np.ndarray, out: str, device: Any, quiet: bool
-) -> dict:
-    """Fit every configured learner on (I, S) (SPIRIT rows `x`, `y == 1` for S) and save it under bcs/."""
-    from torchbc.learners import get_learner, save_learner
-
-    os.makedirs(os.path.join(out, "bcs"), exist_ok=True)
-    facts = {}
-    extra = {"source": cfg.source, "n_states": data.n_states, "n_initial": data.n_initial, "n_success": data.n_success}
-    for name in cfg.learners.names:
-        entry = get_learner(name)
-        params = cfg.learners.params_of(name)
-        t0 = time.perf_counter()
-        tb = os.path.join(out, "tb", name)
-        # where and how it runs, for the learners that take it (never what it learns)
-        # (a progress bar only on a terminal, like the search's: tqdm's disable=None)
-        runtime = {"device": str(device), "log_dir": tb, "progress": not quiet and sys.stderr.isatty()}
-        accepted = entry.cls().get_params()
-        runtime = {k: v for k, v in runtime.items() if k in accepted}
-        if "log_dir" in runtime:
-            shutil.rmtree(tb, ignore_errors=True)  # a refit after an interruption logs its loss afresh
-        est = entry.make(**params, **runtime)
-        if getattr(entry.cls, "fits_lineages", False):  # fitted on the lineages (docs/beyond.md), not on (I, S)
-            est.fit(*entry.cls.training_data(data, cfg.search.pop_size))
-        else:
-            est.fit(x, y)
-        save_learner(est, os.path.join(out, "bcs", f"{name}.safetensors"), extra=extra)
-        if hasattr(est, "stages"):  # a BC that changes during a run: what each stage emphasises
-            from torchbc.experiment.beyond import draw_stages
-
-            draw_stages(est, name, cfg.source, out)
-        f: dict = {"settings": params, "file": f"bcs/{name}.safetensors", "fit_s": round(time.perf_counter() - t0, 3)}
-        if hasattr(est, "fit_summary"):
-            f.update(est.fit_summary())
-        facts[name] = f
-    return facts
-
-
 def make_figures(source: str, x: Any, y: np.ndarray, out: str, images: "dict | None" = None) -> dict:
     """figure4.png (weight concentration, λ ∈ {1, 8}) and figure5.png (strongest/weakest I2S features, λ = 1).
 
@@ -377,6 +339,7 @@ def write_tensorboard_summary(cfg: TrainConfig, summary: dict, images: dict, out
 def write_results(cfg: TrainConfig, prog: Progress, out: str, executor: Any, quiet: bool) -> dict:
     """Fit the learners and draw Figures 4 and 5 (side by side when a worker process is idle), then write
     every output, summary.json last."""
+    from torchbc.experiment.fit import fit_learners
     from torchbc.experiment.shards import aside
 
     device, ran_on = executor.local_device, executor.description
@@ -389,7 +352,7 @@ def write_results(cfg: TrainConfig, prog: Progress, out: str, executor: Any, qui
     t0 = time.perf_counter()
     x, y = data.spirit(), data.success.astype(np.int64)
     figures = aside(executor, draw_figures, cfg.source, x, y, out)  # on an idle worker, or here after the fit
-    learners = fit_learners(cfg, data, x, y, out, device, quiet)
+    learners = fit_learners(cfg, data, x, y, out, device, quiet, executor)
     figs, images = figures.result()
     learn_s = time.perf_counter() - t0
     data.save(os.path.join(out, "dataset.npz"))

@@ -87,6 +87,8 @@ class SpiritAutoencoder(TransformerMixin, BaseEstimator):
     halves (nn.Sequential on the CPU, for inspection and as a test oracle).
     """
 
+    slow_fit = True  # epochs of training: train.py fits it on an idle worker while it fits the others
+
     _parameter_constraints: dict = {
         "code_size": [Interval(Integral, 1, 4096, closed="both")],
         "hidden": [tuple, list],
