@@ -6,7 +6,7 @@ defaults) asks for at chosen generations, on `complex` and on
 batch, as in `run_search`). They are evolved once, with the fast policy (its
 actions are those of the original), and can be kept in a cache file.
 
-For each snapshot both policies (the original is the copy in tests/test_policy.py)
+For each snapshot both policies (the original is the copy in tests/core/test_policy.py)
 run the same full rollout, alternately, `--repeats` times; the best time of each
 is kept. Times are this thread's CPU time (`time.thread_time`), which a busy
 machine disturbs far less than wall time (`--wall` for wall time). Reported:
@@ -36,6 +36,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "core"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from test_policy import OriginalDNNPolicy  # noqa: E402  (the tests' oracle: the original step)
 

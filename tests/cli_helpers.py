@@ -1,8 +1,11 @@
-"""Shared helpers for the command-line tests: run a CLI in-process or as a script,
-and check the one-line error contract (exit 2, `error: ...`, no traceback)."""
+"""Shared helpers for the command-line tests: the repository root, run a CLI in-process or as a script,
+check the one-line error contract (exit 2, `error: ...`, no traceback), and the tiny-budget settings the
+stream and diagnose tests share."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
@@ -139,3 +142,54 @@ def bar_states(terminal: str) -> list[str]:
     import re
 
     return [s.strip() for s in re.split(r"[\r\n]+", terminal) if "%|" in s]
+
+
+# Small searches that still solve some Simple Open tasks: the pre-0.2 DNN (design §4.5),
+# 1,000 evaluations, 100-step episodes.
+SEARCH = """
+[search]
+max_evals = 1000
+max_steps = 100
+
+[dnn]
+init_weight = 1.0
+mutation_order = "structure_first"
+"""
+# λ = 1: at λ = 8 the few behaviours of a tiny training give BCs that solve next to nothing
+LEARN = """
+[learners.i2s]
+lam = 1.0
+
+[learners.xs]
+lam = 1.0
+
+[learners.autoencoder]
+epochs = 3
+hidden = [4]
+code_size = 2
+partial_epochs = 1
+"""
+
+
+def cli(main, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """A command line's main() in this process, its output captured and its folder lock released after."""
+    from torchbc.cli.common import _held
+
+    held = len(_held)
+    out, err = io.StringIO(), io.StringIO()
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(args))
+    finally:
+        os.chdir(old)
+        while len(_held) > held:
+            _held.popitem()[1].close()
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
+
+
+def stream(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    from torchbc.cli.stream import main
+
+    return cli(main, *args, cwd=cwd)

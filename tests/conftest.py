@@ -11,9 +11,19 @@ In a fresh checkout the compiled kernels (torchbc.kernels) are not yet in
 numba's on-disk cache, and every process that needs one compiles it (≈ 15 s for
 all) until one has written it. So the session's first process compiles them once,
 before the workers start, by running a small search of each kind (`warm_kernels`).
+
+The test files live in subfolders that mirror the package (tests/core for torchbc/core, ...); the shared
+helpers (cli_helpers.py, ray_cluster.py, reference_*.py) stay here, and this folder goes on sys.path so
+that every test file imports them by name.
 """
 
+import sys
+from pathlib import Path
+
 import torch
+
+if str(Path(__file__).resolve().parent) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 torch.set_num_threads(1)
 

@@ -5,7 +5,7 @@ Written from the definition, independently of the kernel: run r's i-th uniform
 `(mix64((key + (i + 1)·GAMMA) mod 2⁶⁴) >> 40) / 2²⁴` with SplitMix64's finaliser
 `mix64`. `uniforms_py` does it on Python ints (the definition itself);
 `uniforms_np` the same with NumPy uint64 arrays (fast enough for whole searches,
-and checked against `uniforms_py` in tests/test_rng.py).
+and checked against `uniforms_py` in tests/foundation/test_rng.py).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A plain, one-agent-at-a-time reference simulator: the oracle for tests/test_sim.py.
+"""A plain, one-agent-at-a-time reference simulator: the oracle for tests/core/test_sim.py.
 
 Written straight from design §2, independently of torchbc/sim.py. It knows the maze
 only through `Maze.cell(x, y)` (FREE / WALL / TREE on the unbounded plane),

@@ -4,7 +4,7 @@ come out byte-identical on any x86-64 CPU, thread count and library code path (d
     python tests/golden/make.py OUT [--threads N]     # make the sample into OUT
     python tests/golden/make.py --update              # remake the committed copy (tests/golden/files)
 
-tests/test_golden.py makes it under several switches (1 and 2 threads, MKL_CBWR=COMPATIBLE,
+tests/experiment/test_golden.py makes it under several switches (1 and 2 threads, MKL_CBWR=COMPATIBLE,
 ATEN_CPU_CAPABILITY=default) and compares every file with the committed copy, byte for byte.
 """
 

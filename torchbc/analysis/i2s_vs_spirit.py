@@ -13,7 +13,7 @@ report (JSON, and Markdown beside it). Three measurements:
    Spearman correlation of the novelty scores and the Pearson correlation of the
    population's pairwise distances. The archive keeps raw SPIRIT features (and
    xy), so every probe sees the same members; the driver's scores are exactly
-   those of `run_search` (tests/test_i2s_vs_spirit.py checks that the instrumented
+   those of `run_search` (tests/analysis/test_i2s_vs_spirit.py checks that the instrumented
    search gives the same results). Also where the population's SPIRIT variance
    lies: on features I2S gives weight 0, on I2S's 50 strongest.
 2. What I2S up-weights, from the learned weights and the dataset they came from:

@@ -19,7 +19,7 @@ and is made from files only, never from a run:
 - `benchmarks` (docs/benchmarks.md): one row per file of `results/benchmarks/*.json` (what, command,
   figure, date, machine, where the figure comes from), in file-name order.
 
-tests/test_readme.py fails when a committed block differs from what this module makes.
+tests/docs/test_readme.py fails when a committed block differs from what this module makes.
 """
 
 from __future__ import annotations

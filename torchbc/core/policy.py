@@ -5,7 +5,7 @@ batch to `kernels.dnn_rollout` (`DNNPolicy.run_episodes`): every episode in one 
 torchbc's own float32 order (the kernel's docstring), so the same bits on every CPU. Elsewhere
 (a CUDA device) the rollout steps the batch with `DNNPolicy.__call__`, the same network in torch
 operations: sums in the device's order and torch's tanh, so its episodes are statistically
-equivalent to the CPU's, not identical (design §11). `tests/test_policy.py` checks the kernel
+equivalent to the CPU's, not identical (design §11). `tests/core/test_policy.py` checks the kernel
 bit for bit against a NumPy reference of its order, and the torch step against it statistically.
 """
 

@@ -6,7 +6,7 @@ the observation, episodes of at most `max_steps` steps that end on the goal.
 A step is one lookup in the maze's sensor table, the same table the batched
 simulator (`torchbc.core.sim.World`) is built from, so for the same task and
 actions the env visits exactly the poses and states `rollout` records
-(tests/test_gym.py checks it against `rollout` and tests/reference_sim.py).
+(tests/envs/test_gym.py checks it against `rollout` and tests/reference_sim.py).
 
 Choices an RL user should know:
 

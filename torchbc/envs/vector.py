@@ -12,7 +12,7 @@ into their row).
 Each sub-env behaves exactly like a `MazeEnv` built with the same arguments and
 seeded as `SyncVectorEnv` seeds its envs (`reset(seed=s)`: sub-env i gets
 s + i): same observations, rewards, terminations, truncations and infos,
-autoresets included (tests/test_gym.py compares it with `SyncVectorEnv`).
+autoresets included (tests/envs/test_gym.py compares it with `SyncVectorEnv`).
 
 Autoreset: `AutoresetMode.NEXT_STEP` (Gymnasium 1.x's default, declared in
 `metadata["autoreset_mode"]`): the step after a sub-env terminates or is

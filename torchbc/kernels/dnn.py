@@ -12,7 +12,7 @@ hidden activations), then `a = first argmax of the outputs' pre` and every kept 
 `h = tanh32(pre)`, flushed to 0 when |h| < 1e-20. Skipping a zero term or a neuron that reaches no
 output changes at most the sign of a zero, on which no action and no later nonzero value depends.
 No product is fused into an add (numba compiles without fastmath), so these are the same floats
-on every CPU; `tests/test_policy.py` checks them bit for bit against a NumPy reference.
+on every CPU; `tests/core/test_policy.py` checks them bit for bit against a NumPy reference.
 
 An agent's next steps depend only on its pose and its kept activations, so once both equal what
 they were λ steps before, the episode repeats those λ steps to its end: Brent's method (one
