@@ -36,7 +36,7 @@ SCRIPTS = {"train": ROOT / "train.py", "evaluate": ROOT / "evaluate.py"}
 # Paths the docs quote as they were when a committed result was made (commands "as run"); they may
 # since have been renamed or removed, or be outputs of a step not yet run.
 HISTORICAL = {
-    "results/paper_v2": "renamed results/paper; quoted as run",
+    "benchmarks/policy_step.py": "removed with the dense policy it measured against (docs/benchmarks.md)",
     "results/beyond": "what `torchbc beyond run` writes (docs/beyond.md); not yet run",
     "results/train_complex": "torchbc 0.1's BC set (issue 31: goes); quoted as run",
     "results/train_simple_forest": "torchbc 0.1's BC set; quoted as run",
