@@ -158,6 +158,7 @@ def test_worker_killed_mid_shard_is_rerun(cluster, work):
     assert len(rows) == 1 + 2 * 8  # every (method, task) once: none lost, none twice
 
 
+@pytest.mark.slow  # CI keeps the Ray worker kill above; a killed driver's resume is the workers' and the CLIs' too
 def test_driver_killed_resumes_without_ray_to_the_same_files(cluster, work):
     args = [
         str(ROOT / "evaluate.py"),
@@ -327,10 +328,11 @@ from torchbc.core.search import SearchConfig
 from torchbc.experiment.distributed import LocalExecutor, RayExecutor, Shard, shard_step
 from torchbc.experiment.settings import RaySettings
 
-cfg = SearchConfig(max_evals=20000)
+cfg = SearchConfig(max_evals=40000)
 methods = (("fit", "fitness", None), ("spirit", "novelty", "spirit"))
 shards = [  # Simple Forest 14 is solved at once, 8 later, 0 and 5 not within 1,500 (tests/core/test_search.py):
-    # the first shard's ~500 generations (10-15 s) outlast the progress actor's start (~5 s here)
+    # the first shard's two unsolved tasks run 400 generations per method: long enough for news every 0.5 s
+    # to reach the driver before the shard ends, even with the suite loading both cores (20,000 was not)
     Shard(i, "simple_forest", tuple((m, s) for m in ("fit", "spirit") for s in seeds), methods, cfg, 0, slots=2)
     for i, seeds in enumerate([(0, 5), (8, 14)])
 ]
