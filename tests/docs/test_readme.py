@@ -73,7 +73,7 @@ def test_a_changed_figure_makes_the_check_fail(tmp_path):
         src, dst = ROOT / rel, tmp_path / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
-    for rel in ["results/paper/summary.json", "results/paper_v2/summary.json",
+    for rel in ["results/paper/summary.json", "results/paper/claims.md", "results/paper_v2/summary.json",
                 "results/paper/train_complex/summary.json", "results/paper/train_simple_forest/summary.json",
                 "results/paper/train_simple_open_forest/summary.json"]:  # fmt: skip
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)

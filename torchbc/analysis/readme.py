@@ -15,7 +15,9 @@ and is made from files only, never from a run:
   methods: solved fraction ± standard error) and the summaries of the BC folders it names
   (`results/paper/train_<source>/summary.json`). The table is the one `results/paper/table.md` holds.
 - `results-table` (docs/replication.md): the same table alone; `results-table-v2` the 0.2
-  replication's, from `results/paper_v2/summary.json`.
+  replication's, from `results/paper_v2/summary.json`; `i2s-vs-spirit` the paired I2S-against-SPIRIT
+  table from the summary's paired tests; `claims` the table of `results/paper/claims.md`.
+- `docs/figures/*.png`: byte copies of the replication's figures (`FIGURES`).
 - `benchmarks` (docs/benchmarks.md): one row per file of `results/benchmarks/*.json` (what, command,
   figure, date, machine, where the figure comes from), in file-name order.
 
@@ -101,6 +103,51 @@ def results_block(root: str = ROOT) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _p(p: float) -> str:
+    """A p-value as the docs write it: two significant digits, powers of ten for the small ones."""
+    if p >= 1e-3:
+        return f"{p:.2g}"
+    mant, exp = f"{p:.1e}".split("e")
+    sup = str(int(exp)).translate(str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹"))
+    return f"{mant} × 10{sup}"
+
+
+def i2s_vs_spirit_table(root: str = ROOT, rel: str = "results/paper/summary.json") -> str:
+    """I2S against plain SPIRIT on each target, paired (McNemar), from the summary's own paired tests;
+    on forest targets the I2S of the first of the paper's sources (Simple Forest). Bold: p < 0.05."""
+    out = [
+        "| target | ns_spirit | ns_spirit_i2s | difference | discordant (I2S only / SPIRIT only) | p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for t in _load(root, rel)["targets"]:
+        ms = t["methods"]
+        i2s = next((m for m in ms if m == "ns_spirit_i2s" or m.startswith("ns_spirit_i2s@")), None)
+        if i2s is None or "ns_spirit" not in ms:
+            continue
+        test = next(p for p in t["paired_tests"] if {p["a"], p["b"]} == {"ns_spirit", i2s})
+        sign = 1 if test["a"] == i2s else -1  # difference is a − b
+        only_i2s, only_spirit = (test["only_a"], test["only_b"]) if sign == 1 else (test["only_b"], test["only_a"])
+        diff = round(100 * sign * test["difference"], 1) + 0.0  # + 0.0: no "−0.0"
+        d = f"{diff:+.1f} ± {100 * test['difference_stderr']:.1f}".replace("-", "−")
+        p = _p(test["p_value"])
+        bold = test["p_value"] < 0.05
+        src = f" (from {ms[i2s]['source']})" if "@" in i2s else ""
+
+        def cell(m: dict) -> str:
+            return f"{100 * m['solved_fraction']:.1f} ± {100 * m['stderr']:.1f}"
+
+        d, p = (f"**{d}**", f"**{p}**") if bold else (d, p)
+        cells = [t["target"], cell(ms["ns_spirit"]), cell(ms[i2s]) + src, d, f"{only_i2s} / {only_spirit}", p]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def claims_table(root: str = ROOT, rel: str = "results/paper/claims.md") -> str:
+    """The claims table `torchbc claims` wrote (its lines as they are)."""
+    with open(os.path.join(root, rel), encoding="utf-8") as f:
+        return f.read().strip("\n") + "\n"
+
+
 def benchmark_rows(root: str = ROOT, folder: str = "results/benchmarks") -> list[dict]:
     """Every benchmark file of `folder` (its JSON object), in file-name order; a missing field is an error."""
     rows = []
@@ -129,9 +176,31 @@ BLOCKS: dict[str, dict[str, Callable[[str], str]]] = {
     "docs/benchmarks.md": {"benchmarks": benchmarks_block},
     "docs/replication.md": {
         "results-table": lambda root: results_table(root),
+        "i2s-vs-spirit": lambda root: i2s_vs_spirit_table(root),
+        "claims": lambda root: claims_table(root),
         "results-table-v2": lambda root: results_table(root, "results/paper_v2/summary.json"),
     },
 }
+
+
+FIGURES = {  # docs/figures/<file>: the committed result it is a copy of
+    "docs/figures/figure6.png": "results/paper/figure6.png",
+    "docs/figures/figure4_complex.png": "results/paper/train_complex/figure4.png",
+    "docs/figures/figure5_complex.png": "results/paper/train_complex/figure5.png",
+}
+
+
+def _bytes(root: str, rel: str) -> "bytes | None":
+    try:
+        with open(os.path.join(root, rel), "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        return None
+
+
+def stale_figures(root: str = ROOT) -> list[str]:
+    """The docs' figures that differ from the result files they copy."""
+    return [dst for dst, src in FIGURES.items() if _bytes(root, dst) != _bytes(root, src)]
 
 
 def fill(text: str, name: str, content: str) -> str:
@@ -162,7 +231,7 @@ def stale(root: str = ROOT) -> list[str]:
         with open(os.path.join(root, rel), encoding="utf-8") as f:
             if f.read() != text:
                 stale_files.append(rel)
-    return stale_files
+    return stale_files + [f for f in stale_figures(root) if _bytes(root, FIGURES[f]) is not None]
 
 
 def main(argv: "list[str] | None" = None) -> int:
@@ -181,8 +250,12 @@ def main(argv: "list[str] | None" = None) -> int:
             print(f"stale: {rel} (run python -m torchbc.analysis.readme)")
         return 1 if bad else 0
     for rel in bad:
-        with open(os.path.join(a.root, rel), "w", encoding="utf-8") as f:
-            f.write(texts[rel])
+        if rel in FIGURES:
+            with open(os.path.join(a.root, rel), "wb") as f:
+                f.write(_bytes(a.root, FIGURES[rel]))
+        else:
+            with open(os.path.join(a.root, rel), "w", encoding="utf-8") as f:
+                f.write(texts[rel])
         print(f"wrote {rel}")
     return 0
 
