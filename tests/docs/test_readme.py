@@ -301,3 +301,16 @@ def test_cited_kernel_names_exist():
         if name not in names and not any(hasattr(m, name) for m in [kernels, *subs])
     ]
     assert missing == []
+
+
+def test_the_docs_figures_are_the_results_figures(tmp_path):
+    """docs/figures/*.png are byte copies of the committed results' figures: a changed result is caught and
+    the generator copies it again."""
+    assert readme.stale_figures() == []
+    for dst, src in readme.FIGURES.items():
+        for rel in (dst, src):
+            (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(ROOT / rel, tmp_path / rel)
+    src = tmp_path / readme.FIGURES["docs/figures/figure6.png"]
+    src.write_bytes(src.read_bytes() + b"\0")
+    assert readme.stale_figures(str(tmp_path)) == ["docs/figures/figure6.png"]
