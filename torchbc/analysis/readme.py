@@ -107,6 +107,8 @@ def _p(p: float) -> str:
     """A p-value as the docs write it: two significant digits, powers of ten for the small ones."""
     if p >= 1e-3:
         return f"{p:.2g}"
+    if p < 1e-300:  # below what a double holds: the exact test's p underflowed
+        return "< 10⁻³⁰⁰"
     mant, exp = f"{p:.1e}".split("e")
     sup = str(int(exp)).translate(str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹"))
     return f"{mant} × 10{sup}"
