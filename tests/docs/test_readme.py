@@ -80,7 +80,7 @@ def test_a_changed_figure_makes_the_check_fail(tmp_path):
         shutil.copy(ROOT / rel, tmp_path / rel)
     assert readme.stale(str(tmp_path)) == []
     text = (tmp_path / "README.md").read_text(encoding="utf-8")
-    cell = re.search(r"\| \d+\.\d ± \d+\.\d \|", text[text.index("<!-- begin results"):]).group(0)
+    cell = re.search(r"\| \d+\.\d ± \d+\.\d \|", text[text.index("<!-- begin results") :]).group(0)
     changed = cell.replace(" ± ", "1 ± ", 1)  # one more digit: a number the table does not hold
     (tmp_path / "README.md").write_text(text.replace(cell, changed, 1), encoding="utf-8")
     assert readme.stale(str(tmp_path)) == ["README.md"]
