@@ -19,7 +19,8 @@ RESULTS = ROOT / "results" / "paper"
 def test_committed_results_are_read_per_base_method() -> None:
     evals, tasks, bcs = mr.committed(RESULTS, "complex_open_forest")
     rows = list(csv.DictReader((RESULTS / "complex_open_forest" / "per_task.csv").open()))
-    assert tasks == 1000 and sum(evals.values()) == sum(int(r["evaluations"]) for r in rows)
+    assert tasks == len({r["task_seed"] for r in rows}) >= 1000  # the committed evaluation's task count
+    assert sum(evals.values()) == sum(int(r["evaluations"]) for r in rows)
     assert "ns_spirit_i2s" in evals and not any("@" in m for m in evals)  # both sources under one method
     assert len(bcs) == 2 and all(Path(b).is_dir() for b in bcs)
 
