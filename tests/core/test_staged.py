@@ -303,6 +303,8 @@ def test_the_beyond_runner_is_one_resumable_command(trained) -> None:
     args[args.index("--tasks") + 1] = "3"
     run("torchbc", "beyond", *args, cwd=trained)  # more tasks extend the evaluation
     assert len((trained / "hh" / "complex" / "per_task.csv").read_text().splitlines()) == 1 + 3 * 4
+    by_budget = (trained / "hh" / "by_budget.md").read_text()
+    assert "| ≤ 500 |" in by_budget and by_budget.count("| complex |") == 4  # the full budget; a row per method
 
 
 def test_train_through_ray_writes_the_same_lineages(trained) -> None:
@@ -347,3 +349,21 @@ def test_the_head_to_head_tests_pair_the_tasks_and_holm_correct_across_targets(t
     assert f.p_value < r.p_value and f.p_holm == pytest.approx(2 * f.p_value) and r.p_holm == pytest.approx(r.p_value)
     assert got[("forest", "ns_spirit_stepping@s1", "ns_spirit")].only_method == 10
     assert "| complex | ns_spirit_stepping | ns_spirit_i2s | 20 |" in markdown(rows)
+
+
+def test_by_budget_counts_the_tasks_solved_within_each_budget(tmp_path) -> None:
+    from torchbc.analysis.beyond import by_budget
+
+    (tmp_path / "t").mkdir()
+    rows = ["method,task_seed,solved,evaluations"]
+    rows += [f"ns_spirit_i2s,{t},1,{e}" for t, e in ((1, 100), (2, 1000), (3, 10000), (4, 10000))]
+    rows += [f"ns_spirit_stepping,{t},{int(e < 10000)},{e}" for t, e in ((4, 100), (3, 100), (2, 100), (1, 10000))]
+    (tmp_path / "t" / "per_task.csv").write_text("\n".join(rows) + "\n")
+    lines = by_budget({"t": str(tmp_path / "t")}, (99, 100, 1000, 10000)).splitlines()
+    assert lines[2] == "| t | ns_spirit_i2s | 0.0 | 25.0 | 50.0 | 100.0 |"
+    # tasks in seed order whatever the row order; an unsolved run never counts; the difference is paired
+    # (within 100: 3 tasks only stepping solves, 1 only I2S: exact binomial p = 2 · 5/16)
+    assert lines[3] == (
+        "| t | ns_spirit_stepping | 0.0 (+0.0, p = 1) | 75.0 (+50.0, p = 0.62) | "
+        "75.0 (+25.0, p = 1) | 75.0 (-25.0, p = 1) |"
+    )

@@ -37,7 +37,6 @@ SCRIPTS = {"train": ROOT / "train.py", "evaluate": ROOT / "evaluate.py"}
 # since have been renamed or removed, or be outputs of a step not yet run.
 HISTORICAL = {
     "benchmarks/policy_step.py": "removed with the dense policy it measured against (docs/benchmarks.md)",
-    "results/beyond": "what `torchbc beyond run` writes (docs/beyond.md); not yet run",
     "results/train_complex": "torchbc 0.1's BC set (issue 31: goes); quoted as run",
     "results/train_simple_forest": "torchbc 0.1's BC set; quoted as run",
     "results/train_simple_open_forest": "torchbc 0.1's BC set; quoted as run",
@@ -69,13 +68,16 @@ def test_results_table_is_the_committed_table_md():
 
 def test_a_changed_figure_makes_the_check_fail(tmp_path):
     """A copy of the files the generator reads: editing a committed number or a source file is caught."""
-    for rel in ["README.md", "docs/benchmarks.md", "docs/replication.md", "results/benchmarks"]:
+    for rel in ["README.md", "docs/benchmarks.md", "docs/replication.md", "docs/beyond.md", "results/benchmarks"]:
         src, dst = ROOT / rel, tmp_path / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
     for rel in ["results/paper/summary.json", "results/paper/claims.md", "results/paper_v2/summary.json",
                 "results/paper/train_complex/summary.json", "results/paper/train_simple_forest/summary.json",
-                "results/paper/train_simple_open_forest/summary.json"]:  # fmt: skip
+                "results/paper/train_simple_open_forest/summary.json", "results/beyond/summary.json",
+                "results/beyond/head_to_head.md", "results/beyond/by_budget.md",
+                *[f"results/beyond/train_{s}/summary.json" for s in ("complex", "simple_forest",
+                                                                    "simple_open_forest")]]:  # fmt: skip
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / rel, tmp_path / rel)
     assert readme.stale(str(tmp_path)) == []

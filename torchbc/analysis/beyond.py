@@ -4,7 +4,9 @@ For every target folder (an evaluate.py output of the head to head) and every la
 new method (`ns_spirit_schedule`, `ns_spirit_stepping`, with `@source` where a target has
 two sources), McNemar's exact test on the paired tasks against `ns_spirit_i2s` of the same
 source and against `ns_spirit`; the p-values of one (method, source kind, reference) are
-Holm-corrected across the targets (six at full size), as issue 32 asks.
+Holm-corrected across the targets (six at full size), as issue 32 asks. `by_budget` tabulates
+the percent solved within several budgets, which splits a run into the stretches each stage of a
+staged BC guided.
 """
 
 from __future__ import annotations
@@ -12,13 +14,18 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
+import numpy as np
+
 from torchbc.analysis.claims import per_task
 from torchbc.analysis.curves import mcnemar
 from torchbc.analysis.equivalence import holm
 from torchbc.errors import UsageError
+from torchbc.fileio import read_csv
 
 NEW = ("ns_spirit_schedule", "ns_spirit_stepping")
 REFERENCES = ("ns_spirit_i2s", "ns_spirit")
+BUDGETS = (500, 1000, 2500, 5000)
+"""Budgets of `by_budget.md` below the full one: about where the staged BCs' stages begin (300 to 5,000)."""
 
 
 @dataclass(frozen=True)
@@ -94,4 +101,38 @@ def markdown(rows: "list[Row]") -> str:
             f"{100 * r.solved_reference:.1f} | {r.only_method} | {r.only_reference} | "
             f"{r.p_value:.3g} | {r.p_holm:.3g} |"
         )
+    return "\n".join(out) + "\n"
+
+
+def by_budget(folders: "dict[str, str]", budgets: "tuple[int, ...]") -> str:
+    """Percent of tasks solved within each budget, per (target, method): where in a run a method gains or loses.
+
+    A staged BC searches with its first stage until the second begins, so the budgets at which
+    stages begin split a run into the stretches each stage guided (docs/beyond.md). A new
+    learner's cell adds its paired difference from the same source's I2S within that budget
+    (points, McNemar's exact p, uncorrected).
+    """
+    out = [
+        "| target | method | " + " | ".join(f"≤ {b:,}" for b in budgets) + " |",
+        "|---|---|" + "---|" * len(budgets),
+    ]
+    for target, folder in folders.items():
+        evals: dict[str, dict[int, int]] = {}
+        for r in read_csv(
+            os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"
+        ):
+            evals.setdefault(r["method"], {})[int(r["task_seed"])] = int(r["evaluations"]) if r["solved"] == "1" else -1
+        e = {m: np.array([v[t] for t in sorted(v)]) for m, v in evals.items()}
+        for label, x in e.items():
+            src = _source(label)
+            ref = f"ns_spirit_i2s@{src}" if src else "ns_spirit_i2s"
+            cells = []
+            for b in budgets:
+                a = (x >= 0) & (x <= b)
+                cell = f"{100 * a.mean():.1f}"
+                if label.split("@")[0] in NEW and ref in e:
+                    t = mcnemar(a, (e[ref] >= 0) & (e[ref] <= b))
+                    cell += f" ({100 * t['difference']:+.1f}, p = {t['p_value']:.2g})"
+                cells.append(cell)
+            out.append(f"| {target} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"

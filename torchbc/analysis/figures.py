@@ -211,6 +211,8 @@ METHOD_COLOURS = {
     "ns_spirit_i2s": "#d62728",
     "ns_spirit_xs": "#ff7f0e",
     "ns_autoencoder": "#8c564b",
+    "ns_spirit_schedule": "#17becf",  # the stepping-stone learners (docs/beyond.md)
+    "ns_spirit_stepping": "#e377c2",
 }
 
 

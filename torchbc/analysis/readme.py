@@ -18,6 +18,10 @@ and is made from files only, never from a run:
   replication's, from `results/paper_v2/summary.json`; `i2s-vs-spirit` the paired I2S-against-SPIRIT
   table from the summary's paired tests; `claims` the table of `results/paper/claims.md`.
 - `docs/figures/*.png`: byte copies of the replication's figures (`FIGURES`).
+- `beyond` (README.md) and `beyond-table` (docs/beyond.md): the head to head's table (issue 32), from
+  `results/beyond/summary.json`; `head-to-head` and `by-budget` (docs/beyond.md) its paired
+  tests and its percent solved by budget, `results/beyond/head_to_head.md` and `by_budget.md` as
+  `torchbc beyond run` wrote them.
 - `benchmarks` (docs/benchmarks.md): one row per file of `results/benchmarks/*.json` (what, command,
   figure, date, machine, where the figure comes from), in file-name order.
 
@@ -103,6 +107,29 @@ def results_block(root: str = ROOT) -> str:
     return "\n".join(lines) + "\n"
 
 
+def beyond_block(root: str = ROOT, rel: str = "results/beyond/summary.json") -> str:
+    """The README's rows of the head to head (docs/beyond.md): one sentence of what was run, then its table."""
+    targets = _load(root, rel)["targets"]
+    tasks = sorted({t["tasks"] for t in targets})
+    folders = sorted({m["bcs"] for t in targets for m in t["methods"].values() if m.get("bcs")})
+    runs = sorted({_load(root, f"{folder}/summary.json")["runs"] for folder in folders})
+    lines = [
+        "BCs learned from the stepping stones (issue 32, docs/beyond.md) against I2S and SPIRIT: percent of "
+        f"{' / '.join(f'{n:,}' for n in tasks)} test tasks solved (± standard error), the same tasks for every "
+        f"method, BCs from {' / '.join(f'{n:,}' for n in runs)} source runs per source with lineages "
+        f"({', '.join(f'`{f}`' for f in folders)}). From `{rel}`.",
+        "",
+        results_table(root, rel).rstrip("\n"),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _text(root: str, rel: str) -> str:
+    """A committed text file's lines as they are."""
+    with open(os.path.join(root, rel), encoding="utf-8") as f:
+        return f.read().strip("\n") + "\n"
+
+
 def _p(p: float) -> str:
     """A p-value as the docs write it: two significant digits, powers of ten for the small ones."""
     if p >= 1e-3:
@@ -146,8 +173,7 @@ def i2s_vs_spirit_table(root: str = ROOT, rel: str = "results/paper/summary.json
 
 def claims_table(root: str = ROOT, rel: str = "results/paper/claims.md") -> str:
     """The claims table `torchbc claims` wrote (its lines as they are)."""
-    with open(os.path.join(root, rel), encoding="utf-8") as f:
-        return f.read().strip("\n") + "\n"
+    return _text(root, rel)
 
 
 def benchmark_rows(root: str = ROOT, folder: str = "results/benchmarks") -> list[dict]:
@@ -174,13 +200,18 @@ def benchmarks_block(root: str = ROOT) -> str:
 
 
 BLOCKS: dict[str, dict[str, Callable[[str], str]]] = {
-    "README.md": {"results": results_block},
+    "README.md": {"results": results_block, "beyond": beyond_block},
     "docs/benchmarks.md": {"benchmarks": benchmarks_block},
     "docs/replication.md": {
         "results-table": lambda root: results_table(root),
         "i2s-vs-spirit": lambda root: i2s_vs_spirit_table(root),
         "claims": lambda root: claims_table(root),
         "results-table-v2": lambda root: results_table(root, "results/paper_v2/summary.json"),
+    },
+    "docs/beyond.md": {
+        "beyond-table": lambda root: results_table(root, "results/beyond/summary.json"),
+        "head-to-head": lambda root: _text(root, "results/beyond/head_to_head.md"),
+        "by-budget": lambda root: _text(root, "results/beyond/by_budget.md"),
     },
 }
 
@@ -189,6 +220,9 @@ FIGURES = {  # docs/figures/<file>: the committed result it is a copy of
     "docs/figures/figure6.png": "results/paper/figure6.png",
     "docs/figures/figure4_complex.png": "results/paper/train_complex/figure4.png",
     "docs/figures/figure5_complex.png": "results/paper/train_complex/figure5.png",
+    "docs/figures/beyond_figure6.png": "results/beyond/figure6.png",
+    "docs/figures/beyond_stepping_complex.png": "results/beyond/train_complex/figure_stepping.png",
+    "docs/figures/beyond_schedule_complex.png": "results/beyond/train_complex/figure_schedule.png",
 }
 
 

@@ -6,7 +6,8 @@ trains on the paper's sources with lineages (I2S, XS, the schedule and the stepp
 learner, `--train-runs` source runs each), then evaluates ns_spirit, ns_spirit_i2s,
 ns_spirit_schedule and ns_spirit_stepping on the same test tasks of every target (paired),
 into <out>/<target>/, and combines them (figure6.png, table.md, and head_to_head.md: McNemar
-against ns_spirit_i2s and ns_spirit, Holm-corrected across the targets). Every step is a train.py /
+against ns_spirit_i2s and ns_spirit, Holm-corrected across the targets; by_budget.md: percent solved
+within 500, 1,000, 2,500 and 5,000 evaluations and the full budget). Every step is a train.py /
 evaluate.py run in its own folder: run the command again and it continues where it stopped;
 with a larger --tasks it extends the finished evaluations.
 """
@@ -21,7 +22,7 @@ from torchbc.errors import UsageError, check_int_range
 
 
 def run(args) -> int:
-    from torchbc.analysis.beyond import head_to_head, markdown
+    from torchbc.analysis.beyond import BUDGETS, by_budget, head_to_head, markdown
     from torchbc.cli.evaluate import main as evaluate_main
     from torchbc.cli.train import main as train_main
     from torchbc.experiment.beyond import plan
@@ -47,6 +48,9 @@ def run(args) -> int:
     rows = head_to_head({os.path.basename(f): f for f in folders})
     text = markdown(rows)
     write_atomic(os.path.join(args.out, "head_to_head.md"), lambda f: f.write(text))
+    budgets = tuple(b for b in BUDGETS if b < (args.max_evals or 10_000)) + (args.max_evals or 10_000,)
+    table = by_budget({os.path.basename(f): f for f in folders}, budgets)
+    write_atomic(os.path.join(args.out, "by_budget.md"), lambda f: f.write(table))
     print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
     print(text, end="")
     return 0
