@@ -93,6 +93,7 @@ def test_paper_runner_trains_each_source_to_the_data_size(tmp_path: Path, capsys
     monkeypatch.setitem(paper.PAPER_DATA_SIZES, "complex", 15)
     out = tmp_path / "p"
     argv = ["run", "--tasks", "1", "--max-evals", "100", "--targets", "simple", "--out", str(out), "--quiet"]
+    argv += ["--workers", "1"]  # the runner's steps, not the workers: no pool to start per step
     assert paper.first_runs(7) == 4 and paper.first_runs(8) == 4 and paper.first_runs(15) == 8
     assert paper.main(argv) == 0
     s = json.loads((out / "train_complex" / "summary.json").read_text())

@@ -436,3 +436,25 @@ def test_tasks_per_shard_reads_the_extent_without_making_a_maze() -> None:
         want = max(1, min(64, WORLD_BYTES // ((xmax - xmin + 1) * (ymax - ymin + 1) * 4 * 16)))
         assert tasks_per_shard(name, 64) == want, name
     assert tasks_per_shard("complex", 64) == 64 and tasks_per_shard("complex_open_forest", 64) == 19
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="workers fork only on Linux")
+def test_a_bar_shown_before_does_not_make_the_next_pool_spawn() -> None:
+    """tqdm starts a monitor thread with any bar (a disabled one too) and it outlives the bar: with it
+    running, every pool after a command's first step spawned its workers (each importing torch again)."""
+    code = (
+        "import threading\n"
+        "from tqdm.auto import tqdm\n"
+        "from torchbc.experiment import pool\n"
+        "tqdm(total=1, disable=True).close()\n"
+        "assert any(t.name == 'tqdm_monitor' for t in threading.enumerate())\n"
+        "print(pool._start_method(), threading.active_count())\n"
+        "import io\n"
+        "bar = tqdm(total=2, file=io.StringIO())\n"  # a later bar still works: tqdm starts another monitor
+        "bar.update(2)\n"
+        "bar.close()\n"
+        "print(bar.n)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["fork", "1", "2"]

@@ -7,7 +7,8 @@ callers merge them by key or in task order, as they do Ray's, so the files never
 depend on the order or on n. This process only schedules, checkpoints, draws the
 progress bar and writes TensorBoard; the searches run in the workers.
 
-Start: on Linux, while this process runs no other Python thread, the workers are
+Start: on Linux, while this process runs no other Python thread (tqdm's monitor thread is
+stopped first: it would make every later pool of a multi-step command spawn), the workers are
 forked from it, so they start at once with everything it has imported (a spawned
 worker imports torch and torchbc again, ≈ 2 s of a core each); otherwise (other
 threads running, or another OS) they are spawned. Each worker is started once
@@ -76,7 +77,28 @@ def _start_method() -> str:
     """
     import threading
 
+    _stop_tqdm_monitors()
     return "fork" if sys.platform == "linux" and threading.active_count() == 1 else "spawn"
+
+
+def _stop_tqdm_monitors() -> None:
+    """Stop tqdm's monitor thread, which any bar starts (a disabled one too) and which outlives it.
+
+    Left running it made every later pool of a multi-step command (`paper run`, `beyond run`) spawn
+    its workers: 34.8 s instead of 13.9 s for a tiny two-target `paper run` on 2 cores (measured
+    2026-12-24). tqdm starts a new monitor with its next bar.
+    """
+    try:
+        from tqdm._monitor import TMonitor
+    except ImportError:  # tqdm without its monitor: nothing to stop
+        return
+    import threading
+
+    for thread in threading.enumerate():
+        if isinstance(thread, TMonitor):
+            thread.exit()
+            if getattr(thread.tqdm_cls, "monitor", None) is thread:
+                thread.tqdm_cls.monitor = None
 
 
 def _faults() -> dict[int, str]:
