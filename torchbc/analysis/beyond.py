@@ -14,13 +14,10 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-import numpy as np
-
-from torchbc.analysis.claims import per_task
+from torchbc.analysis.claims import evaluations_to_solve, per_task
 from torchbc.analysis.curves import mcnemar
 from torchbc.analysis.equivalence import holm
 from torchbc.errors import UsageError
-from torchbc.fileio import read_csv
 
 NEW = ("ns_spirit_schedule", "ns_spirit_stepping")
 REFERENCES = ("ns_spirit_i2s", "ns_spirit")
@@ -44,8 +41,10 @@ class Row:
     p_holm: float
 
 
-def _source(label: str) -> str:
-    return label.split("@")[1] if "@" in label else ""
+def _reference(label: str, kind: str, labels) -> str:
+    """The label of reference `kind` for `label`: the same source's where the target has one per source."""
+    src = label.split("@")[1] if "@" in label else ""
+    return f"{kind}@{src}" if src and f"{kind}@{src}" in labels else kind
 
 
 def head_to_head(folders: "dict[str, str]") -> list[Row]:
@@ -59,8 +58,7 @@ def head_to_head(folders: "dict[str, str]") -> list[Row]:
             if label.split("@")[0] not in NEW:
                 continue
             for ref_kind in REFERENCES:
-                src = _source(label)
-                ref = f"{ref_kind}@{src}" if src and f"{ref_kind}@{src}" in solved else ref_kind
+                ref = _reference(label, ref_kind, solved)
                 if ref not in solved:
                     continue
                 a, b = solved[label], solved[ref]
@@ -117,15 +115,9 @@ def by_budget(folders: "dict[str, str]", budgets: "tuple[int, ...]") -> str:
         "|---|---|" + "---|" * len(budgets),
     ]
     for target, folder in folders.items():
-        evals: dict[str, dict[int, int]] = {}
-        for r in read_csv(
-            os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"
-        ):
-            evals.setdefault(r["method"], {})[int(r["task_seed"])] = int(r["evaluations"]) if r["solved"] == "1" else -1
-        e = {m: np.array([v[t] for t in sorted(v)]) for m, v in evals.items()}
+        e = evaluations_to_solve(folder)
         for label, x in e.items():
-            src = _source(label)
-            ref = f"ns_spirit_i2s@{src}" if src else "ns_spirit_i2s"
+            ref = _reference(label, "ns_spirit_i2s", e)
             cells = []
             for b in budgets:
                 a = (x >= 0) & (x <= b)

@@ -49,17 +49,24 @@ def _load(path: str) -> dict:
         raise UsageError(f"cannot read {path!r} ({type(e).__name__})") from None
 
 
-def per_task(folder: str, budget: "int | None" = None) -> dict[str, np.ndarray]:
-    """label -> per task, in task order: solved (bool), or with `budget` the speed score
-    1 − evaluations / budget if solved, else 0 (its mean is the area under the percent-solved curve)."""
+def evaluations_to_solve(folder: str) -> dict[str, np.ndarray]:
+    """label -> per task, in task order: the evaluations a solved run used, −1 for an unsolved one."""
     out: dict[str, list] = {}
     for r in read_csv(
         os.path.join(folder, "per_task.csv"), ("method", "task_seed", "solved", "evaluations"), "per_task"
     ):
-        ok = r["solved"] == "1"
-        v = ok if budget is None else (1 - int(r["evaluations"]) / budget if ok else 0.0)
-        out.setdefault(r["method"], []).append((int(r["task_seed"]), v))
-    return {m: np.array([s for _, s in sorted(v)]) for m, v in out.items()}
+        e = int(r["evaluations"]) if r["solved"] == "1" else -1
+        out.setdefault(r["method"], []).append((int(r["task_seed"]), e))
+    return {m: np.array([e for _, e in sorted(v)], dtype=np.int64) for m, v in out.items()}
+
+
+def per_task(folder: str, budget: "int | None" = None) -> dict[str, np.ndarray]:
+    """label -> per task, in task order: solved (bool), or with `budget` the speed score
+    1 − evaluations / budget if solved, else 0 (its mean is the area under the percent-solved curve)."""
+    evals = evaluations_to_solve(folder)
+    if budget is None:
+        return {m: e >= 0 for m, e in evals.items()}
+    return {m: np.where(e >= 0, 1 - e / budget, 0.0) for m, e in evals.items()}
 
 
 def paired_mean(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:

@@ -25,6 +25,7 @@ def run(args) -> int:
     from torchbc.analysis.beyond import BUDGETS, by_budget, head_to_head, markdown
     from torchbc.cli.evaluate import main as evaluate_main
     from torchbc.cli.train import main as train_main
+    from torchbc.core.search import SearchConfig
     from torchbc.experiment.beyond import plan
     from torchbc.experiment.report import combine
     from torchbc.fileio import write_atomic
@@ -45,11 +46,11 @@ def run(args) -> int:
             _step(evaluate_main, step.folder, list(step.argv), args, extend=("--tasks", args.tasks))
             folders.append(step.folder)
     combine(folders, args.out)
-    rows = head_to_head({os.path.basename(f): f for f in folders})
-    text = markdown(rows)
+    by_target = {os.path.basename(f): f for f in folders}
+    text = markdown(head_to_head(by_target))
     write_atomic(os.path.join(args.out, "head_to_head.md"), lambda f: f.write(text))
-    budgets = tuple(b for b in BUDGETS if b < (args.max_evals or 10_000)) + (args.max_evals or 10_000,)
-    table = by_budget({os.path.basename(f): f for f in folders}, budgets)
+    full = args.max_evals or SearchConfig().max_evals
+    table = by_budget(by_target, tuple(b for b in BUDGETS if b < full) + (full,))
     write_atomic(os.path.join(args.out, "by_budget.md"), lambda f: f.write(table))
     print(open(os.path.join(args.out, "table.md"), encoding="utf-8").read(), end="")
     print(text, end="")
